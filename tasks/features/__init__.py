@@ -1,0 +1,1 @@
+"""Local features and matchers: ALIKED+LightGlue, XFeat+LighterGlue (ONNX) and SIFT."""

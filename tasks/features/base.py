@@ -1,0 +1,57 @@
+"""The feature interface every extractor and matcher implements."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+FeatureName = Literal["aliked", "xfeat", "sift"]
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Which features to use and how many; ``max_keypoints`` per image."""
+
+    name: FeatureName = "aliked"
+    max_keypoints: int = 2048
+    # Longest image side the extractor sees; keypoints are scaled back to full size.
+    resize_max: int = 1024
+    # Matcher confidence threshold (learned) or Lowe ratio (SIFT).
+    match_threshold: float = 0.1
+    ratio: float = 0.8
+
+
+@dataclass
+class Features:
+    """Keypoints of one image.
+
+    keypoints: (N, 2) float32 pixels, centres at +0.5 (tasks.geo); descriptors: (N, D)
+    float32; scores: (N,) float32; image_size: (width, height) in pixels.
+    """
+
+    keypoints: NDArray[np.float32]
+    descriptors: NDArray[np.float32]
+    scores: NDArray[np.float32]
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+class Extractor(Protocol):
+    name: str
+
+    def extract(self, image: NDArray[np.uint8], mask: NDArray[np.bool_] | None = None) -> Features:
+        """image: (H, W, 3) uint8 RGB; mask: (H, W) True where features are allowed."""
+        ...
+
+
+class Matcher(Protocol):
+    name: str
+
+    def match(self, f0: Features, f1: Features) -> NDArray[np.int64]:
+        """Index pairs (M, 2) of mutually matched keypoints of f0 and f1."""
+        ...

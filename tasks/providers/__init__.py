@@ -1,0 +1,1 @@
+"""Street-level imagery providers, found through the ``planetcal.providers`` entry points."""
