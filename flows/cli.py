@@ -25,9 +25,7 @@ EXIT_OK = 0
 EXIT_FAILURE = 1  # the command ran and found problems (bad rows, failed cameras)
 EXIT_USAGE = 2  # bad arguments or input that cannot be read
 
-COMMAND_MODULES: tuple[str, ...] = (
-    "flows.cli_catalog",
-)
+COMMAND_MODULES: tuple[str, ...] = ("flows.cli_catalog",)
 
 
 def _version(value: bool) -> None:

@@ -43,7 +43,9 @@ class CameraIntrinsics:
     def from_fov(cls, width: int, height: int, hfov_deg: float, **dist: float) -> CameraIntrinsics:
         """A centred pinhole with horizontal field of view ``hfov_deg`` (0 < fov < 180)."""
         if not 0.0 < hfov_deg < 180.0:
-            raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {hfov_deg}")
+            raise ValueError(
+                f"horizontal field of view must be in (0, 180) degrees, got {hfov_deg}"
+            )
         f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2.0)
         return cls(width, height, f, f, width / 2.0, height / 2.0, **dist)
 
@@ -76,7 +78,9 @@ class CameraIntrinsics:
     @property
     def K_opencv(self) -> FloatArray:
         """Calibration matrix for OpenCV functions that put pixel centres on integers."""
-        return np.array([[self.fx, 0.0, self.cx - 0.5], [0.0, self.fy, self.cy - 0.5], [0.0, 0.0, 1.0]])
+        return np.array(
+            [[self.fx, 0.0, self.cx - 0.5], [0.0, self.fy, self.cy - 0.5], [0.0, 0.0, 1.0]]
+        )
 
     @property
     def dist_coeffs(self) -> FloatArray:
@@ -176,7 +180,9 @@ class CameraIntrinsics:
 
     def is_monotonic_in_frame(self, samples: int = 64) -> bool:
         """True if the radial map increases out to every frame corner (no fold-over inside)."""
-        corners = np.array([[0, 0], [self.width, 0], [0, self.height], [self.width, self.height]], float)
+        corners = np.array(
+            [[0, 0], [self.width, 0], [0, self.height], [self.width, self.height]], float
+        )
         border = np.concatenate(
             [
                 np.stack([np.linspace(0, self.width, samples), np.zeros(samples)], 1),

@@ -118,7 +118,9 @@ class EnuFrame:
         """Rotation (3, 3) taking ENU axes to ECEF axes at the anchor."""
         return ecef_from_enu_rotation(self.lat_deg, self.lon_deg)
 
-    def enu_from_wgs84(self, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> FloatArray:
+    def enu_from_wgs84(
+        self, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike
+    ) -> FloatArray:
         """WGS84 -> ENU metres, shape (N, 3)."""
         return self.enu_from_ecef(ecef_from_wgs84(lat_deg, lon_deg, alt_m))
 
@@ -194,7 +196,9 @@ def world_from_cam_rotation(heading_deg: float, tilt_deg: float, roll_deg: float
     )
 
 
-def heading_tilt_roll_from_world_from_cam(R_world_from_cam: ArrayLike) -> tuple[float, float, float]:
+def heading_tilt_roll_from_world_from_cam(
+    R_world_from_cam: ArrayLike,
+) -> tuple[float, float, float]:
     """Inverse of :func:`world_from_cam_rotation`: (heading in [0, 360), tilt, roll) in degrees."""
     R = _ENU_FROM_CAM_NORTH_LEVEL.T @ np.asarray(R_world_from_cam, dtype=np.float64)
     # R = Rz'(-h) Rx(-t) Rz(r) where Rz' is a rotation about the base frame's -y axis (up).
@@ -215,7 +219,9 @@ def heading_tilt_roll_from_world_from_cam(R_world_from_cam: ArrayLike) -> tuple[
     return float(heading), float(tilt), float(roll)
 
 
-def world_from_pano_rotation(heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> FloatArray:
+def world_from_pano_rotation(
+    heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0
+) -> FloatArray:
     """Rotation ENU <- panorama frame; provider pitch is positive up (tilt = -pitch)."""
     return world_from_cam_rotation(heading_deg, -pitch_deg, roll_deg)
 
@@ -243,7 +249,9 @@ def equirect_from_ray(rays: ArrayLike, width: int, height: int) -> FloatArray:
     return np.stack([np.mod(u, width), v], axis=-1)
 
 
-def haversine_m(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLike) -> NDArray[np.float64]:
+def haversine_m(
+    lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLike
+) -> NDArray[np.float64]:
     """Great-circle distance in metres on a sphere of the WGS84 mean radius (for search radii)."""
     r = 6_371_008.8
     p1, p2 = np.radians(lat1), np.radians(lat2)
