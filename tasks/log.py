@@ -16,12 +16,16 @@ def get_logger(name: str | None = None) -> logging.Logger:
 
 def configure(level: int = logging.INFO, log_file: str | None = None) -> None:
     """Send the package logger to rich on stderr and, optionally, to a file."""
+    from rich.console import Console
     from rich.logging import RichHandler
 
     root = logging.getLogger(ROOT)
     root.setLevel(level)
     if not any(isinstance(h, RichHandler) for h in root.handlers):
-        root.addHandler(RichHandler(show_path=False, rich_tracebacks=True))
+        # stderr, so that logs never mix into CSV/JSON a command writes to stdout.
+        root.addHandler(
+            RichHandler(console=Console(stderr=True), show_path=False, rich_tracebacks=True)
+        )
     if log_file and not any(
         isinstance(h, logging.FileHandler) and h.baseFilename == log_file for h in root.handlers
     ):

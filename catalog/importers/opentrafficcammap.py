@@ -1,0 +1,265 @@
+"""OpenTrafficCamMap (github.com/AidanWelch/OpenTrafficCamMap) camera lists.
+
+A file such as ``cameras/USA.json`` nests ``state -> county -> [camera, ...]``; a camera has
+``description``, ``latitude``/``longitude`` (numbers or strings), an optional free-text
+``direction``, ``url``, ``encoding``, ``format`` (``IMAGE_STREAM``: a URL that returns the
+latest JPEG/PNG; ``M3U8``: an HLS stream), an optional ``updateRate`` (milliseconds) and
+``markedForReview`` (set by the list's maintainers on doubtful entries).
+
+Each imported camera gets the id ``otcm-<state>-<12 hex>``, the hex being a hash of its URL
+and its position to 1e-6 degrees, so the same camera gets the same id on every import, in
+any order. The list repeats some cameras (for example under two states); the first entry
+is kept and the others are rejected as duplicates.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import math
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Any, ClassVar
+from urllib.parse import quote, urlsplit
+
+from catalog.cameras import CameraRow, validate_row
+from catalog.importers.base import ImportFileError, ImportReport, Rejection
+from catalog.importers.directions import heading_from_direction
+from tasks.config import content_hash
+from tasks.geo import haversine_m
+from tasks.log import get_logger
+
+log = get_logger(__name__)
+
+SOURCE = "opentrafficcammap"
+ID_PREFIX = "otcm"
+STREAM_FORMATS = {"IMAGE_STREAM": "still", "M3U8": "hls"}
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:40] or "x"
+
+
+def camera_id_for(state: str, url: str, lat: float, lon: float) -> str:
+    """The stable id of a camera: ``otcm-<state slug>-<hash of url, lat, lon>``."""
+    digest = content_hash(url.strip(), f"{lat:.6f}", f"{lon:.6f}", length=12)
+    return f"{ID_PREFIX}-{_slug(state)}-{digest}"
+
+
+def _coordinate(value: Any) -> float | None:
+    if isinstance(value, bool) or value is None:
+        return None
+    if isinstance(value, int | float):
+        x = float(value)
+    elif isinstance(value, str):
+        try:
+            x = float(value.strip())
+        except ValueError:
+            return None
+    else:
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _normalize_url(raw: str) -> tuple[str, bool]:
+    """Strip whitespace around the URL and percent-encode characters a URL may not hold
+    (spaces in file names), as a browser would. Returns (url, whether it changed)."""
+    url = raw.strip()
+    fixed = quote(url, safe=":/?#[]@!$&'()*+,;=%~")
+    return fixed, fixed != raw
+
+
+def _url_problem(url: str) -> str | None:
+    """Why a camera URL cannot be fetched by planetcal (None when it can)."""
+    parts = urlsplit(url)
+    scheme = parts.scheme.lower()
+    host = parts.hostname or ""
+    if scheme not in ("http", "https"):
+        # Never echo the URL: such entries carry credentials (rtsp://user:password@...).
+        where = ""
+        try:
+            if ipaddress.ip_address(host).is_private:
+                where = " on a private network address"
+        except ValueError:
+            pass
+        creds = " with embedded credentials" if parts.username or parts.password else ""
+        return (
+            f"unsupported_url: {scheme or 'no'}:// URL{where}{creds}; only http(s) still-image "
+            "or HLS URLs can be fetched"
+        )
+    if not host:
+        return "unsupported_url: URL without a host"
+    try:
+        if ipaddress.ip_address(host).is_private:
+            return f"unsupported_url: private network address {host} is not reachable publicly"
+    except ValueError:
+        pass
+    return None
+
+
+class OpenTrafficCamMapImporter:
+    """Importer for OpenTrafficCamMap's per-country JSON lists (state -> county -> list)."""
+
+    name: ClassVar[str] = SOURCE
+    description: ClassVar[str] = (
+        "OpenTrafficCamMap country list (cameras/<Country>.json: state -> county -> cameras)"
+    )
+
+    def import_list(self, path: Path) -> ImportReport:
+        """Read one OpenTrafficCamMap JSON file. See the module docstring for ids and tags."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError as exc:
+            raise ImportFileError(f"camera list {path} does not exist") from exc
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ImportFileError(f"camera list {path} is not readable JSON: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ImportFileError(
+                f"camera list {path}: expected an object of states (state -> county -> list), "
+                f"got {type(data).__name__}; is this an OpenTrafficCamMap cameras/*.json file?"
+            )
+
+        rows: list[CameraRow] = []
+        rejected: list[Rejection] = []
+        details: Counter[str] = Counter()
+        unrecognized: Counter[str] = Counter()
+        seen_key: dict[str, str] = {}  # hash of (url, lat, lon) -> camera id kept
+        seen_url: dict[str, tuple[str, float, float]] = {}
+        total = 0
+
+        for state, counties in data.items():
+            if not isinstance(counties, dict):
+                total += 1
+                rejected.append(Rejection(str(state), "malformed: state is not an object"))
+                continue
+            for county, cams in counties.items():
+                if not isinstance(cams, list):
+                    total += 1
+                    rejected.append(
+                        Rejection(f"{state}/{county}", "malformed: county is not a list")
+                    )
+                    continue
+                for i, cam in enumerate(cams):
+                    total += 1
+                    ref = f"{state}/{county}[{i}]"
+                    row, why = self._one(
+                        str(state), str(county), cam, seen_key, seen_url, details, unrecognized
+                    )
+                    if row is None:
+                        rejected.append(Rejection(ref, why))
+                    else:
+                        rows.append(row)
+
+        if unrecognized:
+            log.info(
+                "directions without a heading hint (unrecognised text): %s",
+                ", ".join(f"{k!r} x{v}" for k, v in unrecognized.most_common(20)),
+            )
+        report = ImportReport(
+            importer=self.name,
+            source=str(path),
+            rows=rows,
+            rejected=rejected,
+            total=total,
+            details=dict(sorted(details.items())),
+        )
+        log.info("imported %s: %s", path, report.counts)
+        return report
+
+    def _one(
+        self,
+        state: str,
+        county: str,
+        cam: Any,
+        seen_key: dict[str, str],
+        seen_url: dict[str, tuple[str, float, float]],
+        details: Counter[str],
+        unrecognized: Counter[str],
+    ) -> tuple[CameraRow | None, str]:
+        if not isinstance(cam, dict):
+            return None, f"malformed: entry is a {type(cam).__name__}, not an object"
+        lat = _coordinate(cam.get("latitude"))
+        lon = _coordinate(cam.get("longitude"))
+        if lat is None or lon is None:
+            return None, (
+                f"bad_coordinates: latitude {cam.get('latitude')!r} / longitude "
+                f"{cam.get('longitude')!r} are not numbers"
+            )
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            return None, f"bad_coordinates: ({lat}, {lon}) is outside the WGS84 range"
+        if lat == 0.0 and lon == 0.0:
+            return None, "bad_coordinates: (0, 0) is a placeholder position"
+        url_raw = cam.get("url")
+        if not isinstance(url_raw, str) or not url_raw.strip():
+            return None, "missing_url: no camera URL"
+        url, normalized = _normalize_url(url_raw)
+        problem = _url_problem(url)
+        if problem:
+            return None, problem
+
+        camera_id = camera_id_for(state, url, lat, lon)
+        key = camera_id.rsplit("-", 1)[1]
+        if key in seen_key:
+            return None, f"duplicate: same URL and position as {seen_key[key]}"
+        if url in seen_url:
+            first_id, flat, flon = seen_url[url]
+            gap = float(haversine_m(flat, flon, lat, lon))
+            return None, (
+                f"duplicate_url: same URL as {first_id}, listed {gap:.0f} m away "
+                "(one stream cannot be two cameras)"
+            )
+
+        direction = cam.get("direction")
+        heading, status = heading_from_direction(direction)
+        fmt = str(cam.get("format") or "").strip().upper()
+        stream = STREAM_FORMATS.get(fmt)
+        if stream is None:
+            # Unknown format: judge by the URL, as the frame grabber will.
+            stream = "hls" if urlsplit(url).path.lower().endswith(".m3u8") else "still"
+
+        description = str(cam.get("description") or "").strip()
+        tags: dict[str, str] = {
+            "source": SOURCE,
+            "state": state,
+            "county": county,
+            "description": description,
+            "format": fmt or "unknown",
+            "stream": stream,
+        }
+        if cam.get("encoding"):
+            tags["encoding"] = str(cam["encoding"]).strip()
+        if direction is not None and str(direction).strip():
+            tags["direction"] = str(direction).strip()
+        if cam.get("updateRate") is not None:
+            tags["update_rate_ms"] = str(cam["updateRate"])
+        if cam.get("markedForReview") in (True, "true", "True", 1):
+            tags["marked_for_review"] = "true"
+        if normalized:
+            tags["url_normalized"] = "true"
+
+        row, problems = validate_row(
+            {
+                "camera_id": camera_id,
+                "lat": lat,
+                "lon": lon,
+                "image_uri": url,
+                "name": description or None,
+                "heading_deg": heading,
+                "tags": tags,
+            },
+            known=None,
+        )
+        if row is None:
+            code = "bad_url" if all(p.startswith("image_uri") for p in problems) else "invalid"
+            return None, f"{code}: " + "; ".join(problems)
+        details[f"direction.{status}"] += 1
+        if status == "unrecognized":
+            unrecognized[str(direction)] += 1
+        details[f"stream.{stream}"] += 1
+        details["marked_for_review"] += "marked_for_review" in tags
+        details["url_normalized"] += normalized
+        seen_key[key] = camera_id
+        seen_url[url] = (camera_id, lat, lon)
+        return row, ""
