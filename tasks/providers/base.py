@@ -68,7 +68,14 @@ class ImageryRecord:
 
 @runtime_checkable
 class ImageryProvider(Protocol):
-    """What ``planetcal`` calls. ``name`` is the entry-point name."""
+    """What ``planetcal`` calls. ``name`` is the entry-point name.
+
+    Optional class attributes planetcal reads when present (see ``docs/providers.md``):
+    ``credential_env`` (environment variables holding credentials), ``credentials_required``,
+    ``opt_in`` and ``opt_in_env`` (providers that must be enabled explicitly),
+    ``cache_metadata`` and ``cache_pixels`` (what the service's terms allow to be cached;
+    False when absent) and ``terms`` (a one-line summary for people).
+    """
 
     name: ClassVar[str]
 

@@ -13,6 +13,7 @@ import io
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 from PIL import Image
 
@@ -46,7 +47,7 @@ def check_content_type(content_type: str | None, what: str) -> None:
         )
 
 
-def _decode(fp: io.BufferedIOBase | io.BytesIO, what: str, limits: ImageLimits) -> tuple[int, int]:
+def _decode(fp: IO[bytes], what: str, limits: ImageLimits) -> tuple[int, int]:
     try:
         with warnings.catch_warnings():
             # Our own pixel limit replaces PIL's DecompressionBombWarning.
@@ -63,7 +64,11 @@ def _decode(fp: io.BufferedIOBase | io.BytesIO, what: str, limits: ImageLimits) 
                 im.load()
     except InvalidImageError:
         raise
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+    except Image.DecompressionBombError as exc:
+        raise InvalidImageError(
+            f"{what}: image declares too many pixels (decompression-bomb guard: {exc})"
+        ) from exc
+    except (OSError, SyntaxError, ValueError) as exc:
         raise InvalidImageError(f"{what}: not a decodable image ({exc})") from exc
     return int(width), int(height)
 
@@ -92,7 +97,9 @@ def validate_image_bytes(
     return _decode(io.BytesIO(data), what, limits)
 
 
-def validate_image_file(path: Path, what: str | None = None, limits: ImageLimits | None = None) -> tuple[int, int]:
+def validate_image_file(
+    path: Path, what: str | None = None, limits: ImageLimits | None = None
+) -> tuple[int, int]:
     """Validate an image file on disk; return (width, height) in pixels."""
     limits = limits or ImageLimits()
     what = what or str(path)
@@ -101,7 +108,9 @@ def validate_image_file(path: Path, what: str | None = None, limits: ImageLimits
     except OSError as exc:
         raise InvalidImageError(f"{what}: cannot read {path} ({exc})") from exc
     if size > limits.max_bytes:
-        raise InvalidImageError(f"{what}: {size} bytes exceeds the limit of {limits.max_bytes} bytes")
+        raise InvalidImageError(
+            f"{what}: {size} bytes exceeds the limit of {limits.max_bytes} bytes"
+        )
     with path.open("rb") as fp:
         return _decode(fp, what, limits)
 

@@ -1,0 +1,74 @@
+"""A provider in a separate package, installed with pip, is found through its entry point."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_providers_support import (
+    TOY_DIST,
+    TOY_NAME,
+    install_toy_plugin,
+    jpeg_bytes,
+    offset,
+    uninstall_toy_plugin,
+)
+from typer.testing import CliRunner
+
+from tasks.providers.base import ImageryProvider
+from tasks.providers.cache import CachedProvider
+from tasks.providers.registry import get_provider, list_providers, provider_names
+from tasks.providers.selection import select_imagery
+
+LAT, LON = 45.0, 7.0
+
+
+@pytest.fixture(scope="module")
+def toy_installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    install_toy_plugin(tmp_path_factory.mktemp("plugin-src"))
+    try:
+        yield
+    finally:
+        uninstall_toy_plugin()
+
+
+@pytest.fixture()
+def toy_folder(tmp_path: Path) -> Path:
+    items = []
+    for i, east in enumerate([4.0, 18.0, 90.0]):
+        name = f"pano{i}.jpg"
+        (tmp_path / name).write_bytes(jpeg_bytes(64, 32, seed=i))
+        lat, lon = offset(LAT, LON, east, 0.0)
+        items.append(
+            {"file": name, "lat": lat, "lon": lon, "heading": 30.0 * i, "width": 64, "height": 32}
+        )
+    (tmp_path / "index.json").write_text(json.dumps(items))
+    return tmp_path
+
+
+def test_plugin_is_listed_and_usable(toy_installed: None, toy_folder: Path, tmp_path: Path) -> None:
+    assert TOY_NAME in provider_names()
+    info = next(i for i in list_providers() if i.name == TOY_NAME)
+    assert info.load_error is None and info.distribution == TOY_DIST
+    assert info.credentials_configured is None and not info.opt_in
+    p = get_provider(TOY_NAME, root=toy_folder)
+    assert isinstance(p, ImageryProvider) and type(p).__module__ == "planetcal_toy_folder_provider"
+    recs = p.search(LAT, LON, 40.0)
+    assert [r.image_id for r in recs] == ["pano0.jpg", "pano1.jpg"]
+    chosen = select_imagery(recs, LAT, LON)
+    assert {r.image_id for r in chosen} == {"pano0.jpg", "pano1.jpg"}
+    cached = CachedProvider(p, tmp_path / "cache")
+    out = cached.fetch(recs[0], tmp_path / "dest")
+    assert out.read_bytes() == (toy_folder / "pano0.jpg").read_bytes()
+    assert (tmp_path / "cache" / TOY_NAME / "pixels").is_dir()  # the plugin's terms allow it
+
+
+def test_cli_lists_the_plugin(toy_installed: None) -> None:
+    from flows.cli import app
+
+    res = CliRunner().invoke(app, ["providers", "list", "--json"])
+    assert res.exit_code == 0, res.output
+    names = {d["name"] for d in json.loads(res.stdout)}
+    assert {TOY_NAME, "local", "synthetic", "mapillary", "gsv", "bing", "panoramax"} <= names
