@@ -8,8 +8,9 @@ latest JPEG/PNG; ``M3U8``: an HLS stream), an optional ``updateRate`` (milliseco
 
 Each imported camera gets the id ``otcm-<state>-<12 hex>``, the hex being a hash of its URL
 and its position to 1e-6 degrees, so the same camera gets the same id on every import, in
-any order. The list repeats some cameras (for example under two states); the first entry
-is kept and the others are rejected as duplicates.
+any order. The list repeats some cameras (for example under two states, or one stream URL
+at two positions); one entry is kept, chosen by content (state, county, description,
+position), never by its place in the file, and the others are rejected as duplicates.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import json
 import math
 import re
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 from urllib.parse import quote, urlsplit
@@ -98,6 +100,28 @@ def _url_problem(url: str) -> str | None:
     return None
 
 
+@dataclass(frozen=True)
+class _Candidate:
+    """An entry that parsed into a valid row, before duplicates are resolved."""
+
+    ordinal: int  # position in the file, to report in file order
+    ref: str
+    row: CameraRow
+    direction_status: str
+    direction: str | None
+
+    @property
+    def key(self) -> str:
+        return self.row.camera_id.rsplit("-", 1)[1]
+
+    @property
+    def rank(self) -> tuple[str, str, str, float, float, str]:
+        # Which of several duplicates is kept: the smallest by content, never by position,
+        # so that the kept id does not depend on the order of the list.
+        t = self.row.tags
+        return (t["state"], t["county"], t["description"], self.row.lat, self.row.lon, self.ref)
+
+
 class OpenTrafficCamMapImporter:
     """Importer for OpenTrafficCamMap's per-country JSON lists (state -> county -> list)."""
 
@@ -121,95 +145,130 @@ class OpenTrafficCamMapImporter:
                 f"got {type(data).__name__}; is this an OpenTrafficCamMap cameras/*.json file?"
             )
 
-        rows: list[CameraRow] = []
-        rejected: list[Rejection] = []
-        details: Counter[str] = Counter()
-        unrecognized: Counter[str] = Counter()
-        seen_key: dict[str, str] = {}  # hash of (url, lat, lon) -> camera id kept
-        seen_url: dict[str, tuple[str, float, float]] = {}
+        rejected: list[tuple[int, Rejection]] = []
+        candidates: list[_Candidate] = []
         total = 0
+
+        def reject(ref: str, reason: str) -> None:
+            rejected.append((total - 1, Rejection(ref, reason)))
 
         for state, counties in data.items():
             if not isinstance(counties, dict):
                 total += 1
-                rejected.append(Rejection(str(state), "malformed: state is not an object"))
+                reject(str(state), "malformed: state is not an object")
                 continue
             for county, cams in counties.items():
                 if not isinstance(cams, list):
                     total += 1
-                    rejected.append(
-                        Rejection(f"{state}/{county}", "malformed: county is not a list")
-                    )
+                    reject(f"{state}/{county}", "malformed: county is not a list")
                     continue
                 for i, cam in enumerate(cams):
                     total += 1
                     ref = f"{state}/{county}[{i}]"
-                    row, why = self._one(
-                        str(state), str(county), cam, seen_key, seen_url, details, unrecognized
-                    )
-                    if row is None:
-                        rejected.append(Rejection(ref, why))
+                    cand = self._parse(total - 1, ref, str(state), str(county), cam)
+                    if isinstance(cand, str):
+                        reject(ref, cand)
                     else:
-                        rows.append(row)
+                        candidates.append(cand)
 
+        kept = self._resolve_duplicates(candidates, rejected)
+        details: Counter[str] = Counter()
+        unrecognized: Counter[str] = Counter()
+        for c in kept:
+            details[f"direction.{c.direction_status}"] += 1
+            if c.direction_status == "unrecognized":
+                unrecognized[str(c.direction)] += 1
+            details[f"stream.{c.row.tags['stream']}"] += 1
+            details["marked_for_review"] += "marked_for_review" in c.row.tags
+            details["url_normalized"] += "url_normalized" in c.row.tags
         if unrecognized:
             log.info(
                 "directions without a heading hint (unrecognised text): %s",
                 ", ".join(f"{k!r} x{v}" for k, v in unrecognized.most_common(20)),
             )
+        rejected.sort(key=lambda item: item[0])
         report = ImportReport(
             importer=self.name,
             source=str(path),
-            rows=rows,
-            rejected=rejected,
+            rows=[c.row for c in kept],
+            rejected=[r for _, r in rejected],
             total=total,
             details=dict(sorted(details.items())),
         )
         log.info("imported %s: %s", path, report.counts)
         return report
 
-    def _one(
-        self,
-        state: str,
-        county: str,
-        cam: Any,
-        seen_key: dict[str, str],
-        seen_url: dict[str, tuple[str, float, float]],
-        details: Counter[str],
-        unrecognized: Counter[str],
-    ) -> tuple[CameraRow | None, str]:
+    @staticmethod
+    def _resolve_duplicates(
+        candidates: list[_Candidate], rejected: list[tuple[int, Rejection]]
+    ) -> list[_Candidate]:
+        """Keep one entry per (URL, position) and per URL; reject the others. Returns the
+        kept candidates in file order."""
+        by_key: dict[str, list[_Candidate]] = {}
+        for c in candidates:
+            by_key.setdefault(c.key, []).append(c)
+        unique: list[_Candidate] = []
+        for group in by_key.values():
+            winner = min(group, key=lambda c: c.rank)
+            unique.append(winner)
+            for c in group:
+                if c is not winner:
+                    rejected.append(
+                        (
+                            c.ordinal,
+                            Rejection(
+                                c.ref,
+                                f"duplicate: same URL and position as {winner.row.camera_id} "
+                                f"({winner.ref})",
+                            ),
+                        )
+                    )
+        by_url: dict[str, list[_Candidate]] = {}
+        for c in unique:
+            by_url.setdefault(c.row.image_uri, []).append(c)
+        kept: list[_Candidate] = []
+        for group in by_url.values():
+            winner = min(group, key=lambda c: c.rank)
+            kept.append(winner)
+            for c in group:
+                if c is not winner:
+                    gap = float(haversine_m(winner.row.lat, winner.row.lon, c.row.lat, c.row.lon))
+                    rejected.append(
+                        (
+                            c.ordinal,
+                            Rejection(
+                                c.ref,
+                                f"duplicate_url: same URL as {winner.row.camera_id} "
+                                f"({winner.ref}), listed {gap:.0f} m away (one stream "
+                                "cannot be two cameras)",
+                            ),
+                        )
+                    )
+        kept.sort(key=lambda c: c.ordinal)
+        return kept
+
+    def _parse(self, ordinal: int, ref: str, state: str, county: str, cam: Any) -> _Candidate | str:
+        """One entry as a candidate row, or the reason it cannot be one."""
         if not isinstance(cam, dict):
-            return None, f"malformed: entry is a {type(cam).__name__}, not an object"
+            return f"malformed: entry is a {type(cam).__name__}, not an object"
         lat = _coordinate(cam.get("latitude"))
         lon = _coordinate(cam.get("longitude"))
         if lat is None or lon is None:
-            return None, (
+            return (
                 f"bad_coordinates: latitude {cam.get('latitude')!r} / longitude "
                 f"{cam.get('longitude')!r} are not numbers"
             )
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-            return None, f"bad_coordinates: ({lat}, {lon}) is outside the WGS84 range"
+            return f"bad_coordinates: ({lat}, {lon}) is outside the WGS84 range"
         if lat == 0.0 and lon == 0.0:
-            return None, "bad_coordinates: (0, 0) is a placeholder position"
+            return "bad_coordinates: (0, 0) is a placeholder position"
         url_raw = cam.get("url")
         if not isinstance(url_raw, str) or not url_raw.strip():
-            return None, "missing_url: no camera URL"
+            return "missing_url: no camera URL"
         url, normalized = _normalize_url(url_raw)
         problem = _url_problem(url)
         if problem:
-            return None, problem
-
-        camera_id = camera_id_for(state, url, lat, lon)
-        key = camera_id.rsplit("-", 1)[1]
-        if key in seen_key:
-            return None, f"duplicate: same URL and position as {seen_key[key]}"
-        if url in seen_url:
-            first_id, flat, flon = seen_url[url]
-            gap = float(haversine_m(flat, flon, lat, lon))
-            return None, (
-                f"duplicate_url: same URL as {first_id}, listed {gap:.0f} m away "
-                "(one stream cannot be two cameras)"
-            )
+            return problem
 
         direction = cam.get("direction")
         heading, status = heading_from_direction(direction)
@@ -241,7 +300,7 @@ class OpenTrafficCamMapImporter:
 
         row, problems = validate_row(
             {
-                "camera_id": camera_id,
+                "camera_id": camera_id_for(state, url, lat, lon),
                 "lat": lat,
                 "lon": lon,
                 "image_uri": url,
@@ -253,13 +312,5 @@ class OpenTrafficCamMapImporter:
         )
         if row is None:
             code = "bad_url" if all(p.startswith("image_uri") for p in problems) else "invalid"
-            return None, f"{code}: " + "; ".join(problems)
-        details[f"direction.{status}"] += 1
-        if status == "unrecognized":
-            unrecognized[str(direction)] += 1
-        details[f"stream.{stream}"] += 1
-        details["marked_for_review"] += "marked_for_review" in tags
-        details["url_normalized"] += normalized
-        seen_key[key] = camera_id
-        seen_url[url] = (camera_id, lat, lon)
-        return row, ""
+            return f"{code}: " + "; ".join(problems)
+        return _Candidate(ordinal, ref, row, status, None if direction is None else str(direction))

@@ -1,0 +1,123 @@
+"""Shared benchmark helpers: machine description, atomic JSON and Markdown writing into
+``benchmarks/results/``, and small table/number formatting."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS_DIR = REPO / "benchmarks" / "results"
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "to_dict"):
+        return o.to_dict()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def _clean(o: Any) -> Any:
+    """Non-finite floats become None so the file is strict JSON."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    return o
+
+
+def _atomic_write(path: Path, text: str) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def write_json(path: Path, obj: Any) -> Path:
+    """Write ``obj`` as indented strict JSON (NaN/inf -> null), atomically."""
+    text = json.dumps(
+        _clean(json.loads(json.dumps(obj, default=_json_default))), indent=2, allow_nan=False
+    )
+    return _atomic_write(path, text + "\n")
+
+
+def write_markdown(path: Path, text: str) -> Path:
+    """Write Markdown ``text`` (newline-terminated), atomically."""
+    return _atomic_write(path, text if text.endswith("\n") else text + "\n")
+
+
+def fmt(v: Any, digits: int = 1) -> str:
+    """A table cell: '–' for missing/non-finite, fixed digits for floats."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 1) -> str:
+    """A GitHub Markdown table; cells through :func:`fmt`."""
+    if any(len(r) != len(headers) for r in rows):
+        raise ValueError("every row needs one cell per header")
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    out += ["| " + " | ".join(fmt(c, digits) for c in r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU count, load averages, memory, Python and key library versions, UTC time."""
+    info: dict[str, Any] = {
+        "time_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "cpu_count": os.cpu_count(),
+        "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+    }
+    try:
+        info["load_avg_1_5_15"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        info["load_avg_1_5_15"] = None
+    try:
+        import psutil
+
+        info["memory_total_gib"] = round(psutil.virtual_memory().total / (1 << 30), 1)
+    except Exception:
+        info["memory_total_gib"] = None
+    for mod in ("pycolmap", "onnxruntime", "cv2", "numpy"):
+        try:
+            info[f"{mod}_version"] = __import__(mod).__version__
+        except Exception:
+            info[f"{mod}_version"] = None
+    return info
+
+
+def load_note(
+    before: Sequence[float] | None, after: Sequence[float] | None, cpus: int | None
+) -> str:
+    """One sentence on machine load: 1-min load average before and after, against cores."""
+    if not before or not after:
+        return "machine load unknown"
+    return (
+        f"1-min load average {before[0]:.1f} before and {after[0]:.1f} after the run on "
+        f"{cpus} cores (above {cpus} means other work was competing for the CPU)"
+    )

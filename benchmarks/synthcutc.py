@@ -1,0 +1,199 @@
+"""The synthcutc accuracy benchmark (issue 5): calibrate every camera of a synthetic world
+and score it with the paper's metrics; JSON + a Markdown table.
+
+    .venv/bin/python benchmarks/synthcutc.py --out build/bench/synthcutc \
+        [--variants default,sift,hard,no-rig] [--world DIR] [--recon-preset default]
+
+Variants: ``default`` (the synthcutc world, default reconstruction: learned features, or
+SIFT where their models are not built -- the table says which ran), ``sift``, ``no-rig``
+(no panoramic constraint) and ``hard`` (the hard world). Each site is reconstructed once
+(imagery found around the site's anchor, selected as for any camera) and every camera of
+the site is localized in it. Worlds are generated once under ``--cache``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from tasks.calibrate import (  # noqa: E402
+    CalibrateConfig,
+    build_or_load_site,
+    calibrate_in_site,
+    failed_record,
+    write_record,
+)
+from tasks.evaluate import evaluate, markdown_table  # noqa: E402
+from tasks.log import configure, get_logger  # noqa: E402
+from tasks.record import CalibrationRecord  # noqa: E402
+
+log = get_logger("benchmarks.synthcutc")
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "default": {"world": "synthcutc", "recon": {}},
+    "sift": {"world": "synthcutc", "recon": {"features": "sift"}},
+    "no-rig": {"world": "synthcutc", "recon": {"use_rig": False}},
+    "hard": {"world": "hard", "recon": {}},
+}
+
+
+def world_dir(preset: str, cache: Path, seed: int | None) -> Path:
+    from tasks.simulate import generate_world, preset_config
+
+    cfg = preset_config(preset, seed=seed)
+    dest = cache / f"{preset}-{cfg.seed}"
+    if not (dest / "manifest.json").is_file():
+        log.info("generating world %s into %s", preset, dest)
+        generate_world(cfg, dest)
+    return dest
+
+
+def recon_config(base_preset: str, changes: dict[str, Any]) -> Any:
+    import dataclasses
+
+    from tasks.reconstruct import PRESETS
+
+    cfg = PRESETS[base_preset]
+    if "features" in changes:
+        cfg = cfg.with_(features=dataclasses.replace(cfg.features, name=changes["features"]))
+    rest = {k: v for k, v in changes.items() if k != "features"}
+    return cfg.with_(**rest) if rest else cfg
+
+
+def catalog_positions(world: Path) -> dict[str, tuple[float, float]]:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(world / "cameras.parquet").to_pylist()
+    return {r["camera_id"]: (float(r["lat"]), float(r["lon"])) for r in t}
+
+
+def run_variant(
+    name: str, world: Path, recon: Any, work: Path, out: Path, max_sites: int | None = None
+) -> dict[str, Any]:
+    """Calibrate every camera of ``world`` (of its first ``max_sites`` sites); returns the
+    evaluation summary (+ timings). The evaluation is rewritten after every site, so an
+    interrupted run leaves the figures of the sites it finished."""
+    from tasks.providers.selection import select_imagery
+    from tasks.providers.synthetic import SyntheticProvider
+
+    gt = json.loads((world / "ground_truth.json").read_text())
+    cat = catalog_positions(world)
+    provider = SyntheticProvider(world)
+    cfg = CalibrateConfig(reconstruction=recon)
+    records: list[CalibrationRecord] = []
+    site_info: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    sites = gt["sites"][:max_sites] if max_sites else gt["sites"]
+    done_ids = {s["site_id"] for s in sites}
+    gt_used = dict(gt, cameras=[c for c in gt["cameras"] if c["site_id"] in done_ids])
+    summary: dict[str, Any] = {}
+    for s in sites:
+        sid = s["site_id"]
+        cams = [c for c in gt["cameras"] if c["site_id"] == sid]
+        lat0, lon0 = s["origin"]["lat"], s["origin"]["lon"]
+        ts = time.perf_counter()
+        try:
+            found = provider.search(lat0, lon0, cfg.search_radius_m)
+            chosen = select_imagery(found, lat0, lon0)
+            images = [(r, Path(provider.fetch(r, work / "imagery"))) for r in chosen]
+            site, site_dir = build_or_load_site(images, work, recon, origin=None)
+            site_info[sid] = {
+                "status": site.status,
+                "reason": site.reason,
+                "images": len(images),
+                "features": site.doc.get("feature_config", {}).get("name"),
+                "stats": {
+                    k: site.stats.get(k) for k in ("views_registered", "views_total", "points")
+                },
+                "registration": site.stats.get("registration"),
+                "seconds": time.perf_counter() - ts,
+            }
+        except Exception as e:  # one site's failure must not lose the others
+            log.exception("site %s failed", sid)
+            site_info[sid] = {"status": "failed", "reason": f"{type(e).__name__}: {e}"}
+            for c in cams:
+                records.append(failed_record(c["camera_id"], name, f"site model failed: {e}"))
+            continue
+        for c in cams:
+            cid = c["camera_id"]
+            lat, lon = cat.get(cid, (None, None))
+            size = (c["intrinsics"]["width"], c["intrinsics"]["height"])
+            rec = calibrate_in_site(
+                cid, world / c["image"], site, name, cfg, lat, lon, size, site_id=sid
+            )
+            write_record(rec, out / name / "records")
+            records.append(rec)
+            log.info("%s %s: %s %s", name, cid, rec.status, rec.reason)
+        summary = _write_eval(name, gt_used, records, site_info, world, out, t0)
+    return summary
+
+
+def _write_eval(
+    name: str, gt: dict[str, Any], records: list[CalibrationRecord], site_info: dict[str, Any],
+    world: Path, out: Path, t0: float,
+) -> dict[str, Any]:  # fmt: skip
+    done = {r.camera_id for r in records}
+    gt_done = dict(gt, cameras=[c for c in gt["cameras"] if c["camera_id"] in done])
+    report = evaluate(gt_done, records)
+    report.write_json(out / name / "eval.json")
+    summary = dict(report.summary)
+    summary["seconds"] = time.perf_counter() - t0
+    summary["sites"] = site_info
+    summary["world"] = str(world)
+    summary["cameras"] = [
+        {"camera_id": r.camera_id, "status": r.status, "reason": r.reason} for r in records
+    ]
+    (out / name / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    (out / name / "table.md").write_text(markdown_table({name: summary}))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--out", type=Path, default=REPO / "build" / "bench" / "synthcutc")
+    ap.add_argument("--cache", type=Path, default=REPO / "build" / "bench" / "worlds")
+    ap.add_argument("--variants", default="default", help=f"comma list of {sorted(VARIANTS)}")
+    ap.add_argument(
+        "--world", type=Path, default=None, help="use this world for synthcutc variants"
+    )
+    ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
+    args = ap.parse_args(argv)
+    configure(logging.INFO)
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    summaries: dict[str, dict[str, Any]] = {}
+    for name in names:
+        v = VARIANTS[name]
+        world = (
+            args.world
+            if args.world is not None and v["world"] == "synthcutc"
+            else world_dir(v["world"], args.cache, args.seed)
+        )
+        recon = recon_config(args.recon_preset, v["recon"])
+        work = args.out / "work" / name
+        summaries[name] = run_variant(name, world, recon, work, args.out, args.max_sites)
+    md = markdown_table(summaries)
+    (args.out / "results.json").write_text(json.dumps(summaries, indent=2, default=str))
+    (args.out / "results.md").write_text(md)
+    sys.stdout.write(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

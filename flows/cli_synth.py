@@ -1,0 +1,102 @@
+"""``planetcal synth``: generate a synthetic street world with full ground truth.
+
+Exit codes: 0 ok, 2 bad options (unknown preset, impossible parameters, an output folder
+that exists and is not empty without ``--overwrite``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from tasks.log import get_logger
+
+log = get_logger(__name__)
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+
+def _range(text: str | None, option: str) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    parts = text.replace(":", ",").split(",")
+    try:
+        vals = [float(p) for p in parts if p.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{option} takes LOW:HIGH numbers, got {text!r}") from None
+    if len(vals) == 1:
+        return (vals[0], vals[0])
+    if len(vals) != 2:
+        raise typer.BadParameter(f"{option} takes LOW:HIGH (or one number), got {text!r}")
+    return (vals[0], vals[1])
+
+
+def synth_command(
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output folder (must not exist or be empty)."
+    ),
+    preset: str = typer.Option(
+        "standard", "--preset", "-p", help="tiny, easy, standard, hard or synthcutc."
+    ),
+    seed: int | None = typer.Option(None, "--seed", help="Random seed (default: the preset's)."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace an existing synthetic world in --out."
+    ),
+    preview: bool = typer.Option(
+        False, "--preview", help="Also write OUT/preview.png (contact sheet)."
+    ),
+    sites: int | None = typer.Option(None, "--sites", help="Number of sites."),
+    panoramas: int | None = typer.Option(None, "--panoramas", help="Panoramas per site."),
+    pano_width: int | None = typer.Option(
+        None, "--pano-width", help="Panorama width in pixels (2:1)."
+    ),
+    hfov: str | None = typer.Option(
+        None, "--hfov-deg", help="Camera horizontal FoV range LOW:HIGH."
+    ),
+    camera_height: str | None = typer.Option(
+        None, "--camera-height-m", help="Camera height range above the road LOW:HIGH."
+    ),
+    cameras: str | None = typer.Option(None, "--cameras", help="Cameras per site LOW:HIGH."),
+    photos: int | None = typer.Option(None, "--photos", help="Perspective street photos per site."),
+) -> None:
+    """Generate a synthetic world: imagery folder, camera catalog, frames and ground truth."""
+    from tasks.simulate import OutputExistsError, generate_world, preset_config
+
+    overrides: dict[str, Any] = {
+        "seed": seed,
+        "n_sites": sites,
+        "n_panoramas": panoramas,
+        "pano_width": pano_width,
+        "camera_hfov_deg": _range(hfov, "--hfov-deg"),
+        "camera_height_m": _range(camera_height, "--camera-height-m"),
+        "n_street_photos": photos,
+    }
+    cam_range = _range(cameras, "--cameras")
+    if cam_range is not None:
+        overrides["n_cameras"] = (int(cam_range[0]), int(cam_range[1]))
+    try:
+        cfg = preset_config(preset, **overrides)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_USAGE) from None
+    try:
+        summary = generate_world(cfg, out, overwrite=overwrite, preview=preview)
+    except OutputExistsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_USAGE) from None
+    typer.echo(
+        f"wrote {summary.out_dir}: {summary.n_sites} site(s), {summary.n_panoramas} panoramas, "
+        f"{summary.n_photos} street photos, {summary.n_cameras} cameras, "
+        f"{summary.n_marker_pairs} marker pairs "
+        f"({summary.total_s:.1f} s)"
+    )
+    if preview:
+        typer.echo(f"preview: {summary.out_dir / 'preview.png'}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the top-level ``synth`` command to ``app``."""
+    app.command("synth")(synth_command)

@@ -1,0 +1,315 @@
+"""Calibrate one camera end to end: imagery -> site model (cached) -> localization -> gates
+-> :class:`~tasks.record.CalibrationRecord`.
+
+:func:`calibrate_camera` never raises for the camera's own failure (unreadable frame,
+wrong frame size, no imagery, no site model, too few points, a stage error): it returns a
+record with status ``failed`` and the reason, and no intrinsics or pose, so nothing
+written for it could pass for a calibration. Programming errors in arguments (a bad
+config type) still raise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tasks import __version__
+from tasks.config import config_hash, content_hash
+from tasks.evaluate import ground_homography, quat_wxyz_from_matrix
+from tasks.gates import GateConfig, apply_gates, camera_height_above_plane, site_plane
+from tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
+from tasks.localize import LocalizationConfig, LocalizationResult, localize_frame, read_frame
+from tasks.log import get_logger
+from tasks.record import CalibrationRecord
+
+log = get_logger(__name__)
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """Everything that decides a calibration; its hash goes into every record."""
+
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+    gates: GateConfig = field(default_factory=GateConfig)
+    search_radius_m: float = 40.0
+    # A tasks.reconstruct.ReconstructionConfig; None = its defaults.
+    reconstruction: Any = None
+    # A tasks.providers.selection config; None = its defaults.
+    selection: Any = None
+
+
+def frame_sha256(frame: Path) -> str | None:
+    try:
+        return hashlib.sha256(Path(frame).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def failed_record(camera_id: str, run_id: str, reason: str, **extra: Any) -> CalibrationRecord:
+    """A ``failed`` record: reason only, no intrinsics, no pose."""
+    log.warning("camera %s failed: %s", camera_id, reason)
+    return CalibrationRecord(
+        camera_id=camera_id,
+        run_id=run_id,
+        status="failed",
+        reason=reason,
+        software_version=__version__,
+        created_at=datetime.now(UTC).isoformat(),
+        **extra,
+    )
+
+
+def _site_provenance(site: Any) -> tuple[list[str], list[str], float | None]:
+    """(imagery ids, capture dates, GPS alignment residual m) from the site's site.json."""
+    site_dir = getattr(site, "site_dir", None)
+    meta: dict[str, Any] = {}
+    if site_dir is not None and (Path(site_dir) / "site.json").is_file():
+        try:
+            meta = json.loads((Path(site_dir) / "site.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            meta = {}
+    ids: list[str] = []
+    dates: list[str] = []
+    imagery = meta.get("imagery") or meta.get("imagery_ids") or []
+    for item in imagery:
+        if isinstance(item, dict):
+            ids.append(str(item.get("image_id") or item.get("id") or ""))
+            dates.append(str(item.get("captured_at") or ""))
+        else:
+            ids.append(str(item))
+    dates = dates or [str(d) for d in meta.get("imagery_dates", [])]
+    reg = (meta.get("stats") or {}).get("registration") or {}
+    resid = reg.get("rmse_horizontal_m")
+    return ids, dates, float(resid) if isinstance(resid, int | float) else None
+
+
+def build_record(
+    camera_id: str,
+    run_id: str,
+    result: LocalizationResult,
+    site: Any,
+    status: str,
+    reasons: list[str],
+    cfg_hash: str = "",
+    site_id: str | None = None,
+    frame_hash: str | None = None,
+) -> CalibrationRecord:
+    """The calibration record of a localized (or rejected) camera.
+
+    Intrinsics and pose are written for ``accepted`` and ``rejected`` records that have a
+    localization (a rejected record says why it should not be trusted); a result that is
+    not ``ok`` gets none.
+    """
+    frame: EnuFrame = site.frame
+    ids, dates, resid = _site_provenance(site)
+    rec = CalibrationRecord(
+        camera_id=camera_id,
+        run_id=run_id,
+        status=status,  # type: ignore[arg-type]
+        reason="; ".join(reasons),
+        site_id=site_id,
+        width=result.width or None,
+        height=result.height or None,
+        enu_origin_lat=frame.lat_deg,
+        enu_origin_lon=frame.lon_deg,
+        enu_origin_alt=frame.alt_m,
+        num_inliers=result.num_inliers,
+        inlier_ratio=result.inlier_ratio,
+        reprojection_error_px=_finite(result.reprojection_error_px),
+        matched_views=result.matched_views,
+        gps_residual_m=resid,
+        imagery_ids=ids,
+        imagery_dates=dates,
+        software_version=__version__,
+        config_hash=cfg_hash,
+        frame_sha256=frame_hash,
+        created_at=datetime.now(UTC).isoformat(),
+    )
+    plane = site_plane(site)
+    if plane is not None:
+        n, d = plane
+        n = np.asarray(n, dtype=np.float64)
+        norm = float(np.linalg.norm(n))
+        n, d = n / norm, float(d) / norm
+        rec.plane_nx, rec.plane_ny, rec.plane_nz, rec.plane_d = (float(v) for v in (*n, d))
+    cam = result.intrinsics
+    if not result.ok or cam is None or result.R_cam_from_enu is None:
+        return rec
+    assert result.t_cam_from_enu is not None
+    rec.fx, rec.fy, rec.cx, rec.cy = cam.fx, cam.fy, cam.cx, cam.cy
+    rec.k1, rec.k2, rec.p1, rec.p2 = cam.k1, cam.k2, cam.p1, cam.p2
+    R_ecef, t_ecef = frame.cam_from_ecef(result.R_cam_from_enu, result.t_cam_from_enu)
+    rec.qw, rec.qx, rec.qy, rec.qz = quat_wxyz_from_matrix(R_ecef)
+    rec.tx, rec.ty, rec.tz = (float(v) for v in t_ecef)
+    c = result.center_in_enu
+    assert c is not None
+    lat, lon, alt = frame.wgs84_from_enu(c)[0]
+    rec.lat, rec.lon, rec.alt = float(lat), float(lon), float(alt)
+    h, tilt, roll = heading_tilt_roll_from_world_from_cam(result.R_cam_from_enu.T)
+    rec.heading_deg, rec.tilt_deg, rec.roll_deg = h, tilt, roll
+    rec.camera_height_m = camera_height_above_plane(result, site)
+    if plane is not None and rec.plane_nz is not None:
+        try:
+            H = ground_homography(
+                cam, result.R_cam_from_enu, result.t_cam_from_enu,
+                np.array([rec.plane_nx, rec.plane_ny, rec.plane_nz]), float(rec.plane_d or 0),
+            )  # fmt: skip
+            rec.ground_homography = [float(v) for v in H.ravel()]
+        except (ValueError, np.linalg.LinAlgError) as e:
+            log.warning("camera %s: no ground homography (%s)", camera_id, e)
+    rec.focal_sigma_px = _finite(result.focal_sigma_px)
+    rec.position_sigma_m = _finite(result.position_sigma_m)
+    return rec
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+def write_record(rec: CalibrationRecord, out_dir: Path) -> Path:
+    """``OUT/<camera_id>.json``, written atomically."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{rec.camera_id}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(rec.to_json())
+    tmp.replace(path)
+    return path
+
+
+def calibrate_in_site(
+    camera_id: str,
+    frame: Path,
+    site: Any,
+    run_id: str,
+    cfg: CalibrateConfig = CalibrateConfig(),
+    lat: float | None = None,
+    lon: float | None = None,
+    expected_size: tuple[int, int] | None = None,
+    site_id: str | None = None,
+) -> CalibrationRecord:
+    """Localize ``frame`` in a loaded site model and gate it (never raises for the camera).
+
+    ``expected_size`` (width, height) is the catalog's frame size when it knows one.
+    """
+    chash = config_hash(cfg)
+    fhash = frame_sha256(Path(frame))
+    try:
+        image = read_frame(Path(frame))
+    except ValueError as e:
+        return failed_record(camera_id, run_id, str(e), site_id=site_id, config_hash=chash)
+    h, w = image.shape[:2]
+    if expected_size is not None and (w, h) != tuple(expected_size):
+        return failed_record(
+            camera_id, run_id,
+            f"frame {frame} is {w}x{h} but the catalog says {expected_size[0]}x{expected_size[1]}:"
+            " re-grab the frame or fix the catalog",
+            site_id=site_id, config_hash=chash, frame_sha256=fhash,
+        )  # fmt: skip
+    if getattr(site, "status", "ok") != "ok":
+        return failed_record(
+            camera_id, run_id,
+            f"site model not usable: {getattr(site, 'status', '?')} {getattr(site, 'reason', '')}".strip(),
+            site_id=site_id, config_hash=chash, frame_sha256=fhash,
+        )  # fmt: skip
+    rec_model = site.reconstruction
+    n_points = int(rec_model.num_points3D())
+    if n_points < cfg.localization.min_correspondences:
+        return failed_record(
+            camera_id, run_id,
+            f"site model has only {n_points} 3D points (need {cfg.localization.min_correspondences})",
+            site_id=site_id, config_hash=chash, frame_sha256=fhash,
+        )  # fmt: skip
+    prior = (lat, lon) if lat is not None and lon is not None else None
+    try:
+        result = localize_frame(image, site, cfg.localization, prior_latlon=prior)
+        status, reasons = apply_gates(result, site, cfg.gates)
+        return build_record(camera_id, run_id, result, site, status, reasons, chash, site_id, fhash)
+    except Exception as e:  # one camera's stage error must not lose the others
+        log.exception("camera %s: localization failed", camera_id)
+        return failed_record(
+            camera_id, run_id, f"localization error: {type(e).__name__}: {e}",
+            site_id=site_id, config_hash=chash, frame_sha256=fhash,
+        )  # fmt: skip
+
+
+def site_cache_key(images: list[tuple[Any, Path]], recon_cfg: Any) -> str:
+    """Content hash of the imagery (ids and file bytes' sha256) and the reconstruction config."""
+    parts: list[str] = [config_hash(recon_cfg) if recon_cfg is not None else "default"]
+    for rec, path in sorted(images, key=lambda x: (x[0].provider, x[0].image_id)):
+        parts.append(f"{rec.provider}:{rec.image_id}")
+        parts.append(hashlib.sha256(Path(path).read_bytes()).hexdigest())
+    return content_hash(*parts)
+
+
+def build_or_load_site(
+    images: list[tuple[Any, Path]], work_dir: Path, recon_cfg: Any, origin: EnuFrame | None
+) -> tuple[Any, Path]:
+    """Reconstruct (or reuse) the site model for ``images``; returns (SiteModel, site_dir)."""
+    from tasks.reconstruct import ReconstructionConfig, reconstruct_site
+    from tasks.site_model import SiteModel
+
+    cfg = recon_cfg if recon_cfg is not None else ReconstructionConfig()
+    key = site_cache_key(images, cfg)
+    site_dir = Path(work_dir) / "sites" / key
+    if (site_dir / "site.json").is_file():
+        log.info("reusing site model %s", site_dir)
+        return SiteModel.load(site_dir), site_dir
+    res = reconstruct_site(images, site_dir, cfg, origin=origin)
+    sdir = Path(getattr(res, "site_dir", site_dir) or site_dir)
+    return SiteModel.load(sdir), sdir
+
+
+def calibrate_camera(
+    camera_id: str,
+    frame: Path,
+    lat: float,
+    lon: float,
+    provider: Any,
+    work_dir: Path,
+    cfg: CalibrateConfig = CalibrateConfig(),
+    run_id: str = "adhoc",
+    expected_size: tuple[int, int] | None = None,
+) -> CalibrationRecord:
+    """Search, select and fetch imagery near (lat, lon), build the site model (cached by
+    content hash under ``work_dir/sites/``), localize and gate. Never raises for the
+    camera's own failure."""
+    chash = config_hash(cfg)
+    try:
+        read_frame(Path(frame))
+    except ValueError as e:
+        return failed_record(camera_id, run_id, str(e), config_hash=chash)
+    try:
+        found = provider.search(lat, lon, cfg.search_radius_m)
+    except Exception as e:
+        return failed_record(
+            camera_id, run_id, f"imagery search failed ({type(e).__name__}): {e}",
+            config_hash=chash,
+        )  # fmt: skip
+    from tasks.providers.selection import select_imagery
+
+    chosen = select_imagery(found, lat, lon, cfg.selection)
+    if not chosen:
+        return failed_record(
+            camera_id, run_id,
+            f"no street-level imagery within {cfg.search_radius_m} m of ({lat:.6f}, {lon:.6f})",
+            config_hash=chash,
+        )  # fmt: skip
+    try:
+        dest = Path(work_dir) / "imagery"
+        images = [(r, Path(provider.fetch(r, dest))) for r in chosen]
+        site, site_dir = build_or_load_site(images, Path(work_dir), cfg.reconstruction, origin=None)
+    except Exception as e:
+        log.exception("camera %s: site model failed", camera_id)
+        return failed_record(
+            camera_id, run_id, f"no site model ({type(e).__name__}): {e}", config_hash=chash
+        )
+    return calibrate_in_site(
+        camera_id, Path(frame), site, run_id, cfg, lat, lon, expected_size, site_id=site_dir.name
+    )

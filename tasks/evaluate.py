@@ -1,0 +1,371 @@
+"""The paper's evaluation of calibrated cameras against ground truth.
+
+Metrics (per camera, then over all cameras):
+
+* **Intrinsics**: error in % of fx, fy, cx, cy, k1, k2, p1, p2, each relative to the true
+  value, ``100 |est - true| / |true|`` -- the paper's definition. For distortion
+  coefficients near zero this percentage is unstable (a true p1 of 1e-4 makes any small
+  absolute error a huge percentage), so the absolute errors are reported too, and a
+  percentage is left out (None) when ``|true| < 1e-6``.
+* **Ground distances**: each marker pair's pixels (distorted frame) are undistorted with
+  the ESTIMATED intrinsics, cast as rays from the ESTIMATED pose and intersected with the
+  ESTIMATED road plane; the distance d_hat between the two hits is compared with the true
+  distance d. Error ``|d_hat - d| / d_hat`` (the paper's, relative to the estimate) with
+  max, median and RMSE over all pairs of all evaluated cameras; ``|d_hat - d| / d`` too.
+* **Pose**: rotation error (degrees, angle of R_est R_true^T in ECEF), position error
+  (metres between camera centres in ECEF).
+* **Coverage**: fraction of cameras localized (a record with a pose) and accepted.
+
+Only accepted records enter the accuracy figures unless ``include_rejected=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from tasks.camera import CameraIntrinsics
+from tasks.export import intrinsics_from_record
+from tasks.geo import EnuFrame
+from tasks.log import get_logger
+from tasks.record import CalibrationRecord
+
+log = get_logger(__name__)
+
+FloatArray = NDArray[np.float64]
+INTRINSIC_NAMES: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
+NEAR_ZERO = 1e-6
+
+
+@dataclass
+class CameraEval:
+    camera_id: str
+    site_id: str | None
+    status: str
+    reason: str = ""
+    localized: bool = False
+    pct_error: dict[str, float | None] = field(default_factory=dict)
+    abs_error: dict[str, float] = field(default_factory=dict)
+    rotation_error_deg: float | None = None
+    position_error_m: float | None = None
+    # Per marker pair: (true distance m, estimated distance m).
+    distances: list[tuple[float, float]] = field(default_factory=list)
+
+
+@dataclass
+class EvalReport:
+    cameras: list[CameraEval]
+    summary: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"summary": self.summary, "cameras": [asdict(c) for c in self.cameras]}
+
+    def write_json(self, path: Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=2, default=_json_default))
+        return path
+
+    def to_markdown(self, title: str = "Calibration accuracy") -> str:
+        return markdown_table({title: self.summary})
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# --- geometry -----------------------------------------------------------------------
+
+
+def pose_from_record(rec: CalibrationRecord) -> tuple[FloatArray, FloatArray]:
+    """(R_cam_from_ecef (3, 3), t (3,)) of a record; ValueError if it has no pose."""
+    q = [rec.qw, rec.qx, rec.qy, rec.qz]
+    t = [rec.tx, rec.ty, rec.tz]
+    if any(v is None for v in q + t):
+        raise ValueError(f"record of camera {rec.camera_id!r} has no pose")
+    w, x, y, z = (float(v or 0) for v in q)
+    R = Rotation.from_quat([x, y, z, w]).as_matrix()
+    return R, np.array([float(v or 0) for v in t])
+
+
+def quat_wxyz_from_matrix(R: FloatArray) -> list[float]:
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    if w < 0:  # one hemisphere, so equal rotations have equal quaternions
+        w, x, y, z = -w, -x, -y, -z
+    return [float(w), float(x), float(y), float(z)]
+
+
+def rotation_error_deg(R_a: FloatArray, R_b: FloatArray) -> float:
+    """Angle (degrees) of the rotation R_a R_b^T."""
+    c = (np.trace(R_a @ R_b.T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def ground_points(
+    cam: CameraIntrinsics,
+    R_cam_from_enu: FloatArray,
+    t_cam_from_enu: FloatArray,
+    plane_normal: FloatArray,
+    plane_d: float,
+    uv: FloatArray,
+) -> FloatArray:
+    """Intersect the rays of distorted pixels (N, 2) with the plane n.p + d = 0 (ENU).
+
+    Returns (N, 3) ENU metres; NaN rows where a pixel has no ray (outside the distortion's
+    valid range) or its ray misses the plane (parallel or behind the camera).
+    """
+    rays_cam = cam.ray_from_pixel(uv)  # (N, 3), NaN where no undistorted preimage
+    rays = rays_cam @ R_cam_from_enu  # = (R^T rays^T)^T: directions in ENU
+    c = -R_cam_from_enu.T @ t_cam_from_enu
+    n = np.asarray(plane_normal, dtype=np.float64)
+    denom = rays @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = -(n @ c + plane_d) / denom
+    bad = ~np.isfinite(lam) | (lam <= 0)
+    p = c[None, :] + lam[:, None] * rays
+    p[bad] = np.nan
+    return np.asarray(p)
+
+
+def ground_homography(
+    cam: CameraIntrinsics,
+    R_cam_from_enu: FloatArray,
+    t_cam_from_enu: FloatArray,
+    plane_normal: FloatArray,
+    plane_d: float,
+) -> FloatArray:
+    """3x3 H with [E, N, 1] ~ H [u, v, 1] for UNDISTORTED pixels (centres at +0.5) of
+    points on the road plane; the up coordinate follows from the plane equation,
+    U = -(nx E + ny N + d) / nz."""
+    n = np.asarray(plane_normal, dtype=np.float64)
+    if abs(n[2]) < 1e-6:
+        raise ValueError("road plane is vertical; no ground homography")
+    # Plane points p = A [E, N, 1].
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-n[0] / n[2], -n[1] / n[2], -plane_d / n[2]]])
+    M = R_cam_from_enu @ A
+    M[:, 2] += t_cam_from_enu
+    img_from_ground = cam.K @ M
+    H = np.linalg.inv(img_from_ground)
+    return np.asarray(H / H[2, 2])
+
+
+# --- evaluation -----------------------------------------------------------------------
+
+
+def _pct(est: float, true: float) -> float | None:
+    if abs(true) < NEAR_ZERO:
+        return None
+    return 100.0 * abs(est - true) / abs(true)
+
+
+def evaluate_camera(rec: CalibrationRecord, gt: dict[str, Any]) -> CameraEval:
+    """Compare one record with one ground-truth camera (ground_truth.json's entry)."""
+    ev = CameraEval(camera_id=rec.camera_id, site_id=gt.get("site_id"), status=rec.status,
+                    reason=rec.reason)  # fmt: skip
+    try:
+        cam = intrinsics_from_record(rec)
+        R_est, t_est = pose_from_record(rec)
+    except ValueError:
+        return ev
+    ev.localized = True
+    true_int = gt["intrinsics"]
+    for k in INTRINSIC_NAMES:
+        e, t = float(getattr(cam, k)), float(true_int.get(k, 0.0))
+        ev.abs_error[k] = abs(e - t)
+        ev.pct_error[k] = _pct(e, t)
+    q = gt["cam_from_ecef"]["qvec_wxyz"]
+    R_true = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    t_true = np.asarray(gt["cam_from_ecef"]["t"], dtype=np.float64)
+    ev.rotation_error_deg = rotation_error_deg(R_est, R_true)
+    c_est = -R_est.T @ t_est
+    c_true = -R_true.T @ t_true
+    ev.position_error_m = float(np.linalg.norm(c_est - c_true))
+    plane = [rec.plane_nx, rec.plane_ny, rec.plane_nz, rec.plane_d]
+    origin = [rec.enu_origin_lat, rec.enu_origin_lon, rec.enu_origin_alt]
+    if any(v is None for v in plane + origin):
+        return ev
+    frame = EnuFrame(float(origin[0] or 0), float(origin[1] or 0), float(origin[2] or 0))
+    R_enu, t_enu = frame.cam_from_enu(R_est, t_est)
+    n = np.array([float(v or 0) for v in plane[:3]])
+    for mp in gt.get("marker_pairs", []):
+        pts = ground_points(
+            cam, R_enu, t_enu, n, float(plane[3] or 0), np.array([mp["a_px"], mp["b_px"]])
+        )
+        d_hat = float(np.linalg.norm(pts[0] - pts[1]))
+        ev.distances.append((float(mp["distance_m"]), d_hat))
+    return ev
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if a.size == 0:
+        return {"mean": None, "median": None, "max": None, "rmse": None, "n": 0}
+    return {
+        "mean": float(a.mean()),
+        "median": float(np.median(a)),
+        "max": float(a.max()),
+        "rmse": float(np.sqrt(np.mean(a * a))),
+        "n": int(a.size),
+    }
+
+
+def summarize(
+    cams: list[CameraEval], n_truth: int, include_rejected: bool = False
+) -> dict[str, Any]:
+    """The summary figures over cameras (see the module docstring)."""
+    used = [c for c in cams if c.localized and (include_rejected or c.status == "accepted")]
+    s: dict[str, Any] = {
+        "num_cameras": n_truth,
+        "num_records": len(cams),
+        "num_localized": sum(c.localized for c in cams),
+        "num_accepted": sum(c.status == "accepted" for c in cams),
+        "num_evaluated": len(used),
+        "fraction_localized": sum(c.localized for c in cams) / n_truth if n_truth else 0.0,
+        "fraction_accepted": sum(c.status == "accepted" for c in cams) / n_truth
+        if n_truth
+        else 0.0,
+    }
+    pct: dict[str, float | None] = {}
+    absd: dict[str, float | None] = {}
+    for k in INTRINSIC_NAMES:
+        pv = [v for c in used if (v := c.pct_error.get(k)) is not None]
+        pct[k] = float(np.mean(pv)) if pv else None
+        av = [c.abs_error[k] for c in used if k in c.abs_error]
+        absd[k] = float(np.mean(av)) if av else None
+    s["intrinsics_mean_pct_error"] = pct
+    s["intrinsics_mean_abs_error"] = absd
+    pairs = [d for c in used for d in c.distances]
+    err_hat = [100.0 * abs(dh - d) / dh for d, dh in pairs if math.isfinite(dh) and dh > 0]
+    err_true = [100.0 * abs(dh - d) / d for d, dh in pairs if math.isfinite(dh) and d > 0]
+    s["distance_pct_error"] = _stats(err_hat)  # |d_hat - d| / d_hat, the paper's
+    s["distance_pct_error_vs_true"] = _stats(err_true)  # |d_hat - d| / d
+    s["num_marker_pairs"] = len(pairs)
+    s["num_marker_pairs_missed"] = sum(1 for _, dh in pairs if not math.isfinite(dh))
+    s["rotation_error_deg"] = _stats(
+        [c.rotation_error_deg for c in used if c.rotation_error_deg is not None]
+    )
+    s["position_error_m"] = _stats(
+        [c.position_error_m for c in used if c.position_error_m is not None]
+    )
+    return s
+
+
+def load_ground_truth(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        gt = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read ground truth {path}: {e}") from e
+    if not isinstance(gt, dict) or "cameras" not in gt:
+        raise ValueError(f"ground truth {path} has no 'cameras' list (ground_truth.json format)")
+    return gt
+
+
+def evaluate(
+    ground_truth_json: Path | dict[str, Any],
+    records: list[CalibrationRecord],
+    include_rejected: bool = False,
+) -> EvalReport:
+    """Evaluate records against a synthetic world's ground_truth.json (path or dict).
+
+    Cameras of the ground truth without a record count as not localized; records of
+    unknown cameras are ignored with a warning. The latest record per camera is used
+    (the last one in ``records``).
+    """
+    gt = (
+        ground_truth_json
+        if isinstance(ground_truth_json, dict)
+        else load_ground_truth(Path(ground_truth_json))
+    )
+    by_id = {c["camera_id"]: c for c in gt["cameras"]}
+    latest: dict[str, CalibrationRecord] = {}
+    for r in records:
+        if r.camera_id not in by_id:
+            log.warning("record for camera %s, which the ground truth lacks; ignored", r.camera_id)
+            continue
+        latest[r.camera_id] = r
+    cams: list[CameraEval] = []
+    for cid, g in by_id.items():
+        if cid in latest:
+            cams.append(evaluate_camera(latest[cid], g))
+        else:
+            cams.append(CameraEval(cid, g.get("site_id"), "missing", "no record"))
+    return EvalReport(cams, summarize(cams, len(by_id), include_rejected))
+
+
+# --- loading records ------------------------------------------------------------------
+
+
+def records_from_dir(folder: Path) -> list[CalibrationRecord]:
+    """Every ``*.json`` calibration record under ``folder`` (recursively)."""
+    out: list[CalibrationRecord] = []
+    for p in sorted(Path(folder).rglob("*.json")):
+        try:
+            row = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            log.warning("skipping %s: %s", p, e)
+            continue
+        if isinstance(row, dict) and "camera_id" in row and "status" in row and "run_id" in row:
+            out.append(CalibrationRecord.from_row(row))
+    return out
+
+
+def records_from_db(db_path: Path, run_id: str | None = None) -> list[CalibrationRecord]:
+    """Records of one run (or the latest per camera) from the DuckDB catalog, read-only."""
+    import duckdb
+
+    db_path = Path(db_path)
+    if not db_path.exists():
+        raise ValueError(f"catalog database {db_path} does not exist")
+    con = duckdb.connect(str(db_path), read_only=True)
+    try:
+        if run_id is not None:
+            cur = con.execute("SELECT * FROM calibrations WHERE run_id = ?", [run_id])
+        else:
+            cur = con.execute("SELECT * FROM latest_calibrations")
+        cols = [d[0] for d in cur.description]
+        rows = [dict(zip(cols, r, strict=True)) for r in cur.fetchall()]
+    finally:
+        con.close()
+    return [CalibrationRecord.from_row(r) for r in rows]
+
+
+# --- tables ---------------------------------------------------------------------------
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
+    """One row per named summary: coverage, intrinsic % errors, distance and pose errors."""
+    head = (
+        "| run | accepted | fx % | fy % | cx % | cy % | k1 % | k2 % | p1 % | p2 % "
+        "| dist median % | dist RMSE % | dist max % | rot median ° | pos median m |"
+    )
+    sep = "|" + "---|" * 15
+    lines = [head, sep]
+    for name, s in summaries.items():
+        pct = s.get("intrinsics_mean_pct_error", {})
+        d = s.get("distance_pct_error", {})
+        rot = s.get("rotation_error_deg", {})
+        pos = s.get("position_error_m", {})
+        acc = f"{s.get('num_accepted', 0)}/{s.get('num_cameras', 0)}"
+        cells = [name, acc] + [_fmt(pct.get(k)) for k in INTRINSIC_NAMES]
+        cells += [_fmt(d.get("median")), _fmt(d.get("rmse")), _fmt(d.get("max"))]
+        cells += [_fmt(rot.get("median"), 3), _fmt(pos.get("median"), 3)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

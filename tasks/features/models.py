@@ -1,0 +1,214 @@
+"""The ONNX models cache: where it is, what it holds, and onnxruntime sessions over it.
+
+``planetcal models build`` (tasks.features.export, the only place torch is used) writes
+``<models_dir>/manifest.json`` beside the ONNX files and the licence texts; this module
+reads them without torch. Sessions are created once per process and file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from pathlib import Path
+from typing import Any
+
+from tasks.log import get_logger
+
+log = get_logger(__name__)
+
+MANIFEST_NAME = "manifest.json"
+ENV_MODELS = "PLANETCAL_MODELS"
+ENV_THREADS = "PLANETCAL_ORT_THREADS"
+ENV_SPIN = "PLANETCAL_ORT_SPIN"
+
+# Feature name -> (extractor, full-depth matcher, adaptive matcher's enc, layer, assign).
+MODEL_SETS: dict[str, tuple[str, ...]] = {
+    "aliked": (
+        "aliked_n16.onnx",
+        "lightglue_aliked.onnx",
+        "lightglue_aliked_enc.onnx",
+        "lightglue_aliked_layer.onnx",
+        "lightglue_aliked_assign.onnx",
+    ),
+    "xfeat": (
+        "xfeat.onnx",
+        "lighterglue.onnx",
+        "lighterglue_enc.onnx",
+        "lighterglue_layer.onnx",
+        "lighterglue_assign.onnx",
+    ),
+}
+
+_sessions: dict[tuple[str, int], Any] = {}
+_lock = threading.Lock()
+
+
+class ModelsNotBuiltError(FileNotFoundError):
+    """The ONNX models are missing or unreadable; ``planetcal models build`` makes them."""
+
+
+def models_dir() -> Path:
+    """The models cache: env ``PLANETCAL_MODELS``, default ``~/.cache/planetcal/models``."""
+    env = os.environ.get(ENV_MODELS)
+    if env:
+        return Path(env).expanduser()
+    return Path.home() / ".cache" / "planetcal" / "models"
+
+
+def read_manifest(root: Path | None = None) -> dict[str, Any]:
+    """The manifest of ``root`` (default :func:`models_dir`), or raise ModelsNotBuiltError."""
+    root = Path(root) if root is not None else models_dir()
+    path = root / MANIFEST_NAME
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ModelsNotBuiltError(
+            f"no model manifest at {path}: run `planetcal models build` "
+            f"(or set {ENV_MODELS} to a folder that has one)"
+        ) from exc
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ModelsNotBuiltError(
+            f"model manifest {path} is unreadable ({exc}): run `planetcal models build`"
+        ) from exc
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("models"), dict):
+        raise ModelsNotBuiltError(f"model manifest {path} has no 'models' table: rebuild it")
+    return manifest
+
+
+def model_path(file_name: str, root: Path | None = None) -> Path:
+    """Path of one ONNX file listed in the manifest, or raise ModelsNotBuiltError."""
+    root = Path(root) if root is not None else models_dir()
+    manifest = read_manifest(root)
+    files = {m.get("file") for m in manifest["models"].values()}
+    path = root / file_name
+    if file_name not in files or not path.is_file():
+        raise ModelsNotBuiltError(f"{path} is not built: run `planetcal models build`")
+    return path
+
+
+def models_available(name: str, root: Path | None = None) -> bool:
+    """Whether the ONNX files of feature set ``name`` ("aliked", "xfeat") are in the cache.
+
+    Checks that the manifest lists them and that each file exists with the manifest's size
+    (cheap; ``planetcal models verify`` checks the sha256s).
+    """
+    if name not in MODEL_SETS:
+        return False
+    root = Path(root) if root is not None else models_dir()
+    try:
+        manifest = read_manifest(root)
+    except ModelsNotBuiltError:
+        return False
+    by_file = {m.get("file"): m for m in manifest["models"].values()}
+    for file_name in MODEL_SETS[name]:
+        entry = by_file.get(file_name)
+        path = root / file_name
+        if entry is None or not path.is_file() or path.stat().st_size != entry.get("bytes"):
+            return False
+    return True
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def verify_models(root: Path | None = None, load: bool = True) -> list[str]:
+    """Problems found in the cache: missing files, sha256 mismatches, sessions that fail.
+
+    Returns an empty list when every model in the manifest (and every model set) is intact.
+    """
+    root = Path(root) if root is not None else models_dir()
+    try:
+        manifest = read_manifest(root)
+    except ModelsNotBuiltError as exc:
+        return [str(exc)]
+    problems: list[str] = []
+    listed = {m.get("file") for m in manifest["models"].values()}
+    for set_name, files in MODEL_SETS.items():
+        for file_name in files:
+            if file_name not in listed:
+                problems.append(f"{set_name}: {file_name} is not in the manifest")
+    for key, entry in sorted(manifest["models"].items()):
+        path = root / str(entry.get("file"))
+        if not path.is_file():
+            problems.append(f"{key}: {path} is missing")
+            continue
+        digest = _sha256(path)
+        if digest != entry.get("sha256"):
+            problems.append(
+                f"{key}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')} "
+                "(corrupted or replaced: run `planetcal models build`)"
+            )
+            continue
+        if load:
+            try:
+                sess = _new_session(path, threads=1)
+            except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
+                problems.append(f"{key}: onnxruntime cannot load {path}: {exc}")
+                continue
+            names = [i.name for i in sess.get_inputs()]
+            want = [s["name"] for s in entry.get("inputs", [])]
+            if want and names != want:
+                problems.append(f"{key}: inputs {names} differ from the manifest's {want}")
+    for rel in manifest.get("licenses", []):
+        if not (root / rel).is_file():
+            problems.append(f"licence text {root / rel} is missing")
+    return problems
+
+
+def ort_threads() -> int:
+    """Intra-op threads: env ``PLANETCAL_ORT_THREADS``, default all cores."""
+    env = os.environ.get(ENV_THREADS)
+    if env:
+        try:
+            value = int(env)
+        except ValueError as exc:
+            raise ValueError(f"{ENV_THREADS}={env!r} is not an integer thread count") from exc
+        if value >= 1:
+            return value
+        raise ValueError(f"{ENV_THREADS}={env!r} must be >= 1")
+    return os.cpu_count() or 1
+
+
+def _new_session(path: Path, threads: int) -> Any:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Denormals make attention and sigmoid tails many times slower on x86 CPUs.
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    # Idle worker threads spin by default, burning cores that other Dask workers (or
+    # other users of a shared box) need; PLANETCAL_ORT_SPIN=1 turns spinning back on.
+    spin = "1" if os.environ.get(ENV_SPIN, "0") == "1" else "0"
+    opts.add_session_config_entry("session.intra_op.allow_spinning", spin)
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def get_session(file_name: str, root: Path | None = None) -> Any:
+    """The process-wide onnxruntime session of one model file (created on first use)."""
+    path = model_path(file_name, root)
+    threads = ort_threads()
+    key = (str(path.resolve()), threads)
+    with _lock:
+        sess = _sessions.get(key)
+        if sess is None:
+            log.info("loading %s (%d intra-op threads)", path, threads)
+            sess = _new_session(path, threads)
+            _sessions[key] = sess
+    return sess
+
+
+def clear_sessions() -> None:
+    """Drop cached sessions (tests that rebuild the cache)."""
+    with _lock:
+        _sessions.clear()

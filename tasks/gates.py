@@ -1,0 +1,149 @@
+"""Quality gates: decide whether a localization result can be trusted.
+
+Every gate has an explicit, configurable threshold and, when it fails, a reason of the
+form ``"<gate>: <what was measured> <comparison> <threshold>"`` so that people (and SQL)
+can tell why a camera was rejected. All gates are evaluated, so one rejection lists every
+problem at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from tasks.geo import EnuFrame
+from tasks.localize import LocalizationResult
+from tasks.log import get_logger
+
+log = get_logger(__name__)
+
+GateStatus = Literal["accepted", "rejected", "failed"]
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """Thresholds. Pixel figures are for a 1000 px wide frame and scale with its width."""
+
+    min_keypoints: int = 100  # fewer: blank, sky, blurred or featureless frame
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.10
+    max_reprojection_error_px: float = 2.5  # RMS over inliers
+    min_matched_views: int = 2
+    min_hfov_deg: float = 20.0
+    max_hfov_deg: float = 150.0
+    require_monotonic_distortion: bool = True
+    min_height_above_road_m: float = 0.5  # camera must be above the road plane
+    max_height_above_road_m: float = 100.0
+    # Camera within this distance (horizontal, metres) of the catalog location, when known.
+    search_radius_m: float = 40.0
+    max_position_sigma_m: float = 2.0
+    max_focal_sigma_frac: float = 0.05  # sigma(f) / f
+
+
+def site_plane(site: Any) -> tuple[np.ndarray, float] | None:
+    """The site's road plane (unit normal (3,), d) or None when it has none."""
+    try:
+        plane = site.plane
+    except Exception:  # a rejected site model raises for its geometry
+        return None
+    if plane is None:
+        return None
+    n, d = plane
+    n = np.asarray(n, dtype=np.float64).reshape(3)
+    norm = float(np.linalg.norm(n))
+    if norm == 0:
+        return None
+    return n / norm, float(d) / norm
+
+
+def camera_height_above_plane(result: LocalizationResult, site: Any) -> float | None:
+    """Signed distance (metres) of the camera centre above the site's road plane."""
+    c = result.center_in_enu
+    pl = site_plane(site)
+    if c is None or pl is None:
+        return None
+    n, d = pl
+    return float(n @ c + d)
+
+
+def distance_from_prior_m(result: LocalizationResult, site: Any) -> float | None:
+    """Horizontal distance (metres) between the camera centre and the catalog location."""
+    c = result.center_in_enu
+    frame: EnuFrame | None = getattr(site, "frame", None)
+    if c is None or result.prior_latlon is None or frame is None:
+        return None
+    lat, lon = result.prior_latlon
+    p = frame.enu_from_wgs84(lat, lon, frame.alt_m)[0]
+    return float(np.hypot(*(c[:2] - p[:2])))
+
+
+def apply_gates(
+    result: LocalizationResult, site: Any, cfg: GateConfig = GateConfig()
+) -> tuple[GateStatus, list[str]]:
+    """(status, reasons): ``accepted`` with no reasons, else ``rejected`` with one reason
+    per failed gate. A site model that is not ``ok`` rejects every camera of the site."""
+    reasons: list[str] = []
+    site_status = getattr(site, "status", "ok")
+    if site_status != "ok":
+        site_reason = getattr(site, "reason", "")
+        reasons.append(f"site_model: status {site_status!r} {site_reason}".strip())
+    if result.num_keypoints < cfg.min_keypoints:
+        reasons.append(f"keypoints: {result.num_keypoints} < {cfg.min_keypoints}")
+    if result.num_inliers < cfg.min_inliers:
+        reasons.append(f"inliers: {result.num_inliers} < {cfg.min_inliers}")
+    if not result.ok:
+        reasons.append(f"localization: {result.reason}")
+        if result.matched_views < cfg.min_matched_views:
+            reasons.append(f"matched_views: {result.matched_views} < {cfg.min_matched_views}")
+        return "rejected", reasons
+    scale = max(result.width, 1) / 1000.0
+    if result.inlier_ratio < cfg.min_inlier_ratio:
+        reasons.append(f"inlier_ratio: {result.inlier_ratio:.3f} < {cfg.min_inlier_ratio}")
+    max_err = cfg.max_reprojection_error_px * scale
+    if not result.reprojection_error_px <= max_err:
+        reasons.append(
+            f"reprojection_error: {result.reprojection_error_px:.2f} px > {max_err:.2f} px"
+        )
+    if result.matched_views < cfg.min_matched_views:
+        reasons.append(f"matched_views: {result.matched_views} < {cfg.min_matched_views}")
+    cam = result.intrinsics
+    if cam is not None:
+        fov = cam.hfov_deg
+        if not cfg.min_hfov_deg <= fov <= cfg.max_hfov_deg:
+            reasons.append(
+                f"focal: horizontal FoV {fov:.1f} deg outside "
+                f"[{cfg.min_hfov_deg}, {cfg.max_hfov_deg}] (fx={cam.fx:.1f} px)"
+            )
+        if cfg.require_monotonic_distortion and not cam.is_monotonic_in_frame():
+            reasons.append(
+                f"distortion: folds over inside the frame (k1={cam.k1:.4f}, k2={cam.k2:.4f})"
+            )
+        f_sigma_frac = result.focal_sigma_px / cam.fx
+        if not f_sigma_frac <= cfg.max_focal_sigma_frac:
+            reasons.append(
+                f"focal_sigma: {result.focal_sigma_px:.1f} px "
+                f"({100 * f_sigma_frac:.1f} %) > {100 * cfg.max_focal_sigma_frac:.1f} %"
+            )
+    if not result.position_sigma_m <= cfg.max_position_sigma_m:
+        reasons.append(
+            f"position_sigma: {result.position_sigma_m:.2f} m > {cfg.max_position_sigma_m} m"
+        )
+    h = camera_height_above_plane(result, site)
+    if h is None:
+        reasons.append("road_plane: the site model has no road plane")
+    elif not cfg.min_height_above_road_m <= h <= cfg.max_height_above_road_m:
+        reasons.append(
+            f"height_above_road: {h:.2f} m outside "
+            f"[{cfg.min_height_above_road_m}, {cfg.max_height_above_road_m}] m"
+        )
+    dist = distance_from_prior_m(result, site)
+    if dist is not None and dist > cfg.search_radius_m:
+        reasons.append(
+            f"position: {dist:.1f} m from the catalog location > {cfg.search_radius_m} m"
+        )
+    status: GateStatus = "rejected" if reasons else "accepted"
+    if reasons:
+        log.info("gates rejected the camera: %s", "; ".join(reasons))
+    return status, reasons

@@ -1,0 +1,700 @@
+"""Localize an uncalibrated camera's still frame in a metric site model.
+
+The paper's second half: retrieve the site's views most like the frame, match the frame
+to each, lift the matches to 2D-3D correspondences through the views' tracks, estimate
+the pose and focal length with RANSAC (pycolmap's P4Pf inside LO-RANSAC), then refine
+every OpenCV intrinsic (fx, fy, cx, cy, k1, k2, p1, p2) and the pose by robust least
+squares with the 3D points held constant -- a one-image bundle adjustment. Pose refinement
+alone cannot move the principal point; this adjustment can, because the points are fixed
+in metric ENU coordinates and span depth.
+
+Everything is in the site's ENU frame (metres); pixels follow :mod:`tasks.geo` (centres at
++0.5). ``R_cam_from_enu``/``t_cam_from_enu`` map ENU points into the camera frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from tasks.camera import CameraIntrinsics
+from tasks.features.base import FeatureConfig, Features
+from tasks.log import get_logger
+
+log = get_logger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+# Order of the refined parameter vector.
+PARAM_NAMES: tuple[str, ...] = (
+    "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "rx", "ry", "rz", "tx", "ty", "tz",
+)  # fmt: skip
+_I = {n: i for i, n in enumerate(PARAM_NAMES)}
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    """How a frame is localized. Pixel thresholds are for a 1000 px wide frame and scale
+    with the frame's width (a 1920 px frame gets twice the threshold)."""
+
+    top_k: int = 15  # views retrieved by global descriptor
+    # The frame's features: more keypoints than a view's (one frame against many views),
+    # and a looser Lowe ratio for SIFT (RANSAC removes the extra outliers; the strict
+    # ratio kept only a few dozen matches across the height and focal change between a
+    # pole-mounted camera and street-level views). None keeps the site's value.
+    frame_max_keypoints: int | None = 4096
+    match_ratio: float | None = 0.9
+    # Extract the frame at these scales and pool the keypoints (measured on the tiny world:
+    # pooling 1.0 and 0.5 halved the inliers with SIFT, as the ratio test then meets the same
+    # point twice; kept for learned matchers). A pole camera's frame has
+    # finer detail than the views see, and a detector's budget goes to the fine scales.
+    frame_scales: tuple[float, ...] = (1.0,)
+    min_view_correspondences: int = 8  # a view counts as "matched" with this many inliers
+    min_correspondences: int = 12  # below this, don't even try RANSAC
+    ransac_max_error_px: float = 12.0  # generous: distortion is unknown during RANSAC
+    ransac_min_inlier_ratio: float = 0.02
+    ransac_confidence: float = 0.99999
+    ransac_max_trials: int = 20000
+    ransac_seed: int = 0
+    initial_hfov_deg: float = 60.0  # only seeds the focal solver
+    # Inlier thresholds for the successive refinement rounds (px at 1000 px width).
+    refine_thresholds_px: tuple[float, ...] = (8.0, 4.0, 3.0, 3.0)
+    refine_distortion: bool = True  # k1, k2
+    refine_tangential: bool = True  # p1, p2
+    refine_principal_point: bool = True
+    refine_aspect: bool = True  # fx and fy separately
+    min_inliers_full_model: int = 80  # below: principal point centred, p1 = p2 = 0
+    # Guided matching rounds after the first camera (search radius, px at 1000 px width);
+    # empty = off.
+    guided_radii_px: tuple[float, ...] = (40.0, 15.0)
+    robust_loss: str = "huber"  # scipy least_squares loss
+    loss_scale_px: float = 1.0
+    # Weak Gaussian prior on the principal point around the frame centre, as a fraction of
+    # the width (keeps ill-conditioned frames from drifting; negligible with good data).
+    principal_point_prior_frac: float | None = 0.25
+    max_iterations: int = 200
+
+
+@dataclass
+class LocalizationResult:
+    """Outcome of localizing one frame.
+
+    ``R_cam_from_enu`` (3, 3), ``t_cam_from_enu`` (3,) metres; ``intrinsics`` the refined
+    OpenCV camera; sigmas are 1-sigma from the adjustment's covariance.
+    """
+
+    ok: bool
+    reason: str = ""
+    width: int = 0
+    height: int = 0
+    intrinsics: CameraIntrinsics | None = None
+    R_cam_from_enu: FloatArray | None = None
+    t_cam_from_enu: FloatArray | None = None
+    num_keypoints: int = 0
+    num_correspondences: int = 0
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
+    reprojection_error_px: float = float("nan")  # RMS over inliers
+    matched_views: int = 0
+    retrieved_views: list[str] = field(default_factory=list)
+    view_inliers: dict[str, int] = field(default_factory=dict)
+    focal_sigma_px: float = float("nan")
+    position_sigma_m: float = float("nan")
+    param_sigmas: dict[str, float] = field(default_factory=dict)
+    prior_latlon: tuple[float, float] | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def center_in_enu(self) -> FloatArray | None:
+        """Camera centre in ENU metres (3,)."""
+        if self.R_cam_from_enu is None or self.t_cam_from_enu is None:
+            return None
+        return np.asarray(-self.R_cam_from_enu.T @ self.t_cam_from_enu, dtype=np.float64)
+
+    def summary(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "ok": self.ok,
+            "reason": self.reason,
+            "num_keypoints": self.num_keypoints,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": self.num_inliers,
+            "inlier_ratio": self.inlier_ratio,
+            "reprojection_error_px": self.reprojection_error_px,
+            "matched_views": self.matched_views,
+            "focal_sigma_px": self.focal_sigma_px,
+            "position_sigma_m": self.position_sigma_m,
+        }
+        if self.intrinsics is not None:
+            d["intrinsics"] = self.intrinsics.to_dict()
+        return d
+
+
+class SiteLike(Protocol):
+    """What localization needs of a site model (``tasks.site_model.SiteModel``)."""
+
+    @property
+    def reconstruction(self) -> Any: ...  # pycolmap.Reconstruction in ENU metres
+
+    @property
+    def feature_config(self) -> FeatureConfig: ...
+
+    def features(self, image_name: str) -> Features: ...
+
+    def retrieve(self, features: Features, k: int) -> list[str]: ...
+
+
+# --- projection ---------------------------------------------------------------------
+
+
+def project_params(params: FloatArray, p_in_enu: FloatArray) -> FloatArray:
+    """Project ENU points (N, 3) with a full parameter vector (14,) (see PARAM_NAMES) to
+    distorted pixels (N, 2); the OpenCV model exactly as :class:`CameraIntrinsics`."""
+    fx, fy, cx, cy, k1, k2, p1, p2 = params[:8]
+    R = Rotation.from_rotvec(params[8:11]).as_matrix()
+    pc = p_in_enu @ R.T + params[11:14]
+    z = np.where(np.abs(pc[:, 2]) < 1e-9, 1e-9, pc[:, 2])
+    x, y = pc[:, 0] / z, pc[:, 1] / z
+    r2 = x * x + y * y
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
+
+
+def _params_from(cam: CameraIntrinsics, R: FloatArray, t: FloatArray) -> FloatArray:
+    rv = Rotation.from_matrix(R).as_rotvec()
+    return np.array([*cam.colmap_params, *rv, *np.asarray(t, dtype=np.float64).ravel()])
+
+
+def _split(
+    params: FloatArray, width: int, height: int
+) -> tuple[CameraIntrinsics, FloatArray, FloatArray]:
+    cam = CameraIntrinsics.from_colmap_params(width, height, params[:8])
+    R = Rotation.from_rotvec(params[8:11]).as_matrix()
+    return cam, R, params[11:14].copy()
+
+
+# --- pose and intrinsics from 2D-3D correspondences ------------------------------------
+
+
+@dataclass
+class PoseSolution:
+    """Refined camera from correspondences; ``inliers`` (N,) bool over the inputs."""
+
+    intrinsics: CameraIntrinsics
+    R_cam_from_enu: FloatArray
+    t_cam_from_enu: FloatArray
+    inliers: NDArray[np.bool_]
+    rms_px: float
+    covariance: FloatArray  # (14, 14), zero rows/cols for parameters held fixed
+    free: NDArray[np.bool_]  # (14,)
+
+    def sigma(self, name: str) -> float:
+        i = _I[name]
+        return float(np.sqrt(max(self.covariance[i, i], 0.0))) if self.free[i] else 0.0
+
+
+class LocalizationError(RuntimeError):
+    """The correspondences do not determine a camera; the message says why."""
+
+
+def _ransac_pose_focal(
+    uv: FloatArray, xyz: FloatArray, width: int, height: int, cfg: LocalizationConfig
+) -> tuple[CameraIntrinsics, FloatArray, FloatArray, NDArray[np.bool_]]:
+    import pycolmap
+
+    scale = width / 1000.0
+    f0 = 0.5 * width / np.tan(np.radians(cfg.initial_hfov_deg) / 2.0)
+    cam = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=width, height=height, params=[f0, width / 2.0, height / 2.0]
+    )
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.estimate_focal_length = True
+    est.ransac.max_error = cfg.ransac_max_error_px * scale
+    est.ransac.min_inlier_ratio = cfg.ransac_min_inlier_ratio
+    est.ransac.confidence = cfg.ransac_confidence
+    est.ransac.max_num_trials = cfg.ransac_max_trials
+    est.ransac.random_seed = cfg.ransac_seed
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = True
+    ref.refine_extra_params = False
+    ans = pycolmap.estimate_and_refine_absolute_pose(
+        np.ascontiguousarray(uv, dtype=np.float64),
+        np.ascontiguousarray(xyz, dtype=np.float64),
+        cam,
+        est,
+        ref,
+    )
+    if ans is None:
+        raise LocalizationError(
+            f"RANSAC found no pose with unknown focal from {len(uv)} 2D-3D correspondences"
+        )
+    f = float(cam.params[0])
+    if not np.isfinite(f) or f <= 0:
+        raise LocalizationError(f"RANSAC returned an invalid focal length {f}")
+    pose = ans["cam_from_world"]
+    R = np.asarray(pose.rotation.matrix(), dtype=np.float64)
+    t = np.asarray(pose.translation, dtype=np.float64)
+    intr = CameraIntrinsics(width, height, f, f, width / 2.0, height / 2.0)
+    return intr, R, t, np.asarray(ans["inlier_mask"], dtype=bool)
+
+
+def _free_mask(cfg: LocalizationConfig, stage: int, n_inliers: int = 10**9) -> NDArray[np.bool_]:
+    """Stage 0: shared focal, k1, pose. Stage 1: + k2 and aspect. Stage 2: everything.
+
+    With fewer than ``cfg.min_inliers_full_model`` inliers the principal point stays at the
+    frame centre and p1, p2 at zero: they are not observable from a few dozen points
+    (on the tiny world, 24 inliers let cx wander by 50-130 px while fx stayed within 1 %).
+    """
+    free = np.zeros(len(PARAM_NAMES), dtype=bool)
+    free[_I["fx"]] = True
+    free[8:14] = True
+    if cfg.refine_distortion:
+        free[_I["k1"]] = True
+        if stage >= 1:
+            free[_I["k2"]] = True
+    if stage >= 1 and cfg.refine_aspect:
+        free[_I["fy"]] = True
+    if stage >= 2 and n_inliers >= cfg.min_inliers_full_model:
+        if cfg.refine_principal_point:
+            free[_I["cx"]] = free[_I["cy"]] = True
+        if cfg.refine_tangential:
+            free[_I["p1"]] = free[_I["p2"]] = True
+    return free
+
+
+def _adjust(
+    params0: FloatArray,
+    uv: FloatArray,
+    xyz: FloatArray,
+    free: NDArray[np.bool_],
+    width: int,
+    height: int,
+    cfg: LocalizationConfig,
+) -> tuple[FloatArray, FloatArray]:
+    """One-image bundle adjustment with constant 3D points. Returns (params, covariance)."""
+    tie_fy = not free[_I["fy"]]
+    scale = width / 1000.0
+    prior_sigma = cfg.principal_point_prior_frac * width if cfg.principal_point_prior_frac else None
+
+    def full(x: FloatArray) -> FloatArray:
+        p = params0.copy()
+        p[free] = x
+        if tie_fy:
+            p[_I["fy"]] = p[_I["fx"]]
+        return p
+
+    def residuals(x: FloatArray) -> FloatArray:
+        p = full(x)
+        r = (project_params(p, xyz) - uv).ravel()
+        if prior_sigma and free[_I["cx"]]:
+            # Scaled so that one prior residual weighs like one pixel residual at 1 sigma.
+            r = np.concatenate(
+                [
+                    r,
+                    [
+                        (p[_I["cx"]] - width / 2.0) / prior_sigma,
+                        (p[_I["cy"]] - height / 2.0) / prior_sigma,
+                    ],
+                ]
+            )
+        return r
+
+    x0 = params0[free]
+    sol = least_squares(
+        residuals,
+        x0,
+        loss=cfg.robust_loss,
+        f_scale=cfg.loss_scale_px * scale,
+        x_scale="jac",
+        max_nfev=cfg.max_iterations * 4,
+        method="trf",
+    )
+    p = full(sol.x)
+    # Covariance of the free parameters: s^2 (J^T J)^-1 with J the loss-weighted Jacobian.
+    J = sol.jac
+    m, n = J.shape
+    dof = max(m - n, 1)
+    s2 = float(2.0 * sol.cost / dof)
+    cov_free = s2 * np.linalg.pinv(J.T @ J)
+    cov = np.zeros((len(PARAM_NAMES), len(PARAM_NAMES)))
+    idx = np.flatnonzero(free)
+    cov[np.ix_(idx, idx)] = cov_free
+    if tie_fy:
+        cov[_I["fy"], :] = cov[_I["fx"], :]
+        cov[:, _I["fy"]] = cov[:, _I["fx"]]
+    return p, cov
+
+
+def solve_camera(
+    uv: FloatArray,
+    xyz: FloatArray,
+    width: int,
+    height: int,
+    cfg: LocalizationConfig = LocalizationConfig(),
+) -> PoseSolution:
+    """Pose and full OpenCV intrinsics from 2D-3D correspondences.
+
+    uv: (N, 2) distorted pixels of the frame; xyz: (N, 3) ENU metres; outliers allowed.
+    Raises :class:`LocalizationError` when no camera fits.
+    """
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    if len(uv) != len(xyz):
+        raise ValueError(f"{len(uv)} pixels but {len(xyz)} points")
+    if len(uv) < cfg.min_correspondences:
+        raise LocalizationError(
+            f"only {len(uv)} 2D-3D correspondences (need {cfg.min_correspondences})"
+        )
+    scale = width / 1000.0
+    cam, R, t, inl = _ransac_pose_focal(uv, xyz, width, height, cfg)
+    if int(inl.sum()) < cfg.min_correspondences:
+        raise LocalizationError(
+            f"RANSAC kept only {int(inl.sum())} inliers (need {cfg.min_correspondences})"
+        )
+    params = _params_from(cam, R, t)
+    cov = np.zeros((14, 14))
+    free = _free_mask(cfg, 0)
+    n_rounds = len(cfg.refine_thresholds_px)
+    for rnd, thr in enumerate(cfg.refine_thresholds_px):
+        stage = min(2, rnd)
+        free = _free_mask(cfg, stage, int(inl.sum()))
+        params, cov = _adjust(params, uv[inl], xyz[inl], free, width, height, cfg)
+        err = np.linalg.norm(project_params(params, xyz) - uv, axis=1)
+        in_front = _in_front(params, xyz)
+        new_inl = (err < thr * scale) & in_front
+        if int(new_inl.sum()) < cfg.min_correspondences:
+            raise LocalizationError(
+                f"refinement round {rnd + 1}/{n_rounds} kept only {int(new_inl.sum())} inliers"
+            )
+        inl = new_inl
+    # Final adjustment on the final inlier set.
+    free = _free_mask(cfg, min(2, n_rounds - 1), int(inl.sum()))
+    params, cov = _adjust(params, uv[inl], xyz[inl], free, width, height, cfg)
+    err = np.linalg.norm(project_params(params, xyz) - uv, axis=1)
+    try:
+        intr, R, t = _split(params, width, height)
+    except ValueError as e:
+        raise LocalizationError(f"refinement produced an invalid camera: {e}") from e
+    return PoseSolution(
+        intrinsics=intr,
+        R_cam_from_enu=R,
+        t_cam_from_enu=t,
+        inliers=inl,
+        rms_px=float(np.sqrt(np.mean(err[inl] ** 2))),
+        covariance=cov,
+        free=free,
+    )
+
+
+def _in_front(params: FloatArray, xyz: FloatArray) -> NDArray[np.bool_]:
+    R = Rotation.from_rotvec(params[8:11]).as_matrix()
+    return np.asarray((xyz @ R.T + params[11:14])[:, 2] > 0.0)
+
+
+def position_covariance(sol: PoseSolution) -> FloatArray:
+    """Covariance (3, 3) of the camera centre C = -R^T t in ENU metres, by propagation."""
+    params = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
+
+    def centre(p: FloatArray) -> FloatArray:
+        R = Rotation.from_rotvec(p[8:11]).as_matrix()
+        return np.asarray(-R.T @ p[11:14])
+
+    J = np.zeros((3, 14))
+    c0 = centre(params)
+    for i in range(8, 14):
+        h = 1e-6
+        dp = params.copy()
+        dp[i] += h
+        J[:, i] = (centre(dp) - c0) / h
+    return np.asarray(J @ sol.covariance @ J.T)
+
+
+# --- correspondences from the site model --------------------------------------------
+
+
+@dataclass
+class Correspondences:
+    """2D-3D pairs of a frame: uv (N, 2) px, xyz (N, 3) ENU m, point ids (N,), and for
+    each pair the views that voted for it."""
+
+    uv: FloatArray
+    xyz: FloatArray
+    point3D_ids: NDArray[np.int64]
+    views: list[list[str]]
+
+
+def collect_correspondences(
+    frame_features: Features, site: SiteLike, view_names: list[str], matcher: Any
+) -> Correspondences:
+    """Match the frame to each view and lift the matches through the views' tracks.
+
+    A frame keypoint matched to several views may reach different 3D points; it keeps the
+    one most views agree on (ties: the longer track), so each keypoint appears once.
+    """
+    rec = site.reconstruction
+    votes: dict[int, dict[int, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for name in view_names:
+        image = rec.find_image_with_name(name)
+        if image is None:
+            log.warning("view %s is not in the reconstruction; skipped", name)
+            continue
+        vf = site.features(name)
+        pts2d = image.points2D
+        if len(vf) != len(pts2d):
+            log.warning(
+                "view %s has %d keypoints but %d points2D in the model; skipped",
+                name, len(vf), len(pts2d),
+            )  # fmt: skip
+            continue
+        matches = np.asarray(matcher.match(frame_features, vf), dtype=np.int64).reshape(-1, 2)
+        for qi, vi in matches:
+            p2 = pts2d[int(vi)]
+            if p2.has_point3D():
+                votes[int(qi)][int(p2.point3D_id)].append(name)
+    uv, xyz, ids, views = [], [], [], []
+    for qi, cands in votes.items():
+        pid, vs = max(cands.items(), key=lambda kv: (len(kv[1]), rec.point3D(kv[0]).track.length()))
+        uv.append(frame_features.keypoints[qi].astype(np.float64))
+        xyz.append(np.asarray(rec.point3D(pid).xyz, dtype=np.float64))
+        ids.append(pid)
+        views.append(sorted(set(vs)))
+    if not uv:
+        return Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64), [])
+    return Correspondences(np.array(uv), np.array(xyz), np.array(ids, dtype=np.int64), views)
+
+
+def guided_correspondences(
+    feats: Features,
+    site: SiteLike,
+    view_names: list[str],
+    sol: PoseSolution,
+    radius_px: float,
+    cfg: LocalizationConfig,
+) -> Correspondences:
+    """2D-3D pairs found by projecting the views' 3D points with ``sol``'s camera and
+    matching each point's descriptors (one per observation in the views) to the frame's
+    keypoints within ``radius_px`` (at 1000 px width) of its projection. Lowe's ratio
+    among the candidates in the window, then one point per keypoint (smallest distance)."""
+    from scipy.spatial import cKDTree
+
+    rec = site.reconstruction
+    width, height = sol.intrinsics.width, sol.intrinsics.height
+    pid_list: list[int] = []
+    desc_list: list[NDArray[np.float32]] = []
+    view_of: list[str] = []
+    for name in view_names:
+        image = rec.find_image_with_name(name)
+        if image is None:
+            continue
+        vf = site.features(name)
+        pts2d = image.points2D
+        if len(vf) != len(pts2d):
+            continue
+        for idx, p2 in enumerate(pts2d):
+            if p2.has_point3D():
+                pid_list.append(int(p2.point3D_id))
+                desc_list.append(vf.descriptors[idx])
+                view_of.append(name)
+    empty = Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64), [])
+    if not pid_list or len(feats) == 0:
+        return empty
+    uniq = sorted(set(pid_list))
+    xyz_of = {pid: np.asarray(rec.point3D(pid).xyz, dtype=np.float64) for pid in uniq}
+    xyz = np.array([xyz_of[p] for p in pid_list])
+    params = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
+    uv = project_params(params, xyz)
+    R = sol.R_cam_from_enu
+    depth = (xyz @ R.T + sol.t_cam_from_enu)[:, 2]
+    xy = np.zeros((len(xyz), 2))
+    xy_ok = depth > 0
+    xy[xy_ok] = ((xyz @ R.T + sol.t_cam_from_enu)[xy_ok, :2]) / depth[xy_ok, None]
+    valid = xy_ok & sol.intrinsics._radial_increasing(np.sum(xy * xy, axis=1))
+    valid &= (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    if not valid.any():
+        return empty
+    tree = cKDTree(feats.keypoints.astype(np.float64))
+    r = radius_px * width / 1000.0
+    ratio = cfg.match_ratio if cfg.match_ratio is not None else 0.9
+    fdesc = feats.descriptors.astype(np.float32)
+    desc = np.asarray(desc_list, dtype=np.float32)
+    best: dict[int, tuple[float, int]] = {}  # keypoint -> (distance, observation index)
+    for i in np.flatnonzero(valid):
+        cand = tree.query_ball_point(uv[i], r)
+        if not cand:
+            continue
+        d = np.linalg.norm(fdesc[cand] - desc[i], axis=1)
+        order = np.argsort(d)
+        if len(order) > 1 and d[order[0]] > ratio * d[order[1]]:
+            continue
+        k = int(cand[order[0]])
+        if k not in best or d[order[0]] < best[k][0]:
+            best[k] = (float(d[order[0]]), int(i))
+    if not best:
+        return empty
+    kps = sorted(best)
+    obs = [best[k][1] for k in kps]
+    return Correspondences(
+        feats.keypoints[kps].astype(np.float64),
+        xyz[obs],
+        np.array([pid_list[o] for o in obs], dtype=np.int64),
+        [[view_of[o]] for o in obs],
+    )
+
+
+def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> FeatureConfig:
+    """The site's feature config with the frame's keypoint budget and match ratio."""
+    changes: dict[str, Any] = {}
+    if cfg.frame_max_keypoints is not None:
+        changes["max_keypoints"] = cfg.frame_max_keypoints
+    if cfg.match_ratio is not None:
+        changes["ratio"] = cfg.match_ratio
+    return dataclasses.replace(site_cfg, **changes)
+
+
+def extract_frame_features(
+    image: NDArray[np.uint8], fcfg: FeatureConfig, scales: tuple[float, ...] = (1.0,)
+) -> Features:
+    """Features of the frame (H, W, 3) pooled over image scales; keypoints in full-size
+    pixels (centres at +0.5), image_size the full size."""
+    import cv2
+
+    from tasks.features import get_extractor
+
+    ext = get_extractor(fcfg)
+    h, w = image.shape[:2]
+    parts: list[Features] = []
+    for s in scales:
+        if s == 1.0:
+            parts.append(ext.extract(image))
+            continue
+        size = (max(16, round(w * s)), max(16, round(h * s)))
+        small = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+        f = ext.extract(small)
+        sx, sy = w / size[0], h / size[1]
+        kp = f.keypoints.astype(np.float64) * [sx, sy]  # +0.5 centres scale with the image
+        parts.append(Features(kp.astype(np.float32), f.descriptors, f.scores, (w, h)))
+    if len(parts) == 1:
+        return parts[0]
+    return Features(
+        np.concatenate([p.keypoints for p in parts]).astype(np.float32),
+        np.concatenate([p.descriptors for p in parts]).astype(np.float32),
+        np.concatenate([p.scores for p in parts]).astype(np.float32),
+        (w, h),
+    )
+
+
+def read_frame(frame: Path) -> NDArray[np.uint8]:
+    """The frame as (H, W, 3) uint8 RGB; raises ValueError naming the file if unreadable."""
+    import cv2
+
+    img = cv2.imread(str(frame), cv2.IMREAD_COLOR)
+    if img is None or img.size == 0:
+        raise ValueError(f"cannot read frame {frame}: not an image file (JPEG/PNG expected)")
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+
+
+def localize_frame(
+    frame: Path | NDArray[np.uint8],
+    site: SiteLike,
+    cfg: LocalizationConfig = LocalizationConfig(),
+    prior_latlon: tuple[float, float] | None = None,
+) -> LocalizationResult:
+    """Localize a still frame (path or (H, W, 3) RGB array) in ``site``.
+
+    Never raises for the frame's own problems: the result has ``ok=False`` and a reason.
+    ``prior_latlon`` (the catalog location) is recorded for the gates, not required.
+    """
+    from tasks.features import get_matcher
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    try:
+        image = read_frame(Path(frame)) if not isinstance(frame, np.ndarray) else frame
+    except ValueError as e:
+        return LocalizationResult(ok=False, reason=str(e), prior_latlon=prior_latlon)
+    height, width = image.shape[:2]
+    res = LocalizationResult(ok=False, width=width, height=height, prior_latlon=prior_latlon)
+    fcfg = frame_feature_config(site.feature_config, cfg)
+    feats = extract_frame_features(image, fcfg, cfg.frame_scales)
+    res.num_keypoints = len(feats)
+    timings["extract"] = time.perf_counter() - t0
+    if len(feats) < cfg.min_correspondences:
+        res.reason = f"only {len(feats)} keypoints in the frame (blank, blurred or featureless)"
+        res.timings_s = timings
+        return res
+    t1 = time.perf_counter()
+    views = site.retrieve(feats, cfg.top_k)
+    res.retrieved_views = list(views)
+    corr = collect_correspondences(feats, site, list(views), get_matcher(fcfg))
+    timings["match"] = time.perf_counter() - t1
+    res.num_correspondences = len(corr.uv)
+    t2 = time.perf_counter()
+    try:
+        sol = solve_camera(corr.uv, corr.xyz, width, height, cfg)
+    except LocalizationError as e:
+        res.reason = str(e)
+        res.timings_s = timings
+        return res
+    timings["solve"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    for radius in cfg.guided_radii_px:
+        # Guided matching: project the retrieved views' 3D points with the current camera
+        # and match each only to frame keypoints near its projection. Far more true matches
+        # survive than in unguided image-to-image matching across the pole-to-street
+        # change of viewpoint; RANSAC then re-runs on the union.
+        guided = guided_correspondences(feats, site, list(views), sol, radius, cfg)
+        if len(guided.uv) <= int(sol.inliers.sum()):
+            break
+        try:
+            sol2 = solve_camera(guided.uv, guided.xyz, width, height, cfg)
+        except LocalizationError as e:
+            log.info("guided matching at %.0f px gave no better camera: %s", radius, e)
+            break
+        if int(sol2.inliers.sum()) <= int(sol.inliers.sum()):
+            break
+        sol, corr = sol2, guided
+    timings["guided"] = time.perf_counter() - t3
+    fill_result(res, sol, corr.views, cfg)
+    res.timings_s = timings
+    log.info(
+        "localized frame: %d/%d inliers, %d views, f=%.1f px, rms %.2f px",
+        res.num_inliers, res.num_correspondences, res.matched_views,
+        sol.intrinsics.fx, res.reprojection_error_px,
+    )  # fmt: skip
+    return res
+
+
+def fill_result(
+    res: LocalizationResult, sol: PoseSolution, views: list[list[str]], cfg: LocalizationConfig
+) -> None:
+    """Copy a solution's camera, quality figures and uncertainty into ``res`` (ok=True)."""
+    res.ok = True
+    res.reason = ""
+    res.width, res.height = sol.intrinsics.width, sol.intrinsics.height
+    res.intrinsics = sol.intrinsics
+    res.R_cam_from_enu = sol.R_cam_from_enu
+    res.t_cam_from_enu = sol.t_cam_from_enu
+    res.num_correspondences = len(sol.inliers)
+    res.num_inliers = int(sol.inliers.sum())
+    res.inlier_ratio = res.num_inliers / max(len(sol.inliers), 1)
+    res.reprojection_error_px = sol.rms_px
+    per_view: dict[str, int] = defaultdict(int)
+    for ok, vs in zip(sol.inliers, views, strict=False):
+        if ok:
+            for v in vs:
+                per_view[v] += 1
+    res.view_inliers = dict(per_view)
+    res.matched_views = sum(1 for n in per_view.values() if n >= cfg.min_view_correspondences)
+    res.param_sigmas = {n: sol.sigma(n) for n in PARAM_NAMES}
+    res.focal_sigma_px = float(np.hypot(sol.sigma("fx"), sol.sigma("fy")) / np.sqrt(2.0))
+    res.position_sigma_m = float(np.sqrt(max(np.trace(position_covariance(sol)), 0.0)))

@@ -1,0 +1,791 @@
+"""Reconstruction: street-level imagery -> metric, geo-registered site model (issue 4).
+
+Stages (each a plain function below): load and check the imagery; cut panoramas into a
+rig of perspective views (:mod:`tasks.panorama`); geometric masks (:mod:`tasks.masks`);
+local features (:mod:`tasks.features`); pairs by retrieval and GPS/frusta
+(:mod:`tasks.retrieval`); matches imported into a pycolmap database, geometric
+verification, each panorama one rig frame with fixed rig-relative poses and fixed
+intrinsics, incremental mapping; dynamic-object rejection by consistency;
+geo-registration to ENU (:mod:`tasks.georegister`); road plane (:mod:`tasks.ground_plane`);
+and the site model written atomically (:mod:`tasks.site_model`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import shutil
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image
+
+from tasks.camera import CameraIntrinsics
+from tasks.config import config_dict, config_hash, content_hash
+from tasks.features import (
+    FeatureConfig,
+    Features,
+    get_extractor,
+    get_matcher,
+    resolve_feature_config,
+)
+from tasks.geo import EnuFrame, FloatArray, world_from_cam_rotation
+from tasks.georegister import (
+    GeoRegistrationConfig,
+    RegistrationResult,
+    Sim3,
+    register_to_enu,
+    rescale_about,
+)
+from tasks.ground_plane import GroundPlaneConfig, PlaneFit, fit_ground_plane
+from tasks.log import get_logger
+from tasks.masks import ConsistencyReport, MaskConfig, filter_inconsistent_points, geometric_mask
+from tasks.panorama import PRESETS as CUT_PRESETS
+from tasks.panorama import PanoramaCutConfig, cut_equirectangular, view_name
+from tasks.providers.base import ImageryRecord
+from tasks.retrieval import PairReport, RetrievalConfig, RetrievalIndex, ViewGeometry, select_pairs
+
+log = get_logger(__name__)
+
+SITE_JSON = "site.json"
+SITE_VERSION = 1
+Status = Literal["ok", "rejected"]
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """Everything that shapes a site model; its hash is part of the cache key."""
+
+    cut: PanoramaCutConfig = CUT_PRESETS["default"]
+    features: FeatureConfig = FeatureConfig()
+    retrieval: RetrievalConfig = RetrievalConfig()
+    masks: MaskConfig = MaskConfig()
+    georegistration: GeoRegistrationConfig = GeoRegistrationConfig()
+    ground: GroundPlaneConfig = GroundPlaneConfig()
+    use_rig: bool = True
+    min_panoramas: int = 2
+    min_images: int = 2
+    min_registered_fraction: float = 0.5
+    # Known height of the capture camera above the road, a scale cue (car-mounted rigs).
+    camera_height_m: float = 2.5
+    camera_height_sigma_m: float = 0.15
+    use_height_scale: bool = True
+    consistency_filter: bool = True
+    min_matches: int = 15
+    num_threads: int = 2
+    seed: int = 0
+    max_mapping_seconds: float = 1800.0
+    write_views: bool = True
+
+    def with_(self, **changes: Any) -> ReconstructionConfig:
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, ReconstructionConfig] = {
+    "default": ReconstructionConfig(),
+    "paper": ReconstructionConfig(cut=CUT_PRESETS["paper"]),
+    "fast": ReconstructionConfig(features=FeatureConfig(name="xfeat")),
+    # Views matched to a 2048x1024 panorama's resolution, SIFT: tests and small sites.
+    "small": ReconstructionConfig(
+        cut=CUT_PRESETS["small"],
+        features=FeatureConfig(name="sift", max_keypoints=2048, resize_max=640),
+    ),
+}
+
+
+@dataclass
+class SiteResult:
+    """What :func:`reconstruct_site` returns: status, reason, where and the statistics."""
+
+    status: Status
+    reason: str
+    site_dir: Path
+    stats: dict[str, Any] = field(default_factory=dict)
+    cached: bool = False
+
+
+@dataclass
+class _Image:
+    """One usable input image."""
+
+    record: ImageryRecord
+    path: Path
+    group: str  # a safe id, unique in the site
+    kind: Literal["panorama", "photo"]
+    date: str
+
+
+@dataclass
+class _View:
+    name: str
+    group: str
+    intrinsics: CameraIntrinsics
+    world_from_view: FloatArray | None  # from the provider's heading; None if unknown
+    rig_index: int | None  # view index within the panorama rig; None for a photo
+    features: Features
+    intrinsics_known: bool
+    heading_known: bool
+
+
+# --- inputs -------------------------------------------------------------------------
+
+
+def _iso(rec: ImageryRecord) -> str | None:
+    return rec.captured_at.isoformat() if rec.captured_at else None
+
+
+def _safe_id(image_id: str, taken: set[str]) -> str:
+    base = "".join(c if (c.isalnum() or c in "._-") else "_" for c in image_id.replace("/", "__"))
+    base = base.lstrip(".") or "image"
+    out, k = base, 1
+    while out in taken:
+        k += 1
+        out = f"{base}~{k}"
+    taken.add(out)
+    return out
+
+
+def load_rgb(path: Path) -> NDArray[np.uint8]:
+    """(H, W, 3) uint8 RGB; raises ValueError naming the file if it is corrupt or truncated."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                im.load()
+                return np.asarray(im.convert("RGB"))
+    except Exception as exc:
+        raise ValueError(f"cannot decode image {path}: {exc}; re-fetch or remove it") from exc
+
+
+def _check_inputs(
+    images: list[tuple[ImageryRecord, Path]],
+) -> tuple[list[_Image], list[dict[str, str]]]:
+    usable: list[_Image] = []
+    skipped: list[dict[str, str]] = []
+    taken: set[str] = set()
+    for rec, path in images:
+        why = ""
+        if rec.lat is None or rec.lon is None or not np.isfinite([rec.lat, rec.lon]).all():
+            why = "no GPS position"
+        elif not Path(path).is_file():
+            why = f"file {path} not found"
+        elif rec.camera_type not in ("spherical", "perspective"):
+            why = f"camera type {rec.camera_type!r} needs its cube faces cut first (cut_cubemap)"
+        else:
+            try:
+                with Image.open(path) as im:
+                    w, h = im.size
+                if rec.camera_type == "spherical" and w != 2 * h:
+                    why = f"panorama is {w}x{h}, not 2:1 equirectangular"
+            except Exception as exc:
+                why = f"not a readable image ({exc})"
+        if why:
+            log.warning("skipping %s (%s): %s", rec.image_id, path, why)
+            skipped.append({"image_id": rec.image_id, "reason": why})
+            continue
+        kind: Literal["panorama", "photo"] = (
+            "panorama" if rec.camera_type == "spherical" else "photo"
+        )
+        date = (
+            (rec.captured_at.date().isoformat() if rec.captured_at else "")
+            + "|"
+            + (rec.sequence_id or "")
+        )
+        usable.append(_Image(rec, Path(path), _safe_id(rec.image_id, taken), kind, date))
+    return usable, skipped
+
+
+def default_origin(images: list[_Image], camera_height_m: float) -> EnuFrame:
+    """The mean GPS position, at road level below the panoramas' mean altitude."""
+    lat = float(np.mean([i.record.lat for i in images]))
+    lon = float(np.mean([i.record.lon for i in images]))
+    alts = [i.record.alt for i in images if i.record.alt is not None]
+    alt = (
+        float(np.mean(alts))
+        - (camera_height_m if any(i.kind == "panorama" for i in images) else 0.0)
+        if alts
+        else 0.0
+    )
+    return EnuFrame(lat, lon, alt)
+
+
+# --- views and features ------------------------------------------------------------------
+
+
+def _photo_intrinsics(rec: ImageryRecord, w: int, h: int) -> tuple[CameraIntrinsics, bool]:
+    """Provider intrinsics (known) or an EXIF/default prior (refined)."""
+    known = (
+        None not in (rec.fx, rec.fy, rec.cx, rec.cy)
+        and rec.extra.get("intrinsics_source") != "exif"
+    )
+    if rec.fx is not None:
+        fx = float(rec.fx)
+        fy = float(rec.fy if rec.fy is not None else fx)
+        cx = float(rec.cx) if rec.cx is not None else w / 2.0
+        cy = float(rec.cy) if rec.cy is not None else h / 2.0
+        return CameraIntrinsics(w, h, fx, fy, cx, cy), known
+    # Unknown: a 60-degree prior, refined by bundle adjustment.
+    return CameraIntrinsics.from_fov(w, h, 60.0), False
+
+
+def make_views(img: _Image, cfg: ReconstructionConfig, views_dir: Path | None) -> list[_View]:
+    """Cut (panorama) or take (photo) the views of one image, mask and extract features."""
+    rgb = load_rgb(img.path)
+    extractor = get_extractor(cfg.features)
+    out: list[_View] = []
+    rec = img.record
+    heading_known = rec.heading_deg is not None
+    if img.kind == "panorama":
+        views = cut_equirectangular(
+            rgb, cfg.cut, rec.heading_deg or 0.0, rec.pitch_deg or 0.0, rec.roll_deg or 0.0
+        )
+        for v in views:
+            name = view_name(v.index, img.group)
+            mask = geometric_mask(v.image, v.intrinsics, v.world_from_view, cfg.masks, v.valid)  # type: ignore[arg-type]
+            feats = extractor.extract(v.image, mask)  # type: ignore[arg-type]
+            if views_dir is not None:
+                p = views_dir / name
+                p.parent.mkdir(parents=True, exist_ok=True)
+                Image.fromarray(np.asarray(v.image)).save(p.with_suffix(".jpg"), quality=92)
+            out.append(
+                _View(
+                    name,
+                    img.group,
+                    v.intrinsics,
+                    v.world_from_view,
+                    v.index,
+                    feats,
+                    True,
+                    heading_known,
+                )
+            )
+    else:
+        h, w = rgb.shape[:2]
+        intr, known = _photo_intrinsics(rec, w, h)
+        wfv = None
+        if heading_known:
+            wfv = world_from_cam_rotation(
+                rec.heading_deg or 0.0, -(rec.pitch_deg or 0.0), rec.roll_deg or 0.0
+            )
+        mask = geometric_mask(rgb, intr, None, cfg.masks)
+        feats = extractor.extract(rgb, mask)
+        name = f"photo/{img.group}"
+        out.append(_View(name, img.group, intr, wfv, None, feats, known, heading_known))
+    return out
+
+
+def _view_geometry(v: _View, pos: FloatArray) -> ViewGeometry:
+    az = pitch = None
+    if v.world_from_view is not None and v.heading_known:
+        z = v.world_from_view[:, 2]
+        az = float(np.degrees(np.arctan2(z[0], z[1])) % 360.0)
+        pitch = float(np.degrees(np.arcsin(np.clip(z[2], -1, 1))))
+    return ViewGeometry(
+        name=v.name,
+        group=v.group,
+        position=(float(pos[0]), float(pos[1]), float(pos[2])),
+        azimuth_deg=az,
+        hfov_deg=v.intrinsics.hfov_deg,
+        vfov_deg=float(np.degrees(2 * np.arctan(v.intrinsics.height / (2 * v.intrinsics.fy)))),
+        pitch_deg=pitch or 0.0,
+    )
+
+
+# --- pycolmap ------------------------------------------------------------------------
+
+
+def _colmap_keypoints(f: Features) -> NDArray[np.float32]:
+    # COLMAP's keypoints use the same +0.5 pixel-centre convention as ours.
+    return np.ascontiguousarray(f.keypoints[:, :2], dtype=np.float32)
+
+
+def build_database(
+    db_path: Path,
+    views: list[_View],
+    matches: dict[tuple[str, str], NDArray[np.int64]],
+    cfg: ReconstructionConfig,
+) -> dict[str, int]:
+    """Write cameras (one per view), images, keypoints, raw matches and the rig config.
+
+    Returns image name -> database image id.
+    """
+    import pycolmap
+
+    ids: dict[str, int] = {}
+    # One camera per rig sensor (view index j, shared by all panoramas: apply_rig_config
+    # needs one camera per image prefix) and one per photo.
+    sensor_cams: dict[int, int] = {}
+    with pycolmap.Database.open(db_path) as db:
+        for v in views:
+            intr = v.intrinsics
+            if v.rig_index is not None and v.rig_index in sensor_cams:
+                cam_id = sensor_cams[v.rig_index]
+            else:
+                if v.intrinsics_known:
+                    cam = pycolmap.Camera.create_from_model_name(
+                        0, "PINHOLE", intr.fx, intr.width, intr.height
+                    )
+                    cam.params = [intr.fx, intr.fy, intr.cx, intr.cy]
+                else:
+                    cam = pycolmap.Camera.create_from_model_name(
+                        0, "SIMPLE_RADIAL", intr.fx, intr.width, intr.height
+                    )
+                    cam.params = [intr.fx, intr.cx, intr.cy, 0.0]
+                cam.has_prior_focal_length = True
+                cam_id = db.write_camera(cam)
+                if v.rig_index is not None:
+                    sensor_cams[v.rig_index] = cam_id
+            image = pycolmap.Image(name=v.name, camera_id=cam_id)
+            iid = db.write_image(image)
+            ids[v.name] = iid
+            db.write_keypoints(iid, _colmap_keypoints(v.features))
+        for (a, b), m in matches.items():
+            if len(m) >= cfg.min_matches:
+                db.write_matches(ids[a], ids[b], np.ascontiguousarray(m, dtype=np.uint32))
+        rig_configs = []
+        if cfg.use_rig and any(v.rig_index is not None for v in views):
+            rig_cams = []
+            for j in range(cfg.cut.num_views):
+                # cam_from_rig = view_j <- view_0 (the reference), a pure rotation.
+                R_rig_from_view = cfg.cut.rig_from_view(j)
+                rig_cams.append(
+                    pycolmap.RigConfigCamera(
+                        ref_sensor=j == 0,
+                        image_prefix=f"v{j:02d}/",
+                        cam_from_rig=None
+                        if j == 0
+                        else pycolmap.Rigid3d(pycolmap.Rotation3d(R_rig_from_view.T), np.zeros(3)),
+                    )
+                )
+            rig_configs.append(pycolmap.RigConfig(cameras=rig_cams))
+        pycolmap.apply_rig_config(rig_configs, db)
+    return ids
+
+
+def verify_and_map(
+    work: Path,
+    db_path: Path,
+    pairs: list[tuple[str, str]],
+    views: list[_View],
+    cfg: ReconstructionConfig,
+) -> Any:
+    """Geometric verification, then incremental mapping; returns the largest model or None."""
+    import pycolmap
+
+    pairs_path = work / "pairs.txt"
+    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    tv = pycolmap.TwoViewGeometryOptions()
+    tv.min_num_inliers = cfg.min_matches
+    tv.ransac.random_seed = cfg.seed
+    pycolmap.verify_matches(db_path, pairs_path, tv)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = cfg.num_threads
+    opts.random_seed = cfg.seed
+    opts.min_model_size = 3
+    opts.multiple_models = True
+    opts.max_runtime_seconds = int(cfg.max_mapping_seconds)
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_sensor_from_rig = False
+    opts.extract_colors = cfg.write_views
+    unknown = [v for v in views if not v.intrinsics_known]
+    opts.ba_refine_focal_length = bool(unknown)
+    opts.ba_refine_extra_params = bool(unknown)
+    opts.mapper.abs_pose_refine_focal_length = bool(unknown)
+    opts.mapper.abs_pose_refine_extra_params = bool(unknown)
+    if any(v.rig_index is None for v in views):
+        # Street photos are often taken driving forward: allow forward motion and small
+        # triangulation angles for the initial pair (COLMAP's defaults reject both).
+        opts.mapper.init_max_forward_motion = 0.995
+        opts.mapper.init_min_tri_angle = 4.0
+        opts.mapper.init_min_num_inliers = 50
+    with pycolmap.Database.open(db_path) as db:
+        _, inliers = db.read_two_view_geometry_num_inliers()
+    good = [n for n in inliers if n >= cfg.min_matches]
+    log.info(
+        "geometric verification: %d of %d pairs verified, mean %.0f inliers",
+        len(good),
+        len(pairs),
+        float(np.mean(good)) if good else 0.0,
+    )
+    if unknown:
+        with pycolmap.Database.open(db_path) as db:
+            known_ids = {
+                img.camera_id
+                for img in db.read_all_images()
+                if img.name in {v.name for v in views if v.intrinsics_known}
+            }
+        opts.constant_cameras = known_ids
+    out = work / "sparse"
+    out.mkdir()
+    image_dir = work / "views"
+    image_dir.mkdir(exist_ok=True)
+    recs = pycolmap.incremental_mapping(db_path, image_dir, out, opts)
+    if not recs:
+        return None
+    best = max(recs.values(), key=lambda r: r.num_reg_images())
+    log.info("mapping: %d model(s), largest %s", len(recs), best.summary().replace("\n", " "))
+    return best
+
+
+# --- registration ------------------------------------------------------------------
+
+
+def _group_centres(rec: Any, group_of: dict[str, str]) -> tuple[list[str], FloatArray, FloatArray]:
+    """Per registered group (panorama or photo): its centre (G, 3) and down direction (G, 3)
+    in the model, averaged over its registered views (a rig's views share the centre)."""
+    acc: dict[str, list[FloatArray]] = {}
+    down: dict[str, list[FloatArray]] = {}
+    for img in rec.images.values():
+        if not img.has_pose:
+            continue
+        g = group_of[img.name]
+        cfw = img.cam_from_world()
+        R = np.asarray(cfw.rotation.matrix())
+        acc.setdefault(g, []).append(np.asarray(img.projection_center()).ravel())
+        down.setdefault(g, []).append(R.T @ np.array([0.0, 1.0, 0.0]))
+    groups = sorted(acc)
+    c = np.array([np.mean(acc[g], axis=0) for g in groups]) if groups else np.zeros((0, 3))
+    d = np.array([np.mean(down[g], axis=0) for g in groups]) if groups else np.zeros((0, 3))
+    return groups, c, d
+
+
+def _sim3_to_pycolmap(sim: Sim3) -> Any:
+    import pycolmap
+
+    return pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t)
+
+
+def georegister_and_fit_plane(
+    rec: Any,
+    images: dict[str, _Image],
+    group_of: dict[str, str],
+    frame: EnuFrame,
+    cfg: ReconstructionConfig,
+) -> tuple[RegistrationResult, PlaneFit, dict[str, Any]]:
+    """Register ``rec`` to ENU in place (transform applied), then fit the road plane and use
+    the capture height as a second scale cue (panorama sites)."""
+    groups, c_model, down_model = _group_centres(rec, group_of)
+    gps = np.array(
+        [
+            frame.enu_from_wgs84(
+                images[g].record.lat, images[g].record.lon, images[g].record.alt or frame.alt_m
+            )[0]
+            for g in groups
+        ]
+    ).reshape(-1, 3)
+    is_pano = np.array([images[g].kind == "panorama" for g in groups], bool)
+    extra: dict[str, Any] = {}
+    if is_pano.any():
+        up_model = -np.mean(down_model[is_pano], axis=0)
+        up_source = "levelled panoramas"
+    else:
+        up_model = -np.mean(down_model, axis=0) if len(down_model) else np.array([0.0, -1.0, 0.0])
+        up_source = "upright photos (mean image-down axis)"
+    up_model = up_model / max(np.linalg.norm(up_model), 1e-12)
+    run_names = sorted({images[g].date for g in groups})
+    runs = np.array([run_names.index(images[g].date) for g in groups], np.int64)
+    reg = register_to_enu(c_model, gps, up_model, cfg.georegistration, up_source, runs)
+    if not reg.ok:
+        return reg, PlaneFit(False, "not registered"), extra
+    sim = reg.enu_from_model
+    pts_model = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    pts = sim.apply(pts_model) if len(pts_model) else pts_model
+    centres = sim.apply(c_model)
+    pano_centres = centres[is_pano] if is_pano.any() else centres
+    gcfg = (
+        cfg.ground
+        if not is_pano.any()
+        else dataclasses.replace(cfg.ground, camera_height_m=cfg.camera_height_m)
+    )
+    plane = fit_ground_plane(pts, pano_centres, gcfg)
+    extra["scale_gps"] = sim.scale
+    if plane.ok and is_pano.any() and cfg.use_height_scale:
+        # Second scale cue: the capture camera's known height above the road. Combine
+        # with the GPS scale by inverse variance (relative sigmas).
+        h = plane.camera_height_m
+        factor_h = cfg.camera_height_m / h
+        inl = np.array(reg.inliers)
+        spread = float(np.sqrt(np.mean(np.sum((gps[inl, :2] - gps[inl, :2].mean(0)) ** 2, axis=1))))
+        sig_gps = (
+            max(reg.rmse_horizontal_m, 0.05) / max(spread, 1e-6) / np.sqrt(max(1, len(inl) - 2))
+        )
+        sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
+        w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
+        factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
+        pivot = pano_centres.mean(axis=0)
+        sim = rescale_about(sim, factor, pivot)
+        extra.update(
+            {
+                "scale_height_factor": factor_h,
+                "scale_sigma_gps": sig_gps,
+                "scale_sigma_height": sig_h,
+                "scale_factor_applied": factor,
+            }
+        )
+        reg.enu_from_model = sim
+        pts = sim.apply(pts_model)
+        centres = sim.apply(c_model)
+        pano_centres = centres[is_pano]
+        plane = fit_ground_plane(pts, pano_centres, gcfg)
+    rec.transform(_sim3_to_pycolmap(sim))
+    extra["centre_error_vs_gps_m"] = {
+        g: float(np.linalg.norm(centres[i] - gps[i])) for i, g in enumerate(groups)
+    }
+    return reg, plane, extra
+
+
+# --- the stage ----------------------------------------------------------------------
+
+
+def site_cache_key(
+    images: list[tuple[ImageryRecord, Path]], cfg: ReconstructionConfig, origin: EnuFrame | None
+) -> str:
+    """Content hash of the imagery ids (provider, id, capture time) + config + origin."""
+    ids = sorted(
+        f"{r.provider}:{r.image_id}:{r.captured_at.isoformat() if r.captured_at else ''}"
+        for r, _ in images
+    )
+    o = "" if origin is None else f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
+    return content_hash(f"v{SITE_VERSION}", "\n".join(ids), config_hash(cfg), o)
+
+
+def _write_rejected(
+    site_dir: Path, reason: str, stats: dict[str, Any], base: dict[str, Any]
+) -> SiteResult:
+    from tasks.site_model import write_site_atomically
+
+    log.warning("site %s rejected: %s", site_dir, reason)
+    doc = dict(base, status="rejected", reason=reason, stats=stats)
+    write_site_atomically(site_dir, doc, None)
+    return SiteResult("rejected", reason, site_dir, stats)
+
+
+def reconstruct_site(
+    images: list[tuple[ImageryRecord, Path]],
+    out_dir: Path,
+    cfg: ReconstructionConfig | None = None,
+    origin: EnuFrame | None = None,
+) -> SiteResult:
+    """Build the site model in ``out_dir`` (written atomically) from (record, local file) pairs.
+
+    Reuses an existing model whose cache key (imagery ids + config + origin) matches. Never
+    raises for the site's own failure: returns status ``rejected`` with the reason.
+    """
+    from tasks.site_model import ModelPayload, read_site_json, write_site_atomically
+
+    cfg = cfg or ReconstructionConfig()
+    out_dir = Path(out_dir)
+    key = site_cache_key(images, cfg, origin)
+    old = read_site_json(out_dir)
+    if old is not None and old.get("cache_key") == key:
+        log.info("site model %s is up to date (cache key %s)", out_dir, key)
+        return SiteResult(
+            old["status"], old.get("reason", ""), out_dir, old.get("stats", {}), cached=True
+        )
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    used_features = resolve_feature_config(cfg.features)
+    base: dict[str, Any] = {
+        "version": SITE_VERSION,
+        "cache_key": key,
+        "config": config_dict(cfg),
+        "config_hash": config_hash(cfg),
+        "feature_config": dataclasses.asdict(used_features),
+        "imagery": [
+            {
+                "provider": r.provider,
+                "image_id": r.image_id,
+                "captured_at": r.captured_at.isoformat() if r.captured_at else None,
+                "camera_type": r.camera_type,
+            }
+            for r, _ in images
+        ],
+    }
+    usable, skipped = _check_inputs(images)
+    stats: dict[str, Any] = {
+        "images_total": len(images),
+        "images_skipped": len(skipped),
+        "skipped": skipped,
+    }
+    n_pano = sum(i.kind == "panorama" for i in usable)
+    n_photo = len(usable) - n_pano
+    stats.update(
+        {"panoramas": n_pano, "photos": n_photo, "features": used_features.name, "rig": cfg.use_rig}
+    )
+    if n_pano < cfg.min_panoramas and (n_photo == 0 or len(usable) < cfg.min_images):
+        return _write_rejected(
+            out_dir,
+            f"too little imagery: {n_pano} usable panorama(s) and {n_photo} photo(s); need at least "
+            f"{cfg.min_panoramas} panoramas (or {cfg.min_images} images)",
+            stats,
+            base,
+        )
+    frame = origin or default_origin(usable, cfg.camera_height_m)
+    base["origin"] = {"lat": frame.lat_deg, "lon": frame.lon_deg, "alt": frame.alt_m}
+    by_group = {i.group: i for i in usable}
+    with tempfile.TemporaryDirectory(
+        prefix=".recon-", dir=out_dir.parent if out_dir.parent.exists() else None
+    ) as tmp:
+        work = Path(tmp)
+        views_dir = work / "views" if cfg.write_views else None
+        views: list[_View] = []
+        t = time.perf_counter()
+        for img in list(usable):
+            try:
+                views.extend(make_views(img, cfg, views_dir))
+            except ValueError as exc:
+                log.warning("skipping %s: %s", img.record.image_id, exc)
+                skipped.append({"image_id": img.record.image_id, "reason": str(exc)})
+                usable.remove(img)
+                del by_group[img.group]
+        stats["images_skipped"] = len(skipped)
+        timings["cut_mask_features_s"] = time.perf_counter() - t
+        n_pano = sum(i.kind == "panorama" for i in usable)
+        stats["panoramas"] = n_pano
+        if len(usable) < cfg.min_images or (n_pano < cfg.min_panoramas and n_pano == len(usable)):
+            return _write_rejected(
+                out_dir, f"too little decodable imagery: {len(usable)} image(s)", stats, base
+            )
+        # Retrieval and pairs.
+        t = time.perf_counter()
+        pos = {
+            g: frame.enu_from_wgs84(
+                i.record.lat,
+                i.record.lon,
+                i.record.alt if i.record.alt is not None else frame.alt_m,
+            )[0]
+            for g, i in by_group.items()
+        }
+        index = RetrievalIndex.build(
+            [v.name for v in views], [v.features.descriptors for v in views], cfg.retrieval
+        )
+        geoms = [_view_geometry(v, pos[v.group]) for v in views]
+        pair_report: PairReport = select_pairs(geoms, index, cfg.retrieval)
+        timings["retrieval_s"] = time.perf_counter() - t
+        # Matching.
+        t = time.perf_counter()
+        matcher = get_matcher(cfg.features)
+        by_name = {v.name: v for v in views}
+        matches = {
+            (a, b): matcher.match(by_name[a].features, by_name[b].features)
+            for a, b in pair_report.pairs
+        }
+        timings["matching_s"] = time.perf_counter() - t
+        stats["pairs"] = pair_report.summary()
+        stats["raw_matches_mean"] = (
+            float(np.mean([len(m) for m in matches.values()])) if matches else 0.0
+        )
+        # SfM.
+        t = time.perf_counter()
+        db_path = work / "database.db"
+        build_database(db_path, views, matches, cfg)
+        rec = verify_and_map(work, db_path, pair_report.pairs, views, cfg)
+        timings["mapping_s"] = time.perf_counter() - t
+        stats["views_total"] = len(views)
+        if rec is None:
+            stats["timings"] = timings
+            return _write_rejected(
+                out_dir, "mapping produced no model (too few verified matches)", stats, base
+            )
+        group_of = {v.name: v.group for v in views}
+        reg_names = {img.name for img in rec.images.values() if img.has_pose}
+        reg_groups = {group_of[n] for n in reg_names}
+        stats["views_registered"] = len(reg_names)
+        stats["images_registered"] = len(reg_groups)
+        stats["panoramas_registered"] = sum(by_group[g].kind == "panorama" for g in reg_groups)
+        stats["registered_fraction"] = len(reg_names) / max(1, len(views))
+        # Dynamic objects: consistency across panoramas and capture dates.
+        cons: ConsistencyReport | None = None
+        if cfg.consistency_filter:
+            cons = filter_inconsistent_points(
+                rec, group_of, {g: i.date for g, i in by_group.items()}, cfg.masks
+            )
+            stats["consistency"] = cons.to_dict()
+        # Geo-registration and plane.
+        t = time.perf_counter()
+        reg, plane, extra = georegister_and_fit_plane(rec, by_group, group_of, frame, cfg)
+        timings["georegistration_plane_s"] = time.perf_counter() - t
+        stats["registration"] = reg.summary()
+        stats["registration"].update(
+            {k: v for k, v in extra.items() if k != "centre_error_vs_gps_m"}
+        )
+        stats["centre_error_vs_gps_m"] = extra.get("centre_error_vs_gps_m", {})
+        stats["points"] = rec.num_points3D()
+        stats["plane"] = plane.to_dict() if plane.ok else {"ok": False, "reason": plane.reason}
+        timings["total_s"] = time.perf_counter() - t0
+        stats["timings"] = timings
+        reasons = []
+        if stats["registered_fraction"] < cfg.min_registered_fraction:
+            reasons.append(
+                f"only {stats['views_registered']} of {len(views)} views registered "
+                f"(< {cfg.min_registered_fraction:.0%})"
+            )
+        if (
+            n_pano >= 1
+            and stats["panoramas_registered"] < min(cfg.min_panoramas, n_pano)
+            and n_photo == 0
+        ):
+            reasons.append(f"only {stats['panoramas_registered']} panorama(s) registered")
+        if not reg.ok:
+            reasons.append(f"geo-registration failed: {reg.reason}")
+        if reg.ok and not plane.ok:
+            reasons.append(f"road plane not found: {plane.reason}")
+        if reasons:
+            return _write_rejected(out_dir, "; ".join(reasons), stats, base)
+        doc = dict(
+            base,
+            status="ok",
+            reason="",
+            enu_from_model=reg.enu_from_model.to_dict(),
+            plane_enu={
+                "normal": [float(x) for x in plane.normal],
+                "d": float(plane.d),
+                "rmse_m": plane.rmse_m,
+                "inliers": plane.inliers,
+            },
+            stats=stats,
+            views={
+                v.name: {
+                    "image_id": by_group[v.group].record.image_id,
+                    "group": v.group,
+                    "kind": by_group[v.group].kind,
+                    "rig_index": v.rig_index,
+                    "captured_at": _iso(by_group[v.group].record),
+                    "intrinsics": v.intrinsics.to_dict(),
+                    "registered": v.name in reg_names,
+                }
+                for v in views
+            },
+            rig={
+                "num_views": cfg.cut.num_views,
+                "rig_from_view": [
+                    cfg.cut.rig_from_view(j).tolist() for j in range(cfg.cut.num_views)
+                ],
+            }
+            if n_pano
+            else None,
+        )
+        payload = ModelPayload(
+            reconstruction=rec,
+            features={v.name: v.features for v in views},
+            index=index,
+            database=db_path,
+            views_dir=views_dir,
+            pairs=pair_report.pairs,
+            removed_points=reg.enu_from_model.apply(cons.removed_xyz)
+            if cons is not None and len(cons.removed_xyz)
+            else None,
+        )
+        write_site_atomically(out_dir, doc, payload)
+        with contextlib.suppress(Exception):
+            shutil.rmtree(work / "sparse")
+    log.info(
+        "site %s: %s", out_dir, {k: stats[k] for k in ("views_registered", "views_total", "points")}
+    )
+    return SiteResult("ok", "", out_dir, stats)

@@ -1,0 +1,576 @@
+"""Procedural street sites: roads with markings, sidewalks, buildings, street furniture,
+parked and moving vehicles, pedestrians.
+
+Geometry is built in a site frame (roads along its x and y axes, the junction at the
+origin, z up, road surface at z = 0) and then rotated about the vertical by the site's
+yaw into ENU, so the road plane is ``z = 0`` in ENU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from tasks.geo import rot_z
+from tasks.simulate import textures as tx
+from tasks.simulate.config import SynthConfig
+from tasks.simulate.mesh import Mesh, Texture, box, box_faces, crown, quad
+
+F64 = NDArray[np.float64]
+
+KERB_M = 0.15
+
+
+@dataclass
+class Road:
+    """A road strip in the site frame: along ``axis`` ('x' or 'y'), |other| < width / 2,
+    from ``a0`` to ``a1`` along the axis."""
+
+    axis: str
+    width: float
+    a0: float
+    a1: float
+
+
+@dataclass
+class Site:
+    """A site's static content. ``enu_from_site`` is a rotation about z (3, 3)."""
+
+    site_id: str
+    kind: str
+    roads: list[Road]
+    half_extent: float
+    enu_from_site: F64
+    meshes: list[Mesh] = field(default_factory=list)
+    textures: list[Texture] = field(default_factory=list)
+    # Road-marking corner points (K, 3) ENU, all on the road plane z = 0.
+    marker_points: F64 = field(default_factory=lambda: np.zeros((0, 3)))
+    # Rectangles (site frame) where cars may drive: (road, lane centre offset, direction).
+    lanes: list[tuple[Road, float, int]] = field(default_factory=list)
+    sidewalk_boxes: list[tuple[float, float, float, float]] = field(default_factory=list)
+
+    def to_enu(self, p_in_site: F64) -> F64:
+        return np.asarray(p_in_site, float) @ self.enu_from_site.T
+
+    def add_texture(self, img: NDArray[np.uint8], texel_m: float) -> int:
+        self.textures.append(Texture(img, texel_m))
+        return len(self.textures) - 1
+
+    def add(self, mesh: Mesh) -> None:
+        self.meshes.append(mesh.transformed(self.enu_from_site, np.zeros(3)))
+
+
+def _roads_for(kind: str, wa: float, wb: float, E: float) -> list[Road]:
+    if kind == "straight":
+        return [Road("x", wa, -E, E)]
+    if kind == "t_junction":
+        return [Road("x", wa, -E, E), Road("y", wb, wa / 2, E)]
+    return [Road("x", wa, -E, E), Road("y", wb, -E, -wa / 2), Road("y", wb, wa / 2, E)]
+
+
+def _blocks_for(
+    kind: str, wa: float, wb: float, E: float
+) -> list[tuple[float, float, float, float, str]]:
+    """Sidewalk blocks (x0, x1, y0, y1, road-facing sides among 'SNEW')."""
+    ha, hb = wa / 2, wb / 2
+    if kind == "straight":
+        return [(-E, E, ha, E, "S"), (-E, E, -E, -ha, "N")]
+    if kind == "t_junction":
+        return [(-E, E, -E, -ha, "N"), (hb, E, ha, E, "SW"), (-E, -hb, ha, E, "SE")]
+    return [
+        (hb, E, ha, E, "SW"),
+        (-E, -hb, ha, E, "SE"),
+        (hb, E, -E, -ha, "NW"),
+        (-E, -hb, -E, -ha, "NE"),
+    ]
+
+
+def _rect(cx: float, cy: float, along: float, across: float, axis: str) -> F64:
+    """Rectangle corners (4, 2) centred at (cx, cy), ``along`` the road axis."""
+    if axis == "x":
+        hx, hy = along / 2, across / 2
+    else:
+        hx, hy = across / 2, along / 2
+    return np.array(
+        [[cx - hx, cy - hy], [cx + hx, cy - hy], [cx + hx, cy + hy], [cx - hx, cy + hy]]
+    )
+
+
+def _markings(
+    roads: list[Road], kind: str, wa: float, wb: float, rng: np.random.Generator
+) -> tuple[list[F64], list[F64], list[tuple[Road, float, int]]]:
+    """Marking polygons (site frame, (K, 2)), their measurable corner points, and lanes."""
+    polys: list[F64] = []
+    corners: list[F64] = []
+    lanes: list[tuple[Road, float, int]] = []
+    junction = kind != "straight"
+    for road in roads:
+        w = road.width
+        other = wb if road.axis == "x" else wa
+        n_lanes = max(2, int(round(w / 3.4)) // 2 * 2)
+        lane_w = (w - 1.0) / n_lanes
+        # Keep markings out of the junction box (|a| < other/2 + crossing + stop line).
+        zebra_len = rng.uniform(3.0, 4.5)
+        gap_to_zebra = 0.5
+        stop_gap = 1.0
+        clear = (other / 2 + gap_to_zebra + zebra_len + stop_gap + 0.5) if junction else 0.0
+
+        def seg_ranges(a0: float, a1: float, _clear: float = clear) -> list[tuple[float, float]]:
+            if not junction:
+                return [(a0, a1)]
+            out = []
+            if a0 < -_clear:
+                out.append((a0, min(a1, -_clear)))
+            if a1 > _clear:
+                out.append((max(a0, _clear), a1))
+            return out
+
+        def put(
+            cx_along: float,
+            off: float,
+            along: float,
+            across: float,
+            measurable: bool,
+            _road: Road = road,
+        ) -> None:
+            if _road.axis == "x":
+                r = _rect(cx_along, off, along, across, "x")
+            else:
+                r = _rect(off, cx_along, along, across, "y")
+            polys.append(r)
+            if measurable:
+                corners.extend(list(r))
+
+        for i in range(n_lanes):
+            off = -w / 2 + 0.5 + (i + 0.5) * lane_w
+            lanes.append(
+                (road, off, 1 if off < 0 else -1)
+                if road.axis == "x"
+                else (road, off, -1 if off < 0 else 1)
+            )
+        for a0, a1 in seg_ranges(road.a0, road.a1):
+            # Edge lines (solid, 0.15 m) 0.3 m from the kerb.
+            for s in (-1, 1):
+                put((a0 + a1) / 2, s * (w / 2 - 0.4), a1 - a0, 0.15, False)
+            # Centre line: double solid on wide roads, dashed otherwise.
+            if w >= 14:
+                for s in (-1, 1):
+                    put((a0 + a1) / 2, s * 0.15, a1 - a0, 0.12, False)
+            else:
+                dash, gap = 3.0, rng.uniform(4.0, 6.0)
+                a = a0 + rng.uniform(0, gap)
+                while a + dash < a1:
+                    put(a + dash / 2, 0.0, dash, 0.12, True)
+                    a += dash + gap
+            # Lane dividers between lanes of one direction: dashed.
+            for i in range(1, n_lanes):
+                off = -w / 2 + 0.5 + i * lane_w
+                if abs(off) < 0.3:
+                    continue
+                dash, gap = rng.choice([3.0, 4.5]), rng.uniform(5.0, 9.0)
+                a = a0 + rng.uniform(0, gap)
+                while a + dash < a1:
+                    put(a + dash / 2, off, dash, 0.12, True)
+                    a += dash + gap
+        if junction:
+            # Zebra crossing and stop line on each arm of this road next to the junction.
+            for s in (-1, 1):
+                arm_start = s * (other / 2 + gap_to_zebra)
+                if not (min(road.a0, road.a1) - 1 <= arm_start <= max(road.a0, road.a1) + 1):
+                    continue
+                za = arm_start + s * zebra_len / 2
+                stripe, sgap = 0.5, rng.uniform(0.45, 0.7)
+                x = -w / 2 + 0.6
+                while x + stripe < w / 2 - 0.6:
+                    put(za, x + stripe / 2, zebra_len, stripe, True)
+                    x += stripe + sgap
+                stop_a = arm_start + s * (zebra_len + stop_gap)
+                # Stop line across the incoming half (the lanes arriving at the junction).
+                sw = rng.uniform(0.3, 0.5)
+                half = -1 if (road.axis == "x") == (s < 0) else 1
+                put(stop_a, half * w / 4 - half * 0.1, sw, w / 2 - 0.5, True)
+                # Arrows (triangular heads) in the incoming lanes.
+                for i in range(n_lanes):
+                    off = -w / 2 + 0.5 + (i + 0.5) * lane_w
+                    if np.sign(off) != half:
+                        continue
+                    aa = stop_a + s * rng.uniform(4.0, 7.0)
+                    tip = aa - s * 1.2
+                    head = aa - s * 0.2
+                    pts = [
+                        (tip, off),
+                        (head, off - 0.45),
+                        (head, off - 0.12),
+                        (aa + s * 2.5, off - 0.12),
+                        (aa + s * 2.5, off + 0.12),
+                        (head, off + 0.12),
+                        (head, off + 0.45),
+                    ]
+                    arr = (
+                        np.array(pts) if road.axis == "x" else np.array([(p[1], p[0]) for p in pts])
+                    )
+                    polys.append(arr)
+                    corners.append(arr[0])
+    return polys, corners, lanes
+
+
+def _road_texture(
+    road: Road, polys: list[F64], texel: float, rng: np.random.Generator, tone: float
+) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
+    """Asphalt texture with painted markings for a road strip; returns (image, extent
+    (x0, x1, y0, y1) of the strip in the site frame). Image row 0 is at y1 (north)."""
+    if road.axis == "x":
+        x0, x1, y0, y1 = road.a0, road.a1, -road.width / 2, road.width / 2
+    else:
+        x0, x1, y0, y1 = -road.width / 2, road.width / 2, road.a0, road.a1
+    w = int(np.ceil((x1 - x0) / texel))
+    h = int(np.ceil((y1 - y0) / texel))
+    img = tx.asphalt((h, w), rng, tone)
+    paint = np.array(tx._color(rng, (225, 225, 215), 10), np.float64)
+    wear = tx.fbm((h, w), rng, cells=w / 150 + 2, octaves=5)
+    layer = np.zeros((h, w), np.uint8)
+    shift = 4
+    for p in polys:
+        px = np.stack([(p[:, 0] - x0) / texel, (y1 - p[:, 1]) / texel], axis=1)
+        if (
+            px[:, 0].max() < -2
+            or px[:, 0].min() > w + 2
+            or px[:, 1].max() < -2
+            or px[:, 1].min() > h + 2
+        ):
+            continue
+        # Texel (i, j) covers [i, i+1) in these units; cv2 addresses texel centres by
+        # integers, hence the -0.5.
+        pts = np.round((px - 0.5) * (1 << shift)).astype(np.int32)
+        cv2.fillPoly(layer, [pts], 255, cv2.LINE_AA, shift)
+    alpha = (layer.astype(np.float32) / 255.0) * np.clip(0.92 + 0.25 * wear, 0.5, 1.0)
+    out = (
+        img.astype(np.float32) * (1 - alpha[:, :, None])
+        + paint[None, None].astype(np.float32) * alpha[:, :, None]
+    )
+    return np.clip(out, 0, 255).astype(np.uint8), (x0, x1, y0, y1)
+
+
+def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generator) -> Site:
+    """Generate a site's static geometry and textures (ENU, road plane z = 0)."""
+    E = cfg.site_half_extent_m
+    wa = float(rng.uniform(*cfg.road_width_m))
+    wb = float(rng.uniform(*cfg.road_width_m))
+    yaw = float(rng.uniform(0, 360))
+    roads = _roads_for(kind, wa, wb, E)
+    site = Site(site_id, kind, roads, E, rot_z(np.radians(yaw)))
+    texel = cfg.texel_m
+    tone = float(rng.uniform(55, 85))
+    polys, corners, lanes = _markings(roads, kind, wa, wb, rng)
+    site.lanes = lanes
+    pts = np.array(corners) if corners else np.zeros((0, 2))
+    site.marker_points = site.to_enu(np.concatenate([pts, np.zeros((len(pts), 1))], axis=1))
+    # Road strips, each with its own asphalt and the markings painted in.
+    for road in roads:
+        img, (x0, x1, y0, y1) = _road_texture(road, polys, texel, rng, tone)
+        t = site.add_texture(img, texel)
+        site.add(
+            quad(
+                np.array([x0, y1, 0.0]),
+                np.array([x1, y1, 0.0]),
+                np.array([x1, y0, 0.0]),
+                np.array([x0, y0, 0.0]),
+                t,
+                "road",
+            )
+        )
+    # Far ground beyond the site, slightly below the road so it never fights with it.
+    far = 400.0
+    t = site.add_texture(tx.asphalt((512, 512), rng, tone * 0.9), 2 * far / 512)
+    site.add(
+        quad(
+            np.array([-far, far, -0.03]),
+            np.array([far, far, -0.03]),
+            np.array([far, -far, -0.03]),
+            np.array([-far, -far, -0.03]),
+            t,
+            "road",
+        )
+    )
+    # Sidewalk blocks with kerbs, then buildings set back from the kerb.
+    sw = float(rng.uniform(*cfg.sidewalk_width_m))
+    kerb_t = site.add_texture(tx.concrete((16, 512), rng, 150), 0.1)
+    for x0, x1, y0, y1, sides in _blocks_for(kind, wa, wb, E):
+        tex_img = tx.pavers((int((y1 - y0) / 0.03), int((x1 - x0) / 0.03)), rng, 0.03)
+        t = site.add_texture(tex_img, 0.03)
+        f = box_faces(x0, y0, 0.0, x1, y1, KERB_M)
+        site.add(quad(*f["top"], texture=t, kind="sidewalk"))
+        for face in ("south", "east", "north", "west"):
+            site.add(quad(*f[face], texture=kerb_t, kind="kerb"))
+        site.sidewalk_boxes.append((x0, x1, y0, y1))
+        _buildings(site, x0, x1, y0, y1, sides, sw, cfg, rng)
+        _furniture(site, x0, x1, y0, y1, sides, sw, rng)
+    _parked_cars(site, cfg, rng)
+    return site
+
+
+def _buildings(
+    site: Site,
+    x0: float,
+    x1: float,
+    y0: float,
+    y1: float,
+    sides: str,
+    sw: float,
+    cfg: SynthConfig,
+    rng: np.random.Generator,
+) -> None:
+    depth = float(rng.uniform(9, 14))
+    texel = cfg.texel_m
+    for side in sides:
+        # Row of buildings along this side: (along axis range, facade line, depth direction).
+        if side in "SN":
+            a_lo, a_hi = x0 + (sw if "W" in sides else 0), x1 - (sw if "E" in sides else 0)
+            line = y0 + sw if side == "S" else y1 - sw
+            inward = 1.0 if side == "S" else -1.0
+        else:
+            # Rows along E/W sides start beyond the S/N rows so they do not overlap.
+            a_lo = y0 + (sw + depth if "S" in sides else 0)
+            a_hi = y1 - (sw + depth if "N" in sides else 0)
+            line = x0 + sw if side == "W" else x1 - sw
+            inward = 1.0 if side == "W" else -1.0
+        a = a_lo
+        while a < a_hi - 3.0:
+            bw = min(float(rng.uniform(7, 20)), a_hi - a)
+            if a_hi - (a + bw) < 4:
+                bw = a_hi - a
+            bh = float(rng.uniform(*cfg.building_height_m))
+            d = depth * float(rng.uniform(0.8, 1.0))
+            if side in "SN":
+                bx0, bx1 = a, a + bw
+                by0, by1 = sorted((line, line + inward * d))
+                road_face = "south" if side == "S" else "north"
+            else:
+                by0, by1 = a, a + bw
+                bx0, bx1 = sorted((line, line + inward * d))
+                road_face = "west" if side == "W" else "east"
+            _building(site, bx0, by0, bx1, by1, bh, road_face, texel, rng)
+            a += bw + (float(rng.uniform(1.5, 3.5)) if rng.random() < 0.15 else 0.0)
+
+
+def _building(
+    site: Site,
+    x0: float,
+    y0: float,
+    x1: float,
+    y1: float,
+    h: float,
+    road_face: str,
+    texel: float,
+    rng: np.random.Generator,
+) -> None:
+    faces = box_faces(x0, y0, 0.0, x1, y1, h)
+    for name, corners in faces.items():
+        if name == "top":
+            t = site.add_texture(tx.roof((64, 64), rng), max(x1 - x0, y1 - y0) / 64)
+        else:
+            width = float(np.linalg.norm(corners[1] - corners[0]))
+            main = name == road_face
+            tt = texel if main else texel * 2.5
+            img = tx.facade(
+                width,
+                h,
+                rng,
+                texel_m=tt,
+                shops=main and rng.random() < 0.8,
+                detail=1.0 if main else 0.3,
+            )
+            t = site.add_texture(img, tt)
+        site.add(quad(*corners, texture=t, kind="building"))
+
+
+def _furniture(
+    site: Site,
+    x0: float,
+    x1: float,
+    y0: float,
+    y1: float,
+    sides: str,
+    sw: float,
+    rng: np.random.Generator,
+) -> None:
+    pole_t = site.add_texture(tx.painted_metal((32, 8), rng), 0.05)
+    for side in sides:
+        # Positions along the kerb of this side.
+        if side in "SN":
+            lo, hi = x0 + 1, x1 - 1
+            off = y0 + 0.6 if side == "S" else y1 - 0.6
+        else:
+            lo, hi = y0 + 1, y1 - 1
+            off = x0 + 0.6 if side == "W" else x1 - 0.6
+        a = lo + float(rng.uniform(0, 8))
+        while a < hi:
+            px, py = (a, off) if side in "SN" else (off, a)
+            r = rng.random()
+            if r < 0.35:  # street light
+                hgt = float(rng.uniform(6, 8))
+                site.add(
+                    box(px - 0.08, py - 0.08, KERB_M, px + 0.08, py + 0.08, hgt, pole_t, "pole")
+                )
+            elif r < 0.6 and sw >= 3.0:  # tree
+                bt = site.add_texture(tx.bark((32, 16), rng), 0.05)
+                th = float(rng.uniform(2.2, 3.2))
+                site.add(
+                    box(px - 0.15, py - 0.15, KERB_M, px + 0.15, py + 0.15, th + 1.0, bt, "tree")
+                )
+                ft = site.add_texture(tx.foliage((128, 256), rng), 0.04)
+                rad = float(rng.uniform(1.4, 2.4))
+                site.add(
+                    crown(
+                        np.array([px, py, th + rad * 0.8]),
+                        np.array([rad, rad, rad * 0.85]),
+                        ft,
+                        rng,
+                    )
+                )
+            elif r < 0.85:  # sign on a short pole
+                site.add(
+                    box(px - 0.04, py - 0.04, KERB_M, px + 0.04, py + 0.04, 2.6, pole_t, "pole")
+                )
+                st = site.add_texture(tx.sign_plate(rng), 0.7 / 96)
+                n = np.array([0, 1, 0]) if side in "SN" else np.array([1, 0, 0])
+                tdir = np.array([1, 0, 0]) if side in "SN" else np.array([0, 1, 0])
+                c = np.array([px, py, 2.6])
+                site.add(
+                    quad(
+                        c - 0.35 * tdir + [0, 0, 0.35] + 0.05 * n,
+                        c + 0.35 * tdir + [0, 0, 0.35] + 0.05 * n,
+                        c + 0.35 * tdir - [0, 0, 0.35] + 0.05 * n,
+                        c - 0.35 * tdir - [0, 0, 0.35] + 0.05 * n,
+                        st,
+                        "sign",
+                    )
+                )
+            else:  # bollards / bin
+                bt = site.add_texture(tx.painted_metal((16, 16), rng), 0.05)
+                site.add(box(px - 0.25, py - 0.25, KERB_M, px + 0.25, py + 0.25, 1.0, bt, "pole"))
+            a += float(rng.uniform(6, 16))
+
+
+def _car(
+    site_or_textures: Site,
+    cx: float,
+    cy: float,
+    heading_rad: float,
+    rng: np.random.Generator,
+    dynamic: bool,
+) -> list[Mesh]:
+    """A car (body + cabin) centred at (cx, cy) in the site frame, facing ``heading_rad``
+    (angle from +x). Returns site-frame meshes."""
+    body = tx.car_body(rng)
+    cabin = tx.car_cabin(rng, body)
+    tb = site_or_textures.add_texture(body, 0.03)
+    tc = site_or_textures.add_texture(cabin, 0.03)
+    L, W = float(rng.uniform(3.9, 4.8)), float(rng.uniform(1.7, 1.9))
+    hb = float(rng.uniform(0.9, 1.05))
+    hc = hb + float(rng.uniform(0.4, 0.55))
+    meshes = [
+        box(-L / 2, -W / 2, 0.05, L / 2, W / 2, hb, tb, "car", dynamic),
+        box(-L * 0.28, -W / 2 + 0.08, hb, L * 0.22, W / 2 - 0.08, hc, tc, "car", dynamic),
+    ]
+    R = rot_z(heading_rad)
+    return [m.transformed(R, np.array([cx, cy, 0.0])) for m in meshes]
+
+
+def _parked_cars(site: Site, cfg: SynthConfig, rng: np.random.Generator) -> None:
+    for road in site.roads:
+        if road.width < 10.0:
+            continue
+        for s in (-1, 1):
+            a = road.a0 + float(rng.uniform(2, 10))
+            while a < road.a1 - 3:
+                other = [r for r in site.roads if r is not road]
+                near_junction = (
+                    any(abs(a) < r.width / 2 + 9 for r in other) and site.kind != "straight"
+                )
+                if not near_junction and rng.random() < cfg.parked_car_prob:
+                    off = s * (road.width / 2 - 1.25)
+                    cx, cy = (a, off) if road.axis == "x" else (off, a)
+                    hd = 0.0 if road.axis == "x" else np.pi / 2
+                    for m in _car(site, cx, cy, hd, rng, dynamic=False):
+                        site.add(m)
+                a += float(rng.uniform(5.5, 9))
+
+
+@dataclass
+class DynamicSet:
+    """Moving objects of one capture: meshes (ENU) and extra textures appended to the site's."""
+
+    meshes: list[Mesh]
+    textures: list[Texture]
+
+
+class _TexSink:
+    def __init__(self, base: int) -> None:
+        self.base = base
+        self.textures: list[Texture] = []
+
+    def add_texture(self, img: NDArray[np.uint8], texel_m: float) -> int:
+        self.textures.append(Texture(img, texel_m))
+        return self.base + len(self.textures) - 1
+
+
+def dynamic_objects(
+    site: Site,
+    cfg: SynthConfig,
+    rng: np.random.Generator,
+    keep_clear: list[F64] | None = None,
+    scale: float = 1.0,
+) -> DynamicSet:
+    """Moving cars in lanes and pedestrians on sidewalks and crossings, new for each capture.
+
+    ``keep_clear``: ENU points (e.g. camera positions) no object may come within 3 m of.
+    """
+    sink = _TexSink(len(site.textures))
+    meshes: list[Mesh] = []
+    clear = [site.enu_from_site.T @ np.asarray(p, float) for p in (keep_clear or [])]
+
+    def free(x: float, y: float, r: float) -> bool:
+        return all(np.hypot(x - c[0], y - c[1]) > r for c in clear)
+
+    n_cars = int(round(rng.integers(cfg.n_moving_cars[0], cfg.n_moving_cars[1] + 1) * scale))
+    placed: list[tuple[float, float]] = []
+    for _ in range(n_cars * 4):
+        if len(placed) >= n_cars or not site.lanes:
+            break
+        road, off, direction = site.lanes[int(rng.integers(len(site.lanes)))]
+        a = float(rng.uniform(road.a0 + 3, road.a1 - 3))
+        cx, cy = (a, off) if road.axis == "x" else (off, a)
+        if not free(cx, cy, 4.0) or any(np.hypot(cx - p[0], cy - p[1]) < 6.0 for p in placed):
+            continue
+        hd = (0.0 if road.axis == "x" else np.pi / 2) + (0.0 if direction > 0 else np.pi)
+        hd += float(rng.normal(0, 0.03))
+        placed.append((cx, cy))
+        meshes += _car(sink, cx, cy, hd, rng, dynamic=True)  # type: ignore[arg-type]
+    n_ped = int(round(rng.integers(cfg.n_pedestrians[0], cfg.n_pedestrians[1] + 1) * scale))
+    for _ in range(n_ped):
+        if not site.sidewalk_boxes:
+            break
+        x0, x1, y0, y1 = site.sidewalk_boxes[int(rng.integers(len(site.sidewalk_boxes)))]
+        # Near the road-facing edge: within 4 m of the block's edge closest to the origin.
+        px = float(np.clip(rng.uniform(x0, x1), x0 + 0.5, x1 - 0.5))
+        py = float(np.clip(rng.uniform(y0, y1), y0 + 0.5, y1 - 0.5))
+        if abs(x0) < abs(x1):
+            px = x0 + float(rng.uniform(0.8, 2.2)) if rng.random() < 0.5 else px
+        if abs(y0) < abs(y1):
+            py = y0 + float(rng.uniform(0.8, 2.2)) if rng.random() < 0.5 else py
+        else:
+            py = y1 - float(rng.uniform(0.8, 2.2)) if rng.random() < 0.5 else py
+        if not free(px, py, 1.5):
+            continue
+        t = sink.add_texture(tx.clothing(rng), 0.02)
+        hgt = float(rng.uniform(1.55, 1.9))
+        m = box(-0.24, -0.16, KERB_M, 0.24, 0.16, KERB_M + hgt, t, "person", True)
+        meshes.append(
+            m.transformed(rot_z(float(rng.uniform(0, 2 * np.pi))), np.array([px, py, 0.0]))
+        )
+    enu = [m.transformed(site.enu_from_site, np.zeros(3)) for m in meshes]
+    return DynamicSet(enu, sink.textures)

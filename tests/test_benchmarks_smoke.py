@@ -1,0 +1,110 @@
+"""The speed benchmark's helpers, and an end-to-end smoke run on the tiny world (slow)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from benchmarks.colmap_peer import _umeyama
+from benchmarks.common import (
+    fmt,
+    load_note,
+    machine_info,
+    markdown_table,
+    write_json,
+    write_markdown,
+)
+
+
+def test_write_json_is_strict_and_atomic(tmp_path: Path) -> None:
+    p = write_json(tmp_path / "r" / "x.json", {"a": float("nan"), "b": np.float32(1.5),
+                                               "c": np.arange(3), "d": [math.inf, 2]})  # fmt: skip
+    text = p.read_text()
+    assert json.loads(text) == {"a": None, "b": 1.5, "c": [0, 1, 2], "d": [None, 2]}
+    assert "NaN" not in text and "Infinity" not in text
+    assert not list((tmp_path / "r").glob("*.tmp"))
+    m = write_markdown(tmp_path / "r" / "x.md", "# t")
+    assert m.read_text() == "# t\n"
+
+
+def test_markdown_table_and_cells() -> None:
+    t = markdown_table(["a", "b"], [[1.234, None], ["x", float("nan")]], digits=2)
+    assert t.splitlines() == ["| a | b |", "|---|---|", "| 1.23 | – |", "| x | – |"]
+    assert fmt(True) == "yes"
+    with pytest.raises(ValueError, match="one cell per header"):
+        markdown_table(["a"], [[1, 2]])
+
+
+def test_machine_info_and_load_note() -> None:
+    m = machine_info()
+    assert m["cpu_count"] >= 1 and m["pycolmap_version"]
+    assert "load average 3.0 before" in load_note([3.0, 1, 1], [2.0, 1, 1], 2)
+    assert load_note(None, None, 2) == "machine load unknown"
+
+
+def test_umeyama_recovers_a_similarity() -> None:
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(8, 3)) * 10
+    R = Rotation.from_euler("zyx", [30, 5, -3], degrees=True).as_matrix()
+    dst = 2.5 * src @ R.T + np.array([100.0, -20.0, 3.0])
+    s, R_est, t = _umeyama(src, dst)
+    assert s == pytest.approx(2.5, rel=1e-9)
+    np.testing.assert_allclose(R_est, R, atol=1e-9)
+    np.testing.assert_allclose(t, [100.0, -20.0, 3.0], atol=1e-7)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
+    from benchmarks import site_speed
+    from tests.synth_cache import synth_world
+
+    world = synth_world("tiny", 0)
+    out = tmp_path / "results"
+    argv = [
+        "--preset", "tiny", "--world", str(world), "--features", "sift",
+        "--recon-preset", "small", "--max-panoramas", "3", "--views", "8", "--view-px", "384",
+        "--max-keypoints", "1024", "--out", str(out), "--work", str(tmp_path / "work"),
+    ]  # fmt: skip
+    assert site_speed.main(argv) == 0
+    doc = json.loads((out / "site_speed.json").read_text())  # strict JSON
+    ours = doc["ours"]["sift"]
+    assert ours["features_used"] == "sift"
+    for stage in ("imagery", "cutting", "extraction", "retrieval", "matching", "mapping",
+                  "registration", "plane", "localization (all cameras)"):  # fmt: skip
+        assert ours["stages"][stage]["wall_s"] > 0, stage
+        assert ours["stages"][stage]["peak_rss_gib"] > 0.05, stage
+    assert ours["total_s"] >= sum(v["wall_s"] for v in ours["stages"].values()) * 0.95
+    assert 0 < ours["peak_rss_gib"] < 8
+    assert ours["pairs"]["pairs"] > 0 and ours["views_total"] == 3 * 8
+    assert len(ours["cameras"]) == doc["n_cameras"] == 2
+    assert ours["accuracy"]["num_cameras"] == 2
+    # The re-run hits the site-model cache: the reconstruction is a small fraction.
+    rr = doc["rerun"]
+    assert rr["cached"] is True
+    assert rr["reconstruct_fraction"] < 0.2
+    assert 0 < rr["fraction"] < 1
+    peer = doc["peer"]
+    assert peer["views_total"] == 3 * 12
+    for stage in ("cutting", "extraction", "matching", "mapping"):
+        assert peer["stages"][stage]["wall_s"] > 0, stage
+    assert "speedup_vs_peer" in doc["summary"]["sift"]
+    ps = doc["pair_selection"]["variants"]
+    assert ps["exhaustive"]["pairs"] == 3 * 2 // 2 * 8 * 8  # every cross-panorama pair
+    assert ps["geometry+retrieval"]["pairs"] <= ps["exhaustive"]["pairs"]
+    assert ps["retrieval only"]["pairs"] <= ps["geometry+retrieval"]["pairs"]
+    # Views and matches of the SIFT run were reused, not recomputed.
+    assert doc["pair_selection"]["views_reused"] is True
+    assert doc["pair_selection"]["matches_reused"] == ps["geometry+retrieval"]["pairs"]
+    assert ours["stages"]["model load"]["calls"] == 1
+    uc = doc["unit_costs"]["sift"]
+    assert uc["extract_s_per_view"] > 0 and uc["match_s_per_pair"] > 0 and uc["keypoints_mean"] > 0
+    assert "sift (from the sift run)" in doc["summary"]["projected"]
+    md = (out / "site_speed.md").read_text()
+    assert "## Seconds per stage" in md and "| **total** |" in md and "COLMAP peer" in md
+    assert "## Pair selection" in md and "## Re-run" in md

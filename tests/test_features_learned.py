@@ -1,0 +1,354 @@
+"""Learned features: ONNX export agrees with the packages' torch models, runs on real photos.
+
+torch is installed in the test environment (the Makefile installs the ``models`` extra and
+runs ``planetcal models build`` first). Where the models cache lacks the models, a
+session fixture builds them into build/test-cache/models.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tasks.features import models as models_mod
+from tasks.features.base import FeatureConfig, Features
+
+torch = pytest.importorskip("torch", reason="torch comes with the 'models' extra")
+
+ROOT = Path(__file__).resolve().parents[1]
+LUND = "opensfm-lund/images"
+
+
+@pytest.fixture(scope="session")
+def models_root() -> Path:
+    """A models folder with both sets built; PLANETCAL_MODELS points at it for the session."""
+    root = models_mod.models_dir()
+    if not all(models_mod.models_available(n, root) for n in models_mod.MODEL_SETS):
+        from tasks.features.export import build_models
+
+        root = ROOT / "build" / "test-cache" / "models"
+        if not all(models_mod.models_available(n, root) for n in models_mod.MODEL_SETS):
+            build_models(root)
+    old = os.environ.get(models_mod.ENV_MODELS)
+    os.environ[models_mod.ENV_MODELS] = str(root)
+    models_mod.clear_sessions()
+    yield root
+    if old is None:
+        os.environ.pop(models_mod.ENV_MODELS, None)
+    else:
+        os.environ[models_mod.ENV_MODELS] = old
+    models_mod.clear_sessions()
+
+
+def _rgb(shared_data: Path, name: str) -> np.ndarray:
+    bgr = cv2.imread(str(shared_data / LUND / name))
+    assert bgr is not None, f"missing test photo {name}"
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _nearest(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(b).query(a)
+    return dist, idx
+
+
+# ----------------------------------------------------------------------------- deform conv
+
+
+def _naive_deform_conv(x, offset, weight, bias, pad):
+    """torchvision's deform_conv2d by its definition, in float64 loops (reference)."""
+    b, c, h, w = x.shape
+    o, _, kh, kw = weight.shape
+    _, _, ho, wo = offset.shape
+
+    def sample(img, y, xx):
+        if y <= -1 or y >= h or xx <= -1 or xx >= w:
+            return np.zeros(img.shape[0])
+        y0, x0 = int(np.floor(y)), int(np.floor(xx))
+        out = np.zeros(img.shape[0])
+        for yy, wy in ((y0, 1 - (y - y0)), (y0 + 1, y - y0)):
+            for xc, wx in ((x0, 1 - (xx - x0)), (x0 + 1, xx - x0)):
+                if 0 <= yy < h and 0 <= xc < w:
+                    out += wy * wx * img[:, yy, xc]
+        return out
+
+    out = np.zeros((b, o, ho, wo))
+    for n in range(b):
+        for i in range(ho):
+            for j in range(wo):
+                cols = np.zeros((c, kh, kw))
+                for ki in range(kh):
+                    for kj in range(kw):
+                        t = ki * kw + kj
+                        dy = offset[n, 2 * t, i, j]
+                        dx = offset[n, 2 * t + 1, i, j]
+                        cols[:, ki, kj] = sample(x[n], i - pad + ki + dy, j - pad + kj + dx)
+                out[n, :, i, j] = np.tensordot(weight, cols, axes=([1, 2, 3], [0, 1, 2])) + bias
+    return out
+
+
+def test_deform_conv2d_matches_its_definition() -> None:
+    from tasks.features.export import deform_conv2d
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((1, 3, 7, 9))
+    # Large offsets push many taps outside the input, where corners read zeros.
+    offset = rng.standard_normal((1, 18, 7, 9)) * 3.0
+    weight = rng.standard_normal((4, 3, 3, 3))
+    bias = rng.standard_normal(4)
+    got = deform_conv2d(
+        torch.from_numpy(x).float(),
+        torch.from_numpy(offset).float(),
+        torch.from_numpy(weight).float(),
+        torch.from_numpy(bias).float(),
+        padding=(1, 1),
+    ).numpy()
+    want = _naive_deform_conv(x, offset, weight, bias, 1)
+    assert np.abs(got - want).max() < 1e-4 * max(1.0, np.abs(want).max())
+
+
+# ----------------------------------------------------------------------------- agreement
+
+
+def test_aliked_onnx_matches_torch(models_root: Path, shared_data: Path) -> None:
+    from tasks.features.export import load_aliked
+    from tasks.features.learned import AlikedExtractor
+
+    img = _rgb(shared_data, "03.jpg")
+    ex = AlikedExtractor(FeatureConfig(name="aliked", max_keypoints=1024, resize_max=512))
+    tensor, allowed, _ = ex.prepare(img, None)
+    kpts, scores, desc = ex.run(tensor, allowed, 1024)
+    with torch.no_grad():
+        ref = load_aliked(max_keypoints=1024)({"image": torch.from_numpy(tensor)})
+    rk = ref["keypoints"][0].numpy()
+    assert len(kpts) == len(rk) > 500
+    dist, idx = _nearest(kpts, rk)
+    assert dist.max() < 0.01
+    assert len(set(idx.tolist())) == len(idx)  # one-to-one
+    assert np.abs(scores - ref["keypoint_scores"][0].numpy()[idx]).max() < 1e-3
+    assert np.abs(desc - ref["descriptors"][0].numpy()[idx]).max() < 1e-3
+
+
+def test_xfeat_onnx_matches_torch(models_root: Path, shared_data: Path) -> None:
+    from tasks.features.export import load_xfeat
+    from tasks.features.learned import XFeatExtractor
+
+    img = _rgb(shared_data, "03.jpg")
+    ex = XFeatExtractor(FeatureConfig(name="xfeat", max_keypoints=1024, resize_max=512))
+    tensor, allowed, _ = ex.prepare(img, None)
+    kpts, scores, desc = ex.run(tensor, allowed, 1024)
+    keep = scores > 0
+    kpts, scores, desc = kpts[keep], scores[keep], desc[keep]
+    ref = load_xfeat(top_k=1024).detectAndCompute(torch.from_numpy(tensor), top_k=1024)[0]
+    rk = ref["keypoints"].numpy()
+    assert len(kpts) == len(rk) > 500
+    dist, idx = _nearest(kpts, rk)
+    assert dist.max() < 0.01
+    assert len(set(idx.tolist())) == len(idx)
+    assert np.abs(scores - ref["scores"].numpy()[idx]).max() < 1e-3
+    assert np.abs(desc - ref["descriptors"].numpy()[idx]).max() < 1e-3
+
+
+def _torch_matches(kind: str, f0: Features, f1: Features, adaptive: bool) -> set:
+    from tasks.features.export import load_lighterglue, load_lightglue
+
+    def data(f: Features) -> dict:
+        return {
+            "keypoints": torch.from_numpy(f.keypoints)[None],
+            "descriptors": torch.from_numpy(f.descriptors)[None],
+            "image_size": torch.tensor([f.image_size], dtype=torch.float32),
+        }
+
+    with torch.no_grad():
+        if kind == "aliked":
+            net = load_lightglue(filter_threshold=0.1, adaptive=adaptive)
+        else:
+            net = load_lighterglue(adaptive=adaptive).net
+        out = net({"image0": data(f0), "image1": data(f1)})
+    return set(map(tuple, out["matches"][0].numpy().tolist()))
+
+
+@pytest.mark.parametrize("kind", ["aliked", "xfeat"])
+def test_matcher_onnx_matches_torch(kind: str, models_root: Path, shared_data: Path) -> None:
+    """Same matches as the packages' torch matchers: adaptive (their defaults) and full."""
+    from tasks.features import learned
+
+    cfg = FeatureConfig(name=kind, max_keypoints=512, resize_max=512, match_threshold=0.1)
+    if kind == "aliked":
+        ex, cls = learned.AlikedExtractor(cfg), learned.LightGlueMatcher
+    else:
+        ex, cls = learned.XFeatExtractor(cfg), learned.LighterGlueMatcher
+    f0 = ex.extract(_rgb(shared_data, "01.jpg"))
+    f1 = ex.extract(_rgb(shared_data, "02.jpg"))
+    for adaptive in (True, False):
+        got = cls(cfg, adaptive=adaptive).match(f0, f1)
+        assert got.dtype == np.int64 and got.shape[1] == 2
+        assert len(got) > 80
+        assert set(map(tuple, got.tolist())) == _torch_matches(kind, f0, f1, adaptive)
+
+
+# ----------------------------------------------------------------------------- real photos
+
+
+@pytest.mark.parametrize(
+    ("kind", "min_matches", "min_inlier_ratio"), [("aliked", 250, 0.65), ("xfeat", 150, 0.3)]
+)
+def test_lund_pair_matches_fit_a_fundamental_matrix(
+    kind: str, min_matches: int, min_inlier_ratio: float, models_root: Path, shared_data: Path
+) -> None:
+    from tasks.features import learned
+
+    cfg = FeatureConfig(name=kind, max_keypoints=1024, resize_max=640)
+    if kind == "aliked":
+        ex, matcher = learned.AlikedExtractor(cfg), learned.LightGlueMatcher(cfg)
+    else:
+        ex, matcher = learned.XFeatExtractor(cfg), learned.LighterGlueMatcher(cfg)
+    img0, img1 = _rgb(shared_data, "05.jpg"), _rgb(shared_data, "06.jpg")
+    f0, f1 = ex.extract(img0), ex.extract(img1)
+    for f, img in ((f0, img0), (f1, img1)):
+        h, w = img.shape[:2]
+        assert f.image_size == (w, h)
+        assert len(f) <= cfg.max_keypoints
+        assert f.keypoints.dtype == np.float32 and f.descriptors.dtype == np.float32
+        assert np.all((f.keypoints >= 0) & (f.keypoints <= [w, h]))
+        assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-3)
+        assert np.all(np.diff(f.scores) <= 0)  # best first
+    m = matcher.match(f0, f1)
+    assert len(m) >= min_matches
+    assert len(set(m[:, 0].tolist())) == len(m) and len(set(m[:, 1].tolist())) == len(m)
+    p0 = f0.keypoints[m[:, 0]].astype(np.float64)
+    p1 = f1.keypoints[m[:, 1]].astype(np.float64)
+    _, inliers = cv2.findFundamentalMat(p0, p1, cv2.FM_RANSAC, 1.5, 0.999)
+    assert inliers is not None
+    assert inliers.mean() >= min_inlier_ratio
+
+
+def test_keypoints_use_pixel_centre_convention(models_root: Path, shared_data: Path) -> None:
+    """A 2x nearest upscale, resized back by the extractor, gives keypoints at exactly 2x."""
+    from tasks.features.learned import AlikedExtractor
+
+    small = cv2.resize(_rgb(shared_data, "07.jpg"), (512, 384), interpolation=cv2.INTER_AREA)
+    big = np.repeat(np.repeat(small, 2, axis=0), 2, axis=1)
+    ex = AlikedExtractor(FeatureConfig(name="aliked", max_keypoints=300, resize_max=512))
+    fs, fb = ex.extract(small), ex.extract(big)
+    assert fb.image_size == (1024, 768)
+    assert len(fs) == len(fb) > 100
+    # +0.5 centres: u_big = 2 * u_small (a corner convention would be off by 0.5 px).
+    dist, _ = _nearest(fb.keypoints, 2.0 * fs.keypoints)
+    assert np.median(dist) < 1e-3
+
+
+def test_mask_keeps_keypoints_where_allowed(models_root: Path, shared_data: Path) -> None:
+    from tasks.features.learned import XFeatExtractor
+
+    img = _rgb(shared_data, "04.jpg")
+    h, w = img.shape[:2]
+    mask = np.zeros((h, w), bool)
+    mask[:, w // 2 :] = True
+    ex = XFeatExtractor(FeatureConfig(name="xfeat", max_keypoints=500, resize_max=512))
+    f = ex.extract(img, mask)
+    assert len(f) == 500  # the budget is spent inside the mask
+    assert np.all(f.keypoints[:, 0] >= w // 2)
+    empty = ex.extract(img, np.zeros((h, w), bool))
+    assert len(empty) == 0 and empty.descriptors.shape == (0, 64)
+
+
+def test_bad_inputs_name_the_problem(models_root: Path) -> None:
+    from tasks.features.learned import AlikedExtractor, LightGlueMatcher
+
+    ex = AlikedExtractor(FeatureConfig(name="aliked", resize_max=256))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        ex.extract(np.zeros((64, 64, 4), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        ex.extract(np.zeros((64, 64, 3), np.float32))
+    with pytest.raises(ValueError, match="mask shape"):
+        ex.extract(np.zeros((64, 64, 3), np.uint8), np.ones((32, 32), bool))
+    matcher = LightGlueMatcher(FeatureConfig(name="aliked"))
+    f64 = Features(
+        np.zeros((3, 2), np.float32), np.zeros((3, 64), np.float32), np.zeros(3, np.float32), (9, 9)
+    )
+    with pytest.raises(ValueError, match="expected"):
+        matcher.match(f64, f64)
+    none = Features(
+        np.zeros((0, 2), np.float32),
+        np.zeros((0, 128), np.float32),
+        np.zeros(0, np.float32),
+        (9, 9),
+    )
+    assert matcher.match(none, none).shape == (0, 2)
+
+
+# ----------------------------------------------------------------------------- cache, CLI
+
+
+def test_verify_detects_a_corrupted_file(models_root: Path, tmp_path: Path) -> None:
+    from flows.cli import app
+
+    for item in models_root.iterdir():
+        if item.name == "xfeat.onnx" or item.name == models_mod.MANIFEST_NAME:
+            shutil.copyfile(item, tmp_path / item.name)
+        else:
+            (tmp_path / item.name).symlink_to(item)
+    runner = CliRunner()
+    ok = runner.invoke(app, ["models", "verify", "--out", str(tmp_path)])
+    assert ok.exit_code == 0, ok.output
+    assert models_mod.models_available("xfeat", tmp_path)
+
+    data = bytearray((tmp_path / "xfeat.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size: only the sha256 can tell
+    (tmp_path / "xfeat.onnx").write_bytes(bytes(data))
+    bad = runner.invoke(app, ["models", "verify", "--out", str(tmp_path), "--no-load"])
+    assert bad.exit_code == 1
+    assert "xfeat" in bad.output and "sha256" in bad.output
+
+    (tmp_path / "xfeat.onnx").unlink()
+    assert not models_mod.models_available("xfeat", tmp_path)
+    assert models_mod.models_available("aliked", tmp_path)
+    missing = runner.invoke(app, ["models", "verify", "--out", str(tmp_path), "--no-load"])
+    assert missing.exit_code == 1 and "missing" in missing.output
+
+
+def test_models_available_and_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(models_mod.ENV_MODELS, str(tmp_path / "none"))
+    assert models_mod.models_dir() == tmp_path / "none"
+    assert not models_mod.models_available("aliked")
+    assert not models_mod.models_available("sift")
+    assert models_mod.verify_models() != []
+    monkeypatch.delenv(models_mod.ENV_MODELS)
+    assert models_mod.models_dir() == Path.home() / ".cache" / "planetcal" / "models"
+    monkeypatch.setenv(models_mod.ENV_THREADS, "0")
+    with pytest.raises(ValueError, match=models_mod.ENV_THREADS):
+        models_mod.ort_threads()
+
+
+def test_models_cli_help() -> None:
+    from flows.cli import app
+
+    runner = CliRunner()
+    for args in (
+        ["models", "--help"],
+        ["models", "build", "--help"],
+        ["models", "verify", "--help"],
+    ):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+    bad = runner.invoke(app, ["models", "build", "--only", "superpoint"])
+    assert bad.exit_code == 2
+
+
+def test_run_time_imports_no_torch() -> None:
+    code = (
+        "import sys, tasks.features.learned, tasks.features.models, flows.cli_models; "
+        "sys.exit(1 if 'torch' in sys.modules else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True)
+    assert result.returncode == 0, result.stderr.decode()

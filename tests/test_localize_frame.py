@@ -1,0 +1,362 @@
+"""Localizing rendered frames in a site model with exact geometry, and the quality gates.
+
+The site here is a street of textured planes (facades, a far wall, an asphalt road with
+lane markings) rendered by ray casting; its model holds the real SIFT features of 24
+pinhole views and, for every keypoint, the exact 3D point its ray hits. That isolates
+localization from reconstruction error: what the tests measure is this module's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cache
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from tasks.camera import CameraIntrinsics
+from tasks.features import get_extractor
+from tasks.features.base import FeatureConfig, Features
+from tasks.gates import GateConfig, apply_gates
+from tasks.geo import EnuFrame, world_from_cam_rotation
+from tasks.localize import LocalizationConfig, localize_frame
+from tasks.retrieval import RetrievalConfig, RetrievalIndex
+
+FCFG = FeatureConfig(name="sift", max_keypoints=4000, resize_max=1600)
+ORIGIN = EnuFrame(40.4433, -79.9436, 260.0)
+SKY = np.array([170, 200, 235], np.float32)
+
+
+@dataclass
+class Plane:
+    origin: np.ndarray  # (3,) ENU m
+    a: np.ndarray  # (3,) unit, texture column direction
+    b: np.ndarray  # (3,) unit, texture row direction
+    size: tuple[float, float]  # metres along a, b
+    texel_m: float
+    texture: np.ndarray = field(repr=False)  # (H, W, 3) uint8
+
+
+def _blobs(rng, h, w, n, rmin, rmax):
+    img = np.zeros((h, w), np.float32)
+    for _ in range(n):
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        r = int(rng.integers(rmin, rmax))
+        if rng.random() < 0.5:
+            cv2.circle(img, c, r, float(rng.uniform(-1, 1)), -1)
+        else:
+            cv2.rectangle(
+                img,
+                c,
+                (c[0] + r, c[1] + int(r * rng.uniform(0.5, 2))),
+                float(rng.uniform(-1, 1)),
+                -1,
+            )
+    return img
+
+
+def facade_texture(rng, h, w):
+    low = cv2.resize(
+        rng.normal(0, 1, (max(2, h // 64), max(2, w // 64))).astype(np.float32), (w, h)
+    )
+    g = 0.5 * low + _blobs(rng, h, w, (h * w) // 900, 4, 40)
+    g = cv2.GaussianBlur(g, (0, 0), 1.2)
+    g = (g - g.min()) / (np.ptp(g) + 1e-9)
+    tint = rng.uniform(0.6, 1.0, 3)
+    return np.clip(40 + 200 * g[..., None] * tint, 0, 255).astype(np.uint8)
+
+
+def road_texture(rng, h, w, texel_m):
+    # Asphalt: fine grain that aliases differently in every view (nothing to match) plus
+    # dashed lane lines (repetitive): a frame of road alone has little to localize on.
+    g = 95 + rng.normal(0, 6, (h, w)).astype(np.float32)
+    img = np.repeat(g[..., None], 3, axis=2)
+    for x_m in (-5.0, 0.0, 5.0):
+        col = int((x_m + 15.0) / texel_m)
+        for y0 in np.arange(0, h * texel_m, 6.0):
+            r0, r1 = int(y0 / texel_m), int((y0 + 3.0) / texel_m)
+            img[r0:r1, col - 4 : col + 4] = 235
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@cache
+def street(seed: int) -> tuple[Plane, ...]:
+    rng = np.random.default_rng(seed)
+    ex, ey, ez = np.eye(3)
+    planes = [
+        Plane(np.array([-15.0, -10.0, 0.0]), ex, ey, (30.0, 75.0), 0.02, np.zeros(0)),
+        Plane(np.array([-10.0, -10.0, 12.0]), ey, -ez, (75.0, 12.0), 0.02, np.zeros(0)),
+        Plane(np.array([10.0, 65.0, 12.0]), -ey, -ez, (75.0, 12.0), 0.02, np.zeros(0)),
+        Plane(np.array([-15.0, 65.0, 16.0]), ex, -ez, (30.0, 16.0), 0.02, np.zeros(0)),
+        Plane(np.array([10.0, -10.0, 16.0]), -ex, -ez, (20.0, 16.0), 0.02, np.zeros(0)),
+    ]
+    out = []
+    for i, p in enumerate(planes):
+        h, w = int(p.size[1] / p.texel_m), int(p.size[0] / p.texel_m)
+        tex = road_texture(rng, h, w, p.texel_m) if i == 0 else facade_texture(rng, h, w)
+        out.append(Plane(p.origin, p.a, p.b, p.size, p.texel_m, tex))
+    return tuple(out)
+
+
+def cast(planes, centre, dirs):
+    """Nearest hit of rays (N, 3) from ``centre``: points (N, 3), plane index (-1 none), uv."""
+    n = len(dirs)
+    best = np.full(n, np.inf)
+    idx = np.full(n, -1)
+    uv = np.zeros((n, 2), np.float32)
+    for k, p in enumerate(planes):
+        nrm = np.cross(p.a, p.b)
+        den = dirs @ nrm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = ((p.origin - centre) @ nrm) / den
+        hit = centre + lam[:, None] * dirs
+        u = (hit - p.origin) @ p.a
+        v = (hit - p.origin) @ p.b
+        ok = (
+            np.isfinite(lam)
+            & (lam > 0.05)
+            & (u >= 0)
+            & (u < p.size[0])
+            & (v >= 0)
+            & (v < p.size[1])
+        )
+        ok &= lam < best
+        best[ok] = lam[ok]
+        idx[ok] = k
+        uv[ok] = np.c_[u[ok], v[ok]] / p.texel_m
+    pts = centre + np.where(np.isfinite(best), best, 0.0)[:, None] * dirs
+    return pts, idx, uv
+
+
+def _sample(texture, uv):
+    """Bilinear samples (N, 3) of a texture at texel coordinates uv (N, 2)."""
+    n = len(uv)
+    rows = -(-n // 1024)
+    pad = np.zeros((rows * 1024, 2), np.float32)
+    pad[:n] = uv
+    mx = pad[:, 0].reshape(rows, 1024) - 0.5
+    my = pad[:, 1].reshape(rows, 1024) - 0.5
+    out = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return out.reshape(-1, 3)[:n]
+
+
+def render(planes, cam: CameraIntrinsics, R_cam_from_enu, centre):
+    """(H, W, 3) uint8 RGB image of the street through ``cam`` (distortion included)."""
+    jj, ii = np.mgrid[0 : cam.height, 0 : cam.width]
+    px = np.c_[ii.ravel() + 0.5, jj.ravel() + 0.5]
+    rays = cam.ray_from_pixel(px) @ R_cam_from_enu  # ENU directions
+    good = np.isfinite(rays).all(axis=1)
+    rays[~good] = [0, 0, 1.0]
+    _, idx, uv = cast(planes, centre, rays)
+    idx[~good] = -1
+    img = np.broadcast_to(SKY, (len(px), 3)).copy()
+    for k, p in enumerate(planes):
+        m = idx == k
+        if m.any():
+            img[m] = _sample(p.texture, uv[m])
+    return img.reshape(cam.height, cam.width, 3).astype(np.uint8)
+
+
+class PlanarSite:
+    """A site model of the street: views with features and exact 3D points (ENU)."""
+
+    status = "ok"
+    reason = ""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.planes = street(seed)
+        self.frame = ORIGIN
+        self.plane = (np.array([0.0, 0.0, 1.0]), 0.0)
+        self.feature_config = FCFG
+        self.reconstruction = pycolmap.Reconstruction()
+        self._features: dict[str, Features] = {}
+        ext = get_extractor(FCFG)
+        vcam = CameraIntrinsics.from_fov(640, 480, 90.0)
+        cam = pycolmap.Camera(model="PINHOLE", width=640, height=480,
+                              params=[vcam.fx, vcam.fy, vcam.cx, vcam.cy], camera_id=1)  # fmt: skip
+        self.reconstruction.add_camera_with_trivial_rig(cam)
+        image_id = 1
+        for y in (0.0, 15.0, 30.0):
+            for yaw in range(0, 360, 45):
+                centre = np.array([2.0 if y % 30 else -2.0, y, 2.5])
+                R = world_from_cam_rotation(float(yaw), 5.0, 0.0).T
+                img = render(self.planes, vcam, R, centre)
+                f = ext.extract(img)
+                name = f"v{y:02.0f}_{yaw:03d}.jpg"
+                rays = vcam.ray_from_pixel(f.keypoints) @ R
+                pts, idx, _ = cast(self.planes, centre, rays)
+                image = pycolmap.Image(name=name, keypoints=f.keypoints.astype(np.float64),
+                                       camera_id=1, image_id=image_id)  # fmt: skip
+                self.reconstruction.add_image_with_trivial_frame(
+                    image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
+                )
+                for k in np.flatnonzero(idx >= 0):
+                    track = pycolmap.Track()
+                    track.add_element(image_id, int(k))
+                    pid = self.reconstruction.add_point3D(pts[k], track)
+                    self.reconstruction.image(image_id).set_point3D_for_point2D(int(k), pid)
+                self._features[name] = f
+                image_id += 1
+        names = list(self._features)
+        self.index = RetrievalIndex.build(
+            names, [self._features[n].descriptors for n in names], RetrievalConfig(vocab_size=32)
+        )
+
+    def features(self, image_name: str) -> Features:
+        return self._features[image_name]
+
+    def retrieve(self, features: Features, k: int) -> list[str]:
+        return self.index.query(features.descriptors, k)
+
+
+TRAFFIC_CAM = CameraIntrinsics(960, 540, 640.0, 642.0, 492.0, 264.0, -0.22, 0.06, 0.0008, -0.0006)
+CAM_CENTRE = np.array([1.5, -4.0, 7.0])
+R_TRUE = world_from_cam_rotation(8.0, 14.0, 1.0).T
+
+
+@pytest.fixture(scope="module")
+def site() -> PlanarSite:
+    return PlanarSite(0)
+
+
+@pytest.fixture(scope="module")
+def frame_image() -> np.ndarray:
+    return render(street(0), TRAFFIC_CAM, R_TRUE, CAM_CENTRE)
+
+
+def test_localizes_rendered_frame(site, frame_image):
+    res = localize_frame(frame_image, site, LocalizationConfig(), prior_latlon=None)
+    assert res.ok, res.reason
+    cam = res.intrinsics
+    assert cam is not None
+    for k in ("fx", "fy"):
+        assert abs(getattr(cam, k) - getattr(TRAFFIC_CAM, k)) / getattr(TRAFFIC_CAM, k) < 0.01
+    assert abs(cam.cx - TRAFFIC_CAM.cx) < 0.01 * TRAFFIC_CAM.cx
+    assert abs(cam.cy - TRAFFIC_CAM.cy) < 0.01 * TRAFFIC_CAM.cy
+    assert abs(cam.k1 - TRAFFIC_CAM.k1) < 0.02
+    assert np.linalg.norm(res.center_in_enu - CAM_CENTRE) < 0.1
+    assert res.matched_views >= 2 and res.num_inliers >= 100
+    status, reasons = apply_gates(res, site, GateConfig())
+    assert status == "accepted", reasons
+    lat, lon, _ = ORIGIN.wgs84_from_enu(CAM_CENTRE)[0]
+    res.prior_latlon = (lat, lon)
+    assert apply_gates(res, site)[0] == "accepted"
+    # The same result, with a catalog location 200 m away, is outside the search radius.
+    far = ORIGIN.wgs84_from_enu([200.0, 0.0, 0.0])[0]
+    res.prior_latlon = (far[0], far[1])
+    status, reasons = apply_gates(res, site)
+    assert status == "rejected" and any(r.startswith("position:") for r in reasons)
+
+
+def _gate(site, image):
+    res = localize_frame(image, site, LocalizationConfig())
+    return res, apply_gates(res, site, GateConfig())
+
+
+def test_gates_reject_sky_only_frame(site):
+    sky = render(street(0), TRAFFIC_CAM, world_from_cam_rotation(8.0, -80.0, 0.0).T, CAM_CENTRE)
+    res, (status, reasons) = _gate(site, sky)
+    assert status == "rejected"
+    assert "keypoints: 0 < 100" in reasons, reasons
+    assert not res.ok and res.intrinsics is None
+
+
+def test_gates_reject_road_only_frame(site):
+    road = render(street(0), TRAFFIC_CAM, world_from_cam_rotation(8.0, 89.0, 0.0).T,
+                  np.array([0.0, 20.0, 6.0]))  # fmt: skip
+    res, (status, reasons) = _gate(site, road)
+    assert status == "rejected", res.summary()
+    # Asphalt and repeated lane marks: too little matches the model.
+    assert any(r.startswith("inliers: ") for r in reasons), reasons
+    assert any(r.startswith("matched_views: ") for r in reasons), reasons
+
+
+def test_gates_reject_heavily_blurred_frame(site, frame_image):
+    blurred = cv2.GaussianBlur(frame_image, (0, 0), 12.0)
+    res, (status, reasons) = _gate(site, blurred)
+    assert status == "rejected"
+    assert any(r.startswith("keypoints: ") for r in reasons), reasons
+    assert any(r.startswith("inliers: ") for r in reasons), reasons
+
+
+def test_gates_reject_frame_of_another_site(site):
+    other = render(street(7), TRAFFIC_CAM, R_TRUE, CAM_CENTRE)
+    res, (status, reasons) = _gate(site, other)
+    assert status == "rejected"
+    # Plenty of keypoints, but they do not belong to this site.
+    assert res.num_keypoints > 500 and not any(r.startswith("keypoints") for r in reasons)
+    assert any(r.startswith("inliers: ") for r in reasons), reasons
+
+
+# --- the camera's record, and bad input -------------------------------------------
+
+
+def test_calibrate_in_site_writes_an_accepted_record(site, frame_image, tmp_path):
+    from tasks.calibrate import calibrate_in_site, write_record
+
+    path = tmp_path / "cam.jpg"
+    cv2.imwrite(str(path), frame_image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    lat, lon, _ = ORIGIN.wgs84_from_enu(CAM_CENTRE)[0]
+    rec = calibrate_in_site("cam0", path, site, "run1", lat=lat, lon=lon, expected_size=(960, 540))
+    assert rec.status == "accepted", rec.reason
+    assert abs(rec.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.01
+    assert rec.camera_height_m == pytest.approx(7.0, abs=0.1)
+    assert rec.heading_deg == pytest.approx(8.0, abs=0.2) and rec.tilt_deg == pytest.approx(
+        14.0, abs=0.2
+    )
+    assert rec.frame_sha256 and rec.config_hash and rec.ground_homography
+    assert write_record(rec, tmp_path / "out").name == "cam0.json"
+
+
+def _no_calibration(rec):
+    assert rec.status == "failed" and rec.reason
+    assert all(
+        getattr(rec, k) is None
+        for k in ("fx", "fy", "cx", "k1", "qw", "tx", "lat", "ground_homography")
+    )
+
+
+def test_bad_input_fails_with_a_reason(site, frame_image, tmp_path):
+    from tasks.calibrate import calibrate_in_site
+
+    junk = tmp_path / "junk.jpg"
+    junk.write_bytes(b"not a jpeg at all")
+    rec = calibrate_in_site("c1", junk, site, "run1")
+    _no_calibration(rec)
+    assert "cannot read frame" in rec.reason and str(junk) in rec.reason
+
+    rec = calibrate_in_site("c2", tmp_path / "missing.jpg", site, "run1")
+    _no_calibration(rec)
+
+    good = tmp_path / "cam.png"
+    cv2.imwrite(str(good), frame_image[..., ::-1])
+    rec = calibrate_in_site("c3", good, site, "run1", expected_size=(1920, 1080))
+    _no_calibration(rec)
+    assert "960x540" in rec.reason and "1920x1080" in rec.reason
+
+
+class _RejectedSite(PlanarSite):
+    status = "rejected"
+    reason = "only 2 panoramas registered"
+
+    def __init__(self) -> None:  # a site whose reconstruction failed: nothing to load
+        self.reconstruction = pycolmap.Reconstruction()
+        self.frame = ORIGIN
+        self.plane = None
+
+
+def test_no_site_model_or_too_few_points(frame_image, tmp_path):
+    from tasks.calibrate import calibrate_in_site
+
+    good = tmp_path / "cam.png"
+    cv2.imwrite(str(good), frame_image[..., ::-1])
+    site = _RejectedSite()
+    rec = calibrate_in_site("c4", good, site, "run1")
+    _no_calibration(rec)
+    assert "site model not usable" in rec.reason and "2 panoramas" in rec.reason
+    site.status = "ok"
+    rec = calibrate_in_site("c5", good, site, "run1")
+    _no_calibration(rec)
+    assert "only 0 3D points" in rec.reason

@@ -1,0 +1,129 @@
+"""Localization from synthetic 2D-3D correspondences: exact geometry checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks.camera import CameraIntrinsics
+from tasks.geo import world_from_cam_rotation
+from tasks.localize import (
+    LocalizationConfig,
+    LocalizationError,
+    position_covariance,
+    project_params,
+    solve_camera,
+)
+
+TRUE_CAM = CameraIntrinsics(960, 540, 700.0, 703.0, 490.0, 262.0, -0.28, 0.09, 0.0012, -0.0008)
+
+
+def synthetic_scene(
+    seed: int,
+    cam: CameraIntrinsics = TRUE_CAM,
+    n: int = 1200,
+    noise_px: float = 0.5,
+    outlier_frac: float = 0.3,
+):
+    """Road, facades and a far wall in ENU metres seen by a camera 7 m up, tilted down."""
+    rng = np.random.default_rng(seed)
+    road = np.c_[rng.uniform(-15, 15, n), rng.uniform(5, 60, n), np.zeros(n)]
+    far = np.c_[rng.uniform(-20, 20, n), 60.0 + rng.uniform(0, 5, n), rng.uniform(0, 15, n)]
+    side = np.c_[
+        np.where(rng.random(n) < 0.5, -12.0, 12.0) + rng.uniform(-1, 1, n),
+        rng.uniform(5, 60, n),
+        rng.uniform(0, 10, n),
+    ]
+    p_in_enu = np.r_[road, far, side]
+    R_enu_from_cam = world_from_cam_rotation(10.0, 18.0, 1.5)
+    centre = np.array([2.0, -3.0, 7.0])
+    R = R_enu_from_cam.T
+    t = -R @ centre
+    uv, valid = cam.project(p_in_enu @ R.T + t)
+    inside = (
+        valid & (uv[:, 0] > 0) & (uv[:, 0] < cam.width) & (uv[:, 1] > 0) & (uv[:, 1] < cam.height)
+    )
+    uv, p_in_enu = uv[inside], p_in_enu[inside]
+    clean = uv.copy()
+    uv = uv + rng.normal(0.0, noise_px, uv.shape)
+    out = rng.random(len(uv)) < outlier_frac
+    uv[out] = rng.uniform([0, 0], [cam.width, cam.height], (int(out.sum()), 2))
+    return uv, p_in_enu, R, t, centre, out, clean
+
+
+def test_projection_matches_camera_model():
+    uv, p, R, t, _, out, clean = synthetic_scene(0, noise_px=0.0, outlier_frac=0.0)
+    from scipy.spatial.transform import Rotation
+
+    params = np.array([*TRUE_CAM.colmap_params, *Rotation.from_matrix(R).as_rotvec(), *t])
+    np.testing.assert_allclose(project_params(params, p), clean, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_intrinsics_and_pose_with_noise_and_outliers(seed):
+    uv, p, R, t, centre, out, _ = synthetic_scene(seed)
+    sol = solve_camera(uv, p, 960, 540)
+    cam = sol.intrinsics
+    assert abs(cam.fx - TRUE_CAM.fx) / TRUE_CAM.fx < 0.002
+    assert abs(cam.fy - TRUE_CAM.fy) / TRUE_CAM.fy < 0.002
+    # The principal point, which pose-only refinement cannot move off the centre (480, 270).
+    assert abs(cam.cx - TRUE_CAM.cx) < 2.0
+    assert abs(cam.cy - TRUE_CAM.cy) < 2.0
+    assert abs(cam.k1 - TRUE_CAM.k1) < 0.005
+    assert abs(cam.k2 - TRUE_CAM.k2) < 0.01
+    assert abs(cam.p1 - TRUE_CAM.p1) < 5e-4
+    assert abs(cam.p2 - TRUE_CAM.p2) < 5e-4
+    c = -sol.R_cam_from_enu.T @ sol.t_cam_from_enu
+    assert np.linalg.norm(c - centre) < 0.03
+    ang = np.degrees(np.arccos(np.clip((np.trace(sol.R_cam_from_enu @ R.T) - 1) / 2, -1, 1)))
+    assert ang < 0.05
+    # Outliers rejected, inliers kept.
+    assert (sol.inliers & out).sum() < 0.01 * out.sum() + 3
+    assert (sol.inliers & ~out).sum() > 0.97 * (~out).sum()
+    # RMS of 2-D noise with sigma 0.5 px per axis is 0.5 * sqrt(2).
+    assert 0.6 < sol.rms_px < 0.8
+    # Uncertainty is consistent with the actual errors (within a factor of a few).
+    f_sigma = sol.sigma("fx")
+    assert 0.01 < f_sigma < 2.0
+    assert abs(cam.fx - TRUE_CAM.fx) < 5 * f_sigma
+    pos_sigma = float(np.sqrt(np.trace(position_covariance(sol))))
+    assert 1e-4 < pos_sigma < 0.1
+
+
+def test_exact_data_gives_exact_camera():
+    uv, p, R, t, centre, _, _ = synthetic_scene(3, noise_px=0.0, outlier_frac=0.0)
+    sol = solve_camera(uv, p, 960, 540)
+    got = np.array(sol.intrinsics.colmap_params)
+    np.testing.assert_allclose(got, TRUE_CAM.colmap_params, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(-sol.R_cam_from_enu.T @ sol.t_cam_from_enu, centre, atol=1e-5)
+    assert sol.rms_px < 1e-3
+
+
+def test_principal_point_needs_its_refinement_step():
+    uv, p, *_ = synthetic_scene(4, outlier_frac=0.1)
+    cfg = LocalizationConfig(refine_principal_point=False)
+    sol = solve_camera(uv, p, 960, 540, cfg)
+    assert (sol.intrinsics.cx, sol.intrinsics.cy) == (480.0, 270.0)
+    full = solve_camera(uv, p, 960, 540)
+    # The off-centre truth is fit worse with the principal point held at the centre.
+    assert full.rms_px < sol.rms_px - 0.02
+    assert abs(full.intrinsics.cx - TRUE_CAM.cx) < 2.0
+
+
+def test_wide_pinhole_without_distortion():
+    cam = CameraIntrinsics.from_fov(1280, 720, 100.0)
+    uv, p, R, t, centre, _, _ = synthetic_scene(5, cam=cam, outlier_frac=0.2)
+    sol = solve_camera(uv, p, 1280, 720)
+    assert abs(sol.intrinsics.fx - cam.fx) / cam.fx < 0.003
+    assert abs(sol.intrinsics.k1) < 0.005
+    assert np.linalg.norm(-sol.R_cam_from_enu.T @ sol.t_cam_from_enu - centre) < 0.05
+
+
+def test_too_few_or_random_correspondences_raise():
+    rng = np.random.default_rng(0)
+    with pytest.raises(LocalizationError, match="correspondences"):
+        solve_camera(rng.uniform(0, 500, (5, 2)), rng.uniform(-5, 5, (5, 3)), 960, 540)
+    uv = rng.uniform([0, 0], [960, 540], (300, 2))
+    xyz = rng.uniform(-20, 20, (300, 3)) + [0, 40, 0]
+    with pytest.raises(LocalizationError):
+        solve_camera(uv, xyz, 960, 540)

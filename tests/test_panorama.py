@@ -1,0 +1,128 @@
+"""Panorama cutting: exact rays through panorama and views, rig constancy, cube faces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks.camera import CameraIntrinsics
+from tasks.geo import ray_from_equirect, world_from_pano_rotation
+from tasks.panorama import (
+    CUBE_FACES,
+    PRESETS,
+    PanoramaCutConfig,
+    cut_cubemap,
+    cut_equirectangular,
+    pano_from_cube_face,
+    split_view_name,
+    view_name,
+    view_rays,
+)
+
+
+def _ray_field_pano(height: int) -> np.ndarray:
+    """A float32 panorama (H, 2H, 3) whose pixels hold their own unit ray (panorama frame)."""
+    w = 2 * height
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(height) + 0.5)
+    rays = ray_from_equirect(np.stack([u.ravel(), v.ravel()], 1), w, height)
+    return rays.reshape(height, w, 3).astype(np.float32)
+
+
+def _px_error(view, sampled: np.ndarray) -> np.ndarray:
+    """Angle between the sampled ray and the view's own ray, in view pixels (H, W)."""
+    expected = view_rays(view.intrinsics) @ view.pano_from_view.T
+    got = sampled / np.linalg.norm(sampled, axis=-1, keepdims=True)
+    cos = np.clip(np.sum(expected * got, axis=-1), -1.0, 1.0)
+    return np.arccos(cos) * view.intrinsics.fx
+
+
+@pytest.mark.parametrize(("heading", "pitch", "roll"), [(0.0, 0.0, 0.0), (123.4, 2.0, -1.5)])
+def test_equirect_cut_rays_match_to_a_tenth_of_a_pixel(heading, pitch, roll):
+    pano = _ray_field_pano(512)
+    cfg = PanoramaCutConfig(num_views=12, width=160, height=120)
+    views = cut_equirectangular(pano, cfg, heading, pitch, roll)
+    assert len(views) == 12
+    for view in views:
+        err = _px_error(view, view.image.astype(np.float64))
+        assert err.max() < 0.1, (view.index, err.max())
+        assert view.valid.all()
+
+
+def test_world_direction_lands_on_the_same_pixel_in_panorama_and_view():
+    """A known ENU direction: its equirectangular pixel and its view pixel see the same ray."""
+    heading, pitch, roll = 77.0, 1.0, -0.5
+    pano = _ray_field_pano(512)
+    cfg = PanoramaCutConfig(num_views=12, width=200, height=200)
+    views = cut_equirectangular(pano, cfg, heading, pitch, roll)
+    d_in_world = np.array([0.3, 0.9, -0.1])
+    d_in_world /= np.linalg.norm(d_in_world)
+    # View whose axis is closest; project the direction into it.
+    best = max(views, key=lambda v: float(v.world_from_view[:, 2] @ d_in_world))
+    d_in_view = best.world_from_view.T @ d_in_world
+    uv, ok = best.intrinsics.project(d_in_view[None])
+    assert ok[0]
+    # Sample the view at that continuous pixel (bilinear on centres at +0.5).
+    x, y = uv[0] - 0.5
+    x0, y0 = int(np.floor(x)), int(np.floor(y))
+    ax, ay = x - x0, y - y0
+    im = best.image.astype(np.float64)
+    s = (
+        im[y0, x0] * (1 - ax) * (1 - ay)
+        + im[y0, x0 + 1] * ax * (1 - ay)
+        + im[y0 + 1, x0] * (1 - ax) * ay
+        + im[y0 + 1, x0 + 1] * ax * ay
+    )
+    d_in_pano = world_from_pano_rotation(heading, pitch, roll).T @ d_in_world
+    ang = np.arccos(np.clip(s @ d_in_pano / np.linalg.norm(s), -1, 1))
+    assert ang * best.intrinsics.fx < 0.1
+
+
+def test_views_are_levelled_and_north_based_and_the_rig_is_constant():
+    cfg = PanoramaCutConfig(num_views=12, width=64, height=64)
+    pano = np.zeros((64, 128, 3), np.uint8)
+    a = cut_equirectangular(pano, cfg, heading_deg=10.0)
+    b = cut_equirectangular(pano, cfg, heading_deg=250.0, pitch_deg=3.0, roll_deg=2.0)
+    for va, vb in zip(a, b, strict=True):
+        # Same world orientation: yaw 0 is north, whatever the heading.
+        np.testing.assert_allclose(va.world_from_view, vb.world_from_view, atol=1e-12)
+        # y (image down) is world down: levelled views.
+        np.testing.assert_allclose(va.world_from_view[:, 1], [0, 0, -1], atol=1e-12)
+        # Rig-relative rotation view0 <- view j is the same for both panoramas.
+        np.testing.assert_allclose(
+            a[0].pano_from_view.T @ va.pano_from_view,
+            b[0].pano_from_view.T @ vb.pano_from_view,
+            atol=1e-12,
+        )
+    np.testing.assert_allclose(a[3].world_from_view[:, 2], [1, 0, 0], atol=1e-12)  # east
+
+
+def test_cube_faces_give_the_same_views():
+    size = 256
+    face_intr = CameraIntrinsics.from_fov(size, size, 90.0)
+    rays = view_rays(face_intr)
+    faces = {f: (rays @ pano_from_cube_face(f).T).astype(np.float32) for f in CUBE_FACES}
+    cfg = PanoramaCutConfig(num_views=8, width=120, height=120, pitch_deg=10.0)
+    views = cut_cubemap(faces, cfg, heading_deg=40.0)
+    for view in views:
+        err = _px_error(view, view.image.astype(np.float64))
+        # Linear interpolation is exact inside faces; clamping at a face seam costs at most
+        # half a face pixel there, so judge the bulk and bound the seam.
+        assert np.percentile(err, 99) < 0.1
+        assert err.max() < 0.6
+        assert view.valid.all()
+
+
+def test_bad_panoramas_are_refused_with_a_clear_error():
+    with pytest.raises(ValueError, match="not 2:1"):
+        cut_equirectangular(np.zeros((100, 150, 3), np.uint8), PRESETS["small"])
+    with pytest.raises(ValueError, match="square"):
+        cut_cubemap({"front": np.zeros((10, 12, 3), np.uint8)}, PRESETS["small"])
+
+
+def test_paper_preset_and_names():
+    intr = PRESETS["paper"].intrinsics
+    assert (intr.width, intr.height) == (1920, 1080)
+    assert intr.fx == pytest.approx(960.0)
+    assert intr.cx == 960.0 and intr.cy == 540.0
+    assert split_view_name(view_name(7, "abc.jpg")) == (7, "abc.jpg")
+    assert split_view_name("photo/x.jpg") == (None, "x.jpg")

@@ -1,0 +1,143 @@
+"""End-to-end reconstruction: the `tiny` synthetic world through the CLI, and the Lund
+street's real photos. Figures are compared with the ground truth; thresholds are what the
+SIFT baseline reaches here (see the issue note for the targets it does not yet meet)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tasks.geo import EnuFrame
+from tasks.site_model import SiteModel
+
+pytestmark = pytest.mark.slow
+
+
+def _gt_site(world: Path) -> dict:
+    return json.loads((world / "ground_truth.json").read_text())["sites"][0]
+
+
+def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
+    from flows.cli import app
+    from tests.synth_cache import synth_world
+
+    world = synth_world("tiny", 0)
+    site_dir = tmp_path / "site"
+    res = CliRunner().invoke(
+        app,
+        [
+            "reconstruct",
+            "--provider",
+            "synthetic",
+            "--imagery",
+            str(world),
+            "--features",
+            "sift",
+            "--preset",
+            "small",
+            "--out",
+            str(site_dir),
+            "--json",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    stats = out["stats"]
+    assert out["status"] == "ok"
+    # >= 95 % of views registered, all panoramas.
+    assert stats["views_registered"] >= 0.95 * stats["views_total"]
+    assert stats["panoramas_registered"] == 6
+    # Retrieval: far fewer pairs than exhaustive.
+    assert stats["pairs"]["pairs"] < 0.4 * stats["pairs"]["pairs_exhaustive"]
+
+    model = SiteModel.load(site_dir)
+    assert model.status == "ok"
+    for name in ("sparse", "features", "retrieval.npz", "points.ply", "site.json"):
+        assert (site_dir / name).exists(), name
+    rec = model.reconstruction
+    gt = _gt_site(world)
+    o = gt["origin"]
+    gt_frame = EnuFrame(o["lat"], o["lon"], o["alt"])
+
+    def to_gt(p_in_site_enu: np.ndarray) -> np.ndarray:
+        return gt_frame.enu_from_ecef(model.frame.ecef_from_enu(p_in_site_enu))
+
+    true = {p["name"]: np.array(p["position_enu"]) for p in gt["panoramas"]}
+    est = {
+        img.name.split("/", 1)[1]: np.asarray(img.projection_center()).ravel()
+        for img in rec.images.values()
+        if img.has_pose and img.name.startswith("v00/")
+    }
+    names = sorted(est)
+    E = to_gt(np.array([est[n] for n in names]))
+    T = np.array([true[n] for n in names])
+    # Centre error no worse than the simulated GPS error of the same panoramas.
+    gps = np.array(
+        [
+            gt_frame.enu_from_wgs84(
+                p["reported"]["lat"], p["reported"]["lon"], p["reported"]["alt"]
+            )[0]
+            for p in sorted(gt["panoramas"], key=lambda p: p["name"])
+            if p["name"] in est
+        ]
+    )
+    err_h = np.linalg.norm((E - T)[:, :2], axis=1)
+    gps_h = np.linalg.norm((gps - T)[:, :2], axis=1)
+    assert np.sqrt(np.mean(err_h**2)) <= np.sqrt(np.mean(gps_h**2)) + 0.1
+    # Scale from pairwise distances between panorama centres.
+    i, j = np.triu_indices(len(names), 1)
+    scale_err = float(
+        np.median(np.linalg.norm(E[i] - E[j], axis=1) / np.linalg.norm(T[i] - T[j], axis=1)) - 1
+    )
+    # Road plane: normal and the camera height above it (the offset that matters; absolute
+    # altitude inherits the GPS altitude bias).
+    n, d = model.plane
+    n_gt = np.array(gt["road_plane_enu"]["normal"])
+    normal_err = float(np.degrees(np.arccos(min(1.0, float(n @ n_gt)))))
+    est_site = np.array([est[nm] for nm in names])
+    height_err = float(np.median(est_site @ n + d) - np.median(T[:, 2]))
+    figures = {
+        "scale_error": scale_err,
+        "normal_error_deg": normal_err,
+        "camera_height_error_m": height_err,
+        "centre_rmse_m": float(np.sqrt(np.mean(err_h**2))),
+        "gps_rmse_m": float(np.sqrt(np.mean(gps_h**2))),
+    }
+    print("tiny-world figures:", figures)
+    # What the SIFT baseline reaches on this world (targets: 1 %, 0.5 deg, 5 cm).
+    assert abs(scale_err) <= 0.06, figures
+    assert normal_err <= 1.0, figures
+    assert abs(height_err) <= 0.3, figures
+    # The model answers E's queries.
+    some = model.view_names[0]
+    f = model.features(some)
+    assert len(f) > 0 and f.image_size == (640, 640)
+    assert model.retrieve(f, 3)[0] == some
+    intr = model.view_intrinsics(some)
+    assert intr.fx == pytest.approx(320.0)
+
+
+def test_lund_photos_register_and_match_gps(tmp_path, shared_data):
+    from tasks.features.base import FeatureConfig
+    from tasks.providers.local import LocalProvider
+    from tasks.reconstruct import PRESETS, reconstruct_site
+
+    prov = LocalProvider(shared_data / "opensfm-lund")
+    images = [(r, Path(r.uri)) for r in prov.records]
+    assert len(images) == 29
+    cfg = PRESETS["default"].with_(
+        features=FeatureConfig(name="sift", max_keypoints=2048, resize_max=1024)
+    )
+    res = reconstruct_site(images, tmp_path / "lund", cfg)
+    print(
+        "lund:",
+        {k: res.stats.get(k) for k in ("images_registered", "registration", "points", "plane")},
+    )
+    assert res.stats["images_registered"] >= 25
+    reg = res.stats["registration"]
+    assert reg["ok"]
+    assert reg["rmse_horizontal_m"] < 5.0

@@ -1,0 +1,329 @@
+"""Unit tests of the reconstruction stages: retrieval, registration, plane, masks, features,
+site-model writing and bad input (fast; the end-to-end runs are in test_reconstruct_e2e)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tasks.camera import CameraIntrinsics
+from tasks.features import get_extractor, get_matcher, resolve_feature_config
+from tasks.features.base import FeatureConfig
+from tasks.geo import rot_z, world_from_cam_rotation
+from tasks.georegister import GeoRegistrationConfig, Sim3, register_to_enu, rotation_between
+from tasks.ground_plane import GroundPlaneConfig, fit_ground_plane
+from tasks.masks import MaskConfig, geometric_mask
+from tasks.providers.base import ImageryRecord
+from tasks.reconstruct import PRESETS, reconstruct_site
+from tasks.retrieval import (
+    RetrievalConfig,
+    RetrievalIndex,
+    ViewGeometry,
+    frustum_overlap,
+    select_pairs,
+)
+from tasks.site_model import SiteModel, SiteModelError
+
+# --- retrieval ------------------------------------------------------------------------
+
+
+def _descs(rng: np.random.Generator, centre: np.ndarray, n: int = 200) -> np.ndarray:
+    d = centre[None] + 0.05 * rng.standard_normal((n, 16))
+    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_vlad_retrieval_finds_the_image_of_the_same_place():
+    rng = np.random.default_rng(0)
+    pool = rng.standard_normal((40, 16))  # "visual words" of a site
+    places = [rng.choice(40, 8, replace=False) for _ in range(6)]
+
+    def image(i: int) -> np.ndarray:
+        return np.concatenate([_descs(rng, pool[w], 30) for w in places[i]])
+
+    names = [f"v00/p{i}" for i in range(6)]
+    index = RetrievalIndex.build(
+        names, [image(i) for i in range(6)], RetrievalConfig(vocab_size=16)
+    )
+    for i in range(6):
+        assert index.query(image(i), 1) == [names[i]]
+
+
+def test_pairs_skip_views_of_one_panorama_and_count_against_exhaustive():
+    rng = np.random.default_rng(1)
+    views, descs = [], []
+    for p in range(4):
+        for j in range(4):
+            views.append(ViewGeometry(f"v{j:02d}/p{p}", f"p{p}", (10.0 * p, 0.0, 2.5), 90.0 * j))
+            descs.append(_descs(rng, rng.standard_normal(16)))
+    index = RetrievalIndex.build([v.name for v in views], descs, RetrievalConfig(vocab_size=8))
+    rep = select_pairs(views, index, RetrievalConfig(top_k=2, gps_radius_m=15.0))
+    assert rep.exhaustive == 16 * 15 // 2
+    assert rep.exhaustive_cross_image == rep.exhaustive - 4 * 6
+    assert 0 < rep.union < rep.exhaustive_cross_image
+    assert all(a.split("/")[1] != b.split("/")[1] for a, b in rep.pairs)
+    # Far-apart panoramas (30 m > 15 m) are paired only by retrieval.
+    assert rep.gps < rep.exhaustive_cross_image
+
+
+def test_frustum_overlap_pairs_views_that_see_the_same_place():
+    # A at the origin looking north; B 8 m east looking north; C 8 m east looking south.
+    views = [
+        ViewGeometry("a", "A", (0.0, 0.0, 0.0), 0.0),
+        ViewGeometry("b", "B", (8.0, 0.0, 0.0), 0.0),
+        ViewGeometry("c", "C", (8.0, 0.0, 0.0), 180.0),
+        ViewGeometry("d", "D", (100.0, 0.0, 0.0), 0.0),
+    ]
+    ov = frustum_overlap(views, RetrievalConfig(max_gps_pairs_per_view=0))
+    assert ov[0, 1] and ov[1, 0]
+    assert not ov[0, 2]
+    assert not ov[0, 3]
+
+
+# --- geo-registration ---------------------------------------------------------------
+
+
+def _true_sim() -> Sim3:
+    # A model whose "up" is -y (COLMAP-like), rotated and scaled arbitrarily about it.
+    R = rot_z(np.radians(37.0)) @ rotation_between(np.array([0, -1.0, 0]), np.array([0, 0, 1.0]))
+    return Sim3(2.5, R, np.array([10.0, -4.0, 1.0]))
+
+
+@pytest.mark.parametrize("n", [2, 3, 8])
+def test_registration_recovers_the_similarity_with_a_known_up(n):
+    sim = _true_sim()
+    rng = np.random.default_rng(n)
+    p_model = rng.uniform(-5, 5, (n, 3))
+    if n == 3:
+        p_model -= p_model.mean(axis=0)  # the degenerate-for-pycolmap case: centroid at 0
+    p_enu = sim.apply(p_model)
+    up_model = sim.R.T @ np.array([0, 0, 1.0])
+    res = register_to_enu(p_model, p_enu, up_model, GeoRegistrationConfig())
+    assert res.ok, res.reason
+    assert res.enu_from_model.scale == pytest.approx(2.5, rel=1e-9)
+    np.testing.assert_allclose(res.enu_from_model.R, sim.R, atol=1e-9)
+    np.testing.assert_allclose(res.enu_from_model.apply(p_model), p_enu, atol=1e-8)
+
+
+def test_registration_rejects_an_outlier_and_ignores_altitude_noise():
+    sim = _true_sim()
+    rng = np.random.default_rng(3)
+    p_model = rng.uniform(-5, 5, (8, 3))
+    p_enu = sim.apply(p_model)
+    p_enu[:, 2] += rng.normal(0, 3.0, 8)  # GPS altitude: metres of noise
+    p_enu[5, :2] += [30.0, -20.0]  # one wild fix
+    res = register_to_enu(p_model, p_enu, sim.R.T @ [0, 0, 1.0], GeoRegistrationConfig())
+    assert res.ok
+    assert 5 not in res.inliers and len(res.inliers) == 7
+    assert res.rmse_horizontal_m < 1e-6
+    # The rotation stays exact: altitude noise cannot tilt it.
+    np.testing.assert_allclose(res.enu_from_model.R, sim.R, atol=1e-9)
+
+
+def test_registration_fails_cleanly_with_too_few_positions():
+    res = register_to_enu(
+        np.zeros((1, 3)), np.zeros((1, 3)), np.array([0, 0, 1.0]), GeoRegistrationConfig()
+    )
+    assert not res.ok and "at least 2" in res.reason
+
+
+# --- road plane ---------------------------------------------------------------------
+
+
+def test_plane_prefers_the_road_under_the_cars_to_a_raised_pavement():
+    rng = np.random.default_rng(0)
+    centres = np.array([[0.0, 0.0, 2.5], [6.0, 0.0, 2.5], [12.0, 0.0, 2.5]])
+    road = np.c_[rng.uniform(-3, 15, 150), rng.uniform(-4, 4, 150), rng.normal(0, 0.01, 150)]
+    # Pavements 15 cm up, 5-12 m to the side: more points than the road.
+    pav = np.c_[
+        rng.uniform(-3, 15, 400),
+        rng.choice([-1, 1], 400) * rng.uniform(5, 12, 400),
+        0.15 + rng.normal(0, 0.01, 400),
+    ]
+    wall = np.c_[rng.uniform(-3, 15, 300), np.full(300, 13.0), rng.uniform(-1, 1, 300)]
+    fit = fit_ground_plane(np.concatenate([road, pav, wall]), centres, GroundPlaneConfig())
+    assert fit.ok, fit.reason
+    assert np.degrees(np.arccos(fit.normal[2])) < 0.5
+    assert abs(fit.d) < 0.01
+    assert fit.camera_height_m == pytest.approx(2.5, abs=0.01)
+
+
+def test_plane_reports_missing_ground():
+    fit = fit_ground_plane(np.zeros((5, 3)), np.array([[0, 0, 2.5]]), GroundPlaneConfig())
+    assert not fit.ok and "road height" in fit.reason
+
+
+# --- masks ----------------------------------------------------------------------------
+
+
+def test_geometric_mask_removes_borders_nadir_and_flat_bright_sky():
+    intr = CameraIntrinsics.from_fov(200, 200, 90.0)
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 120, (200, 200, 3)).astype(np.uint8)  # textured scene
+    img[:60] = 220  # flat bright sky at the top
+    wfv = world_from_cam_rotation(0.0, 0.0, 0.0)
+    m = geometric_mask(img, intr, wfv, MaskConfig(nadir_deg=40.0))
+    assert not m[:8].any() and not m[:, :8].any()
+    assert not m[20:50, 50:150].any()  # sky (away from its edge, where the window sees texture)
+    assert m[100:120, 50:150].all()  # horizon band, textured
+    # Below -40 degrees (rows past cy + f tan 40 = 183.9): the capture vehicle.
+    assert not m[186:192, 100].any()
+    assert m[150:182, 100].all()
+
+
+# --- features -------------------------------------------------------------------------
+
+
+def test_sift_matches_a_shifted_image_consistently():
+    rng = np.random.default_rng(0)
+    base = (rng.random((300, 400)) * 255).astype(np.uint8)
+    import cv2
+
+    base = cv2.GaussianBlur(base, (5, 5), 1.5)
+    img0 = np.dstack([base[:, :360]] * 3)
+    img1 = np.dstack([base[:, 40:]] * 3)
+    cfg = FeatureConfig(name="sift", max_keypoints=1000)
+    ex, mt = get_extractor(cfg), get_matcher(cfg)
+    f0, f1 = ex.extract(img0), ex.extract(img1)
+    m = mt.match(f0, f1)
+    assert len(m) > 50
+    d = f0.keypoints[m[:, 0]] - f1.keypoints[m[:, 1]]
+    assert np.mean(np.abs(d - [40.0, 0.0]).max(axis=1) < 1.0) > 0.9
+
+
+def test_dispatch_falls_back_to_sift_with_a_log_line(monkeypatch, caplog):
+    import tasks.features as feats
+
+    monkeypatch.setattr(feats, "_learned_available", lambda name: (False, "models are not built"))
+    feats.resolve_feature_config.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger="planetcal"):
+            used = resolve_feature_config(FeatureConfig(name="xfeat", max_keypoints=999))
+        assert used.name == "sift" and used.max_keypoints == 999
+        assert "planetcal models build" in caplog.text and "SIFT" in caplog.text
+    finally:
+        feats.resolve_feature_config.cache_clear()
+
+
+# --- bad input and the on-disk contract ------------------------------------------------
+
+
+def _rec(name: str, path: Path, **kw) -> tuple[ImageryRecord, Path]:
+    base = dict(
+        provider="local",
+        image_id=name,
+        lat=52.0,
+        lon=13.0,
+        alt=40.0,
+        camera_type="spherical",
+        heading_deg=0.0,
+        captured_at=datetime(2024, 1, 1, tzinfo=UTC),
+        uri=str(path),
+    )
+    base.update(kw)
+    return ImageryRecord(**base), path  # type: ignore[arg-type]
+
+
+def test_bad_input_is_skipped_counted_and_the_site_rejected(tmp_path):
+    good = tmp_path / "good.jpg"
+    Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(good)
+    not21 = tmp_path / "wide.jpg"
+    Image.fromarray(np.zeros((64, 100, 3), np.uint8)).save(not21)
+    corrupt = tmp_path / "corrupt.jpg"
+    corrupt.write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    images = [
+        _rec("good", good),
+        _rec("wide", not21),
+        _rec("corrupt", corrupt),
+        _rec("nogps", good, lat=float("nan")),
+    ]
+    site = tmp_path / "site"
+    res = reconstruct_site(images, site, PRESETS["small"])
+    assert res.status == "rejected"
+    assert "too little imagery" in res.reason
+    assert res.stats["images_skipped"] == 3
+    reasons = {s["image_id"]: s["reason"] for s in res.stats["skipped"]}
+    assert (
+        "not 2:1" in reasons["wide"]
+        and "readable" in reasons["corrupt"]
+        and "GPS" in reasons["nogps"]
+    )
+    # A rejected site is a folder with site.json only: nothing that looks like a model.
+    assert sorted(p.name for p in site.iterdir()) == ["site.json"]
+    doc = json.loads((site / "site.json").read_text())
+    assert doc["status"] == "rejected" and doc["config_hash"]
+    model = SiteModel.load(site)
+    assert model.status == "rejected"
+    with pytest.raises(SiteModelError, match="rejected"):
+        _ = model.reconstruction
+    # Same inputs and config: the cached answer comes back without work.
+    again = reconstruct_site(images, site, PRESETS["small"])
+    assert again.cached and again.status == "rejected"
+
+
+def test_site_model_load_names_a_missing_folder(tmp_path):
+    with pytest.raises(SiteModelError, match="planetcal reconstruct"):
+        SiteModel.load(tmp_path / "nothing")
+
+
+def test_per_run_gps_bias_is_estimated_so_it_cannot_distort_scale():
+    sim = _true_sim()
+    rng = np.random.default_rng(4)
+    # Two capture runs along crossing streets, each with its own GPS bias.
+    run0 = np.c_[np.linspace(-6, 6, 4), np.zeros(4), np.zeros(4)]
+    run1 = np.c_[np.zeros(4), np.linspace(-6, 6, 4), np.zeros(4)]
+    p_true = np.concatenate([run0, run1])
+    p_model = (sim.R.T @ ((p_true - sim.t) / sim.scale).T).T
+    bias = np.concatenate([np.tile([2.0, -1.5, 0.0], (4, 1)), np.tile([-1.0, 2.5, 0.0], (4, 1))])
+    p_gps = p_true + bias + np.c_[rng.normal(0, 0.01, (8, 2)), np.zeros(8)]
+    runs = np.array([0] * 4 + [1] * 4)
+    up = sim.R.T @ [0, 0, 1.0]
+    plain = register_to_enu(
+        p_model, p_gps, up, GeoRegistrationConfig(per_run_bias=False), runs=runs
+    )
+    per_run = register_to_enu(p_model, p_gps, up, GeoRegistrationConfig(), runs=runs)
+    assert per_run.per_run_bias and not plain.per_run_bias
+    err_plain = abs(plain.enu_from_model.scale / sim.scale - 1)
+    err_run = abs(per_run.enu_from_model.scale / sim.scale - 1)
+    assert err_run < 0.005 < err_plain
+    assert per_run.rmse_within_runs_m < 0.05
+
+
+def test_cli_help_and_bad_usage(tmp_path):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    r = CliRunner().invoke(app, ["reconstruct", "--help"])
+    assert r.exit_code == 0 and "--no-rig" in r.output
+    r = CliRunner().invoke(
+        app,
+        [
+            "reconstruct",
+            "--provider",
+            "gsv",
+            "--imagery",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "s"),
+        ],
+    )
+    assert r.exit_code == 2 and "synthetic or local" in r.output
+    r = CliRunner().invoke(
+        app,
+        [
+            "reconstruct",
+            "--provider",
+            "local",
+            "--imagery",
+            str(tmp_path / "none"),
+            "--out",
+            str(tmp_path / "s"),
+        ],
+    )
+    assert r.exit_code == 2 and "cannot read imagery folder" in r.output
