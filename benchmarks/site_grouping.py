@@ -4,19 +4,17 @@ Imports OpenTrafficCamMap's USA.json (7,029 cameras) from ../shared/data, groups
 imported cameras ``--repeat`` times and writes the timings and the cameras-per-site
 distribution to ``benchmarks/results/site_grouping.json`` and a Markdown line to stdout.
 
-    .venv/bin/python benchmarks/site_grouping.py   (or -m benchmarks.site_grouping once
-    benchmarks/ is a package: the dash wheel installs a top-level "benchmarks" that shadows it)
+    .venv/bin/python -m benchmarks.site_grouping
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
 import time
 from pathlib import Path
 
+from benchmarks.common import machine_info, write_json
 from catalog.importers import import_list
 from tasks.sites import cameras_per_site, group_sites
 
@@ -46,7 +44,7 @@ def main() -> None:
         cpu.append(time.process_time() - c0)
     result = {
         "benchmark": "site_grouping",
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "machine": machine_info(),
         "source": str(args.source.name),
         "entries": report.total,
         "cameras": len(report.rows),
@@ -58,8 +56,7 @@ def main() -> None:
         "sites": len(sites),
         "cameras_per_site": {str(k): v for k, v in cameras_per_site(sites).items()},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.out, result)
     print(  # noqa: T201 - a benchmark's report for people
         f"| site grouping | {result['cameras']:,} cameras -> {result['sites']:,} sites | "
         f"median {result['group_s_median'] * 1000:.0f} ms wall, "

@@ -19,7 +19,11 @@ with 12 yaw views, SIFT, sequential matching, plain GPS Sim3) followed by the sa
 localization and evaluation; the ratio ours/peer; a re-run of the unchanged site (cache
 hit) as a fraction of the first run; and pair selection on the site -- exhaustive vs
 retrieval only vs geometry only vs geometry + retrieval -- with pairs and registered
-fractions. Writes ``OUT/site_speed.json`` and ``OUT/site_speed.md``.
+fractions (reusing the views and matches of the run with ``--pairs-features``). Unit
+costs -- seconds per view extracted and per pair matched, for ``--cost-features`` --
+project the site time of presets too slow to run in full on a shared box (marked as
+projections). Writes ``OUT/site_speed.json`` and ``OUT/site_speed.md`` after every part;
+``--deadline HH:MM`` (UTC) skips the parts not started by then.
 
 Targets (issue 8): standard site end to end <= 5 min ALIKED, <= 2 min XFeat, >= 3x faster
 than the peer at equal or better ground-distance accuracy, peak RSS <= 4 GiB, re-run
@@ -848,9 +852,10 @@ def _past(deadline: str | None) -> bool:
 
 
 def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str, Any]:
-    """All parts in order -- ours with the first features, the peer, the re-run, ours with
-    the other features, pair selection -- writing the JSON and Markdown after each part to
-    ``out`` (if given), so a part cut short by ``--deadline`` loses nothing before it."""
+    """All parts in order -- unit costs, ours with the first features, the peer, the
+    re-run, pair selection, ours with the other features -- writing the JSON and Markdown
+    after each part to ``out`` (if given), so parts skipped by ``--deadline`` (or a run
+    stopped early) lose nothing done before them."""
     from tasks.features.base import FeatureConfig
 
     m0 = machine_info()
@@ -931,8 +936,10 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
 
     def costs() -> None:
         log.info("=== unit costs ===")
-        doc["unit_costs"] = feature_costs(world, sid, features + ["sift"] * ("sift" not in features),
-                                          args.recon_preset, work / "costs", tuning=tuning)  # fmt: skip
+        cf = [f.strip() for f in (args.cost_features or args.features).split(",") if f.strip()]
+        cf += [f for f in features if f not in cf]
+        doc["unit_costs"] = feature_costs(world, sid, cf, args.recon_preset, work / "costs",
+                                          tuning=tuning)  # fmt: skip
 
     steps: list[tuple[str, Any]] = []
     if not args.no_costs:
@@ -943,9 +950,9 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
         steps.append(("peer", peer))
     if features and not args.no_rerun:
         steps.append(("rerun", rerun))
-    steps += [(f"ours:{f}", (lambda f=f: ours(f))) for f in features[1:]]
     if not args.no_pairs:
         steps.append(("pairs", pairs))
+    steps += [(f"ours:{f}", (lambda f=f: ours(f))) for f in features[1:]]
     for name, fn in steps:
         if _past(args.deadline):
             log.warning("past the deadline %s UTC: skipping %s", args.deadline, name)
@@ -998,6 +1005,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--deadline", default=None, help="UTC HH:MM: start no part after it")
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--no-costs", action="store_true", help="skip the per-view/pair unit costs")
+    ap.add_argument("--cost-features", default=None,
+                    help="features of the unit costs (default: --features)")  # fmt: skip
     ap.add_argument("--no-pairs", action="store_true")
     ap.add_argument("--no-rerun", action="store_true")
     return ap.parse_args(argv)

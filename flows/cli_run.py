@@ -325,7 +325,7 @@ def serve_command(
 def demo_command(
     out: Path = typer.Option(Path("build/demo"), "--out", help="Demo folder (recreated)."),
     preset: str = typer.Option("tiny", "--preset", help="Synthetic world preset."),
-    sites: int = typer.Option(3, "--sites", min=1, help="Synthetic sites (2 cameras each)."),
+    sites: int = typer.Option(2, "--sites", min=1, help="Synthetic sites (2 cameras each)."),
     seed: int = typer.Option(7, "--seed"),
     workers: int = typer.Option(2, "--workers", min=1),
     keep: bool = typer.Option(False, "--keep", help="Keep an existing world and catalog."),

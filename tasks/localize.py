@@ -67,7 +67,7 @@ class LocalizationConfig:
     ransac_seed: int = 0
     initial_hfov_deg: float = 60.0  # only seeds the focal solver
     # Inlier thresholds for the successive refinement rounds (px at 1000 px width).
-    refine_thresholds_px: tuple[float, ...] = (8.0, 4.0, 3.0, 3.0)
+    refine_thresholds_px: tuple[float, ...] = (10.0, 6.0, 4.0, 4.0)
     refine_distortion: bool = True  # k1, k2
     refine_tangential: bool = True  # p1, p2
     refine_principal_point: bool = True
@@ -373,9 +373,10 @@ def solve_camera(
         in_front = _in_front(params, xyz)
         new_inl = (err < thr * scale) & in_front
         if int(new_inl.sum()) < cfg.min_correspondences:
-            raise LocalizationError(
-                f"refinement round {rnd + 1}/{n_rounds} kept only {int(new_inl.sum())} inliers"
-            )
+            # A tighter threshold than the model's accuracy: keep the last inlier set.
+            log.debug("refinement round %d/%d kept only %d inliers; stopping", rnd + 1,
+                      n_rounds, int(new_inl.sum()))  # fmt: skip
+            break
         inl = new_inl
     # Final adjustment on the final inlier set.
     free = _free_mask(cfg, min(2, n_rounds - 1), int(inl.sum()))

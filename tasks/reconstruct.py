@@ -401,8 +401,8 @@ def verify_and_map(
     if any(v.rig_index is None for v in views):
         # Street photos are often taken driving forward: allow forward motion and small
         # triangulation angles for the initial pair (COLMAP's defaults reject both).
-        opts.mapper.init_max_forward_motion = 0.995
-        opts.mapper.init_min_tri_angle = 4.0
+        opts.mapper.init_max_forward_motion = 0.999
+        opts.mapper.init_min_tri_angle = 2.0
         opts.mapper.init_min_num_inliers = 50
     with pycolmap.Database.open(db_path) as db:
         _, inliers = db.read_two_view_geometry_num_inliers()

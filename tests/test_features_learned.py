@@ -16,12 +16,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
+# Not importorskip: the test environment has the 'models' extra, so these tests must run.
+import torch
 from typer.testing import CliRunner
 
 from tasks.features import models as models_mod
 from tasks.features.base import FeatureConfig, Features
-
-torch = pytest.importorskip("torch", reason="torch comes with the 'models' extra")
 
 ROOT = Path(__file__).resolve().parents[1]
 LUND = "opensfm-lund/images"

@@ -333,17 +333,19 @@ def _sees(renderer: Renderer, cam: CameraTruth) -> float:
 
 
 def _frame_unusable(renderer: Renderer, intr: CameraIntrinsics, R: F64, c: F64) -> bool:
-    """True if more than 15 % of a coarse grid of the frame's rays hit within 4 m, or if
-    under 20 % see anything but the road surface (such a camera has too little background
-    to match, the paper's stated limitation)."""
+    """True if the view is blocked or bare: more than 2 % of a grid of the frame's rays hit
+    street furniture or a vehicle within 8 m (a pole or tree right in front), or under
+    20 % see anything but the road surface (too little background to match, the paper's
+    stated limitation)."""
     gu, gv = np.meshgrid(
-        np.linspace(0.05, 0.95, 24) * intr.width, np.linspace(0.05, 0.95, 14) * intr.height
+        np.linspace(0.02, 0.98, 40) * intr.width, np.linspace(0.02, 0.98, 24) * intr.height
     )
     rays = intr.ray_from_pixel(np.stack([gu.ravel(), gv.ravel()], 1)) @ R.T
-    h = renderer.cast(np.broadcast_to(c, rays.shape).copy(), rays)
+    h = renderer.cast(c, rays)
     kinds = np.where(h.tri >= 0, renderer.tri_kind[np.maximum(h.tri, 0)], "sky")
-    background = float(np.mean((kinds != "road") & (kinds != "sidewalk") & (kinds != "kerb")))
-    return float(np.mean(h.t < 4.0)) > 0.15 or background < 0.2
+    ground = (kinds == "road") | (kinds == "sidewalk") | (kinds == "kerb")
+    near_clutter = float(np.mean((h.t < 8.0) & ~ground & (kinds != "building")))
+    return near_clutter > 0.02 or float(np.mean(~ground)) < 0.2
 
 
 # --- the generator -----------------------------------------------------------------------
@@ -364,7 +366,6 @@ def _prepare_out(out_dir: Path, overwrite: bool) -> None:
                     f"output folder {out_dir} is not empty and holds no synthetic world (manifest.json); "
                     "refusing to delete it even with --overwrite"
                 )
-            shutil.rmtree(out_dir)
 
 
 def _write_jpeg(path: Path, rgb: NDArray[np.uint8], quality: int) -> None:
@@ -402,7 +403,8 @@ def generate_world(
 
     The folder is built under a temporary name beside ``out_dir`` and renamed at the end,
     so a half-written world never looks complete. An existing non-empty ``out_dir`` is an
-    error unless ``overwrite`` (and then only if it holds a synthetic world).
+    error unless ``overwrite`` (and then only if it holds a synthetic world, which is kept
+    until the new one is complete).
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -414,9 +416,15 @@ def generate_world(
     )
     try:
         summary = _generate(cfg, tmp, preview)
+        _prepare_out(out, overwrite)  # again: someone may have written there meanwhile
+        old = None
         if out.exists():
-            out.rmdir()  # empty (checked above)
+            # Swap: the old world moves aside, the new one takes its name, the old goes.
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+            os.replace(out, old / "world")
         os.replace(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
