@@ -13,7 +13,8 @@ pairs inside one frame, incremental mapping with fixed rig and intrinsics.
 Then what a user adds to get metres: a plain Sim3 to the panoramas' reported GPS with
 ``pycolmap.align_reconstruction_to_locations`` (targets shifted away from the origin
 first: it can fail with few positions centred on the origin), and the road plane with
-our :func:`tasks.ground_plane.fit_ground_plane`. The result is written as a site model
+our :func:`tasks.ground_plane.fit_ground_plane` (with a wider tilt and height band than
+ours: see ``PeerConfig.ground``). The result is written as a site model
 (:mod:`tasks.site_model` layout, COLMAP's own keypoints and descriptors), so the SAME
 localization and evaluation as ours run on it unchanged.
 
@@ -37,6 +38,7 @@ import numpy as np
 from tasks.camera import CameraIntrinsics
 from tasks.features.base import FeatureConfig, Features
 from tasks.geo import EnuFrame
+from tasks.georegister import rotation_between
 from tasks.ground_plane import GroundPlaneConfig, fit_ground_plane
 from tasks.log import get_logger
 from tasks.profiling import Profiler, stage
@@ -65,7 +67,16 @@ class PeerConfig:
     camera_height_m: float = 2.5  # only to place the ENU origin at road level, as ours
     align_max_error_m: float = 4.0
     min_common_images: int = 3
-    ground: GroundPlaneConfig = field(default_factory=GroundPlaneConfig)
+    # If the plain-Sim3 model yields no road plane, level it with gravity and retry.
+    level_fallback: bool = True
+    # Relaxed against ours (10 deg, +-1 m, 30 inliers): a plain GPS Sim3 tilts the model
+    # (DESIGN.md), and a user would take the road plane the points give; the tilt then
+    # shows in the distance errors instead of rejecting the site outright.
+    ground: GroundPlaneConfig = field(
+        default_factory=lambda: GroundPlaneConfig(
+            max_tilt_deg=30.0, height_band_m=2.5, min_inliers=15
+        )  # fmt: skip
+    )
     localization_features: FeatureConfig = field(default_factory=lambda: FeatureConfig(name="sift"))
 
 
@@ -101,6 +112,23 @@ def _umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nd
     R = u @ d @ vt
     s = float(np.trace(np.diag(sv) @ d) / max(np.mean(np.sum(a * a, axis=1)), 1e-12))
     return s, R, mu_d - s * R @ mu_s
+
+
+def model_up(rec: Any) -> np.ndarray:
+    """Unit up direction (3,) of a reconstruction: minus the mean image-down axis of its
+    registered views (panorama cuts at pitch 0 are levelled, so that is gravity)."""
+    downs = [
+        np.asarray(im.cam_from_world().rotation.matrix()).T @ np.array([0.0, 1.0, 0.0])
+        for im in rec.images.values()
+        if im.has_pose
+    ]
+    up = -np.mean(downs, axis=0)
+    return np.asarray(up / max(float(np.linalg.norm(up)), 1e-12))
+
+
+def model_tilt_deg(rec: Any) -> float:
+    """Angle (degrees) between the model's up and ENU up after registration."""
+    return float(np.degrees(np.arccos(np.clip(model_up(rec)[2], -1.0, 1.0))))
 
 
 def _alt(r: ImageryRecord, frame: EnuFrame) -> float:
@@ -264,9 +292,27 @@ def run_peer(
                 "rmse_vertical_m": float(np.sqrt(np.mean((centres - gps)[:, 2] ** 2))),
                 "residuals_m": resid.tolist(),
             }
+        tilt = model_tilt_deg(rec)
+        stats["registration"]["model_tilt_deg"] = tilt
         with stage("plane"):
             pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
             plane = fit_ground_plane(pts, centres, cfg.ground)
+            stats["levelled"] = False
+            if not plane.ok and cfg.level_fallback:
+                # The plain Sim3 left the model tilted (GPS altitudes): level it with the
+                # panoramas' gravity about their centroid, as a careful user would, and
+                # say so; the comparison then favours the peer, never us.
+                stats["plane_plain_sim3"] = {"ok": False, "reason": plane.reason}
+                R_fix = rotation_between(model_up(rec), np.array([0.0, 0.0, 1.0]))
+                pivot = centres.mean(axis=0)
+                t_fix = pivot - R_fix @ pivot
+                rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R_fix), t_fix))
+                R, t = R_fix @ R, R_fix @ t + t_fix
+                centres = centres @ R_fix.T + t_fix
+                pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+                plane = fit_ground_plane(pts, centres, cfg.ground)
+                stats["levelled"] = True
+                stats["registration"]["model_tilt_after_levelling_deg"] = model_tilt_deg(rec)
         stats["points"] = int(rec.num_points3D())
         stats["plane"] = plane.to_dict() if plane.ok else {"ok": False, "reason": plane.reason}
         if not plane.ok:

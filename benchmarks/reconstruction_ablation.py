@@ -76,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="small")
     ap.add_argument("--features", default="sift")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    ap.add_argument(
+        "--keep", type=Path, default=None, help="keep the site models under this folder"
+    )
     args = ap.parse_args(argv)
     gt = json.loads((args.world / "ground_truth.json").read_text())
     sites = {s["site_id"]: s for s in gt["sites"]}

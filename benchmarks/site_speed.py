@@ -476,6 +476,7 @@ def run_peer_chain(
         "model_sizes_views": res.stats.get("model_sizes_views"),
         "points": res.stats.get("points"),
         "registration": res.stats.get("registration"),
+        "levelled": res.stats.get("levelled"),
         "cameras": cam_rows,
         "centres": centre_accuracy(site_dir, site_of(world, site_id)) if res.status == "ok" else {},
         "accuracy": evaluation(world, site_id, records),
@@ -773,6 +774,8 @@ def to_markdown(doc: dict[str, Any]) -> str:
             "camera position error median m",
             lambda r: _get(r, "accuracy", "position_error_m", "median"),
         ),
+        ("model tilt after GPS Sim3 °", lambda r: _get(r, "registration", "model_tilt_deg")),
+        ("levelled with gravity (peer fallback)", lambda r: r.get("levelled")),
         ("site status", lambda r: r.get("site_status")),
     ]:
         acc_rows.append([label] + [f(runs[c]) for c in cols])

@@ -41,6 +41,7 @@ log = get_logger("benchmarks.synthcutc")
 VARIANTS: dict[str, dict[str, Any]] = {
     "default": {"world": "synthcutc", "recon": {}},
     "sift": {"world": "synthcutc", "recon": {"features": "sift"}},
+    "aliked": {"world": "synthcutc", "recon": {"features": "aliked"}},
     "no-rig": {"world": "synthcutc", "recon": {"use_rig": False}},
     "hard": {"world": "hard", "recon": {}},
 }

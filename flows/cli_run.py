@@ -172,6 +172,12 @@ def run_flow(
             rc.PROGRESS_LISTENERS.remove(view)
 
 
+def _check_catalog(catalog: str) -> None:
+    """Refuse a local catalog path that does not exist before starting Prefect and Dask."""
+    if "://" not in catalog and not Path(catalog).expanduser().is_file():
+        raise _fail(f"camera catalog {catalog!r} does not exist (give a Parquet file or URL)")
+
+
 def _params(
     catalog: str,
     db: Path,
@@ -241,6 +247,7 @@ def run_command(
 
     if dask_address and cluster:
         raise _fail("give either --dask-address or --cluster, not both")
+    _check_catalog(catalog)
     if dry_run:
         _dry_run(catalog, workers, providers)
         return

@@ -28,13 +28,14 @@ not redone.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import socket
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -395,6 +396,30 @@ def _job_config(
     )
 
 
+@contextlib.contextmanager
+def _share_ephemeral_api() -> Iterator[None]:
+    """Point task runs on Dask workers at this process's Prefect API.
+
+    Without PREFECT_API_URL, Prefect runs an ephemeral API server in the flow's process;
+    worker processes would each start their own (tens of seconds each, all writing one
+    SQLite file). Task runs take their settings from the flow's settings context, so the
+    ephemeral server's URL is put there for the time of the fan-out.
+    """
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    if PREFECT_API_URL.value():
+        yield
+        return
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()
+    if not server.running:
+        yield
+        return
+    with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+        yield
+
+
 class _RunLog:
     """Messages to the Prefect run logger and to the package logger (-> run.log)."""
 
@@ -596,18 +621,19 @@ def recalibrate(
             retries=site_retries, retry_delay_seconds=retry_delay_s
         )
         futures = {}
-        for s in pending:
-            fut = submit.submit(s, art.url, rid, cfg)
-            futures[fut] = s
-        for fut in as_completed(list(futures)):
-            s = futures[fut]
-            try:
-                res = SiteJobResult.from_dict(fut.result())
-            except Exception as e:  # retries exhausted, or the worker was lost for good
-                reason = f"site job failed: {type(e).__name__}: {e}"
-                say(logging.ERROR, "site %s: %s", s.site_id, reason)
-                res = _site_failed(art, rid, s, reason, cfg)
-            record(res)
+        with _share_ephemeral_api():
+            for s in pending:
+                fut = submit.submit(s, art.url, rid, cfg)
+                futures[fut] = s
+            for fut in as_completed(list(futures)):
+                s = futures[fut]
+                try:
+                    res = SiteJobResult.from_dict(fut.result())
+                except Exception as e:  # retries exhausted, or the worker was lost for good
+                    reason = f"site job failed: {type(e).__name__}: {e}"
+                    say(logging.ERROR, "site %s: %s", s.site_id, reason)
+                    res = _site_failed(art, rid, s, reason, cfg)
+                record(res)
 
         counts = dict(progress.counts)
         run_row.update(

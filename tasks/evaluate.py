@@ -353,10 +353,10 @@ def _fmt(v: Any, digits: int = 2) -> str:
 def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
     """One row per named summary: coverage, intrinsic % errors, distance and pose errors."""
     head = (
-        "| run | accepted | fx % | fy % | cx % | cy % | k1 % | k2 % | p1 % | p2 % "
+        "| run | accepted | localized | fx % | fy % | cx % | cy % | k1 % | k2 % | p1 % | p2 % "
         "| dist median % | dist RMSE % | dist max % | rot median ° | pos median m |"
     )
-    sep = "|" + "---|" * 15
+    sep = "|" + "---|" * 16
     lines = [head, sep]
     for name, s in summaries.items():
         pct = s.get("intrinsics_mean_pct_error", {})
@@ -364,7 +364,8 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
         rot = s.get("rotation_error_deg", {})
         pos = s.get("position_error_m", {})
         acc = f"{s.get('num_accepted', 0)}/{s.get('num_cameras', 0)}"
-        cells = [name, acc] + [_fmt(pct.get(k)) for k in INTRINSIC_NAMES]
+        loc = f"{s.get('num_localized', 0)}/{s.get('num_cameras', 0)}"
+        cells = [name, acc, loc] + [_fmt(pct.get(k)) for k in INTRINSIC_NAMES]
         cells += [_fmt(d.get("median")), _fmt(d.get("rmse")), _fmt(d.get("max"))]
         cells += [_fmt(rot.get("median"), 3), _fmt(pos.get("median"), 3)]
         lines.append("| " + " | ".join(cells) + " |")

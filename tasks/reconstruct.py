@@ -393,17 +393,21 @@ def verify_and_map(
     opts.ba_refine_principal_point = False
     opts.ba_refine_sensor_from_rig = False
     opts.extract_colors = cfg.write_views
-    unknown = [v for v in views if not v.intrinsics_known]
-    opts.ba_refine_focal_length = bool(unknown)
-    opts.ba_refine_extra_params = bool(unknown)
-    opts.mapper.abs_pose_refine_focal_length = bool(unknown)
-    opts.mapper.abs_pose_refine_extra_params = bool(unknown)
+    # Intrinsics stay fixed while mapping (street photos driving forward fragment when
+    # focal lengths float); unknown photo intrinsics are refined in a final adjustment.
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_extra_params = False
+    opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
     if any(v.rig_index is None for v in views):
         # Street photos are often taken driving forward: allow forward motion and small
-        # triangulation angles for the initial pair (COLMAP's defaults reject both).
+        # triangulation angles for the initial pair (COLMAP's defaults reject both), and
+        # register images on fewer inliers.
         opts.mapper.init_max_forward_motion = 0.999
         opts.mapper.init_min_tri_angle = 2.0
         opts.mapper.init_min_num_inliers = 50
+        opts.mapper.abs_pose_min_num_inliers = 15
+        opts.mapper.abs_pose_min_inlier_ratio = 0.1
     with pycolmap.Database.open(db_path) as db:
         _, inliers = db.read_two_view_geometry_num_inliers()
     good = [n for n in inliers if n >= cfg.min_matches]
@@ -413,14 +417,6 @@ def verify_and_map(
         len(pairs),
         float(np.mean(good)) if good else 0.0,
     )
-    if unknown:
-        with pycolmap.Database.open(db_path) as db:
-            known_ids = {
-                img.camera_id
-                for img in db.read_all_images()
-                if img.name in {v.name for v in views if v.intrinsics_known}
-            }
-        opts.constant_cameras = known_ids
     out = work / "sparse"
     out.mkdir()
     image_dir = work / "views"
@@ -429,8 +425,45 @@ def verify_and_map(
     if not recs:
         return None
     best = max(recs.values(), key=lambda r: r.num_reg_images())
+    unknown = {v.name for v in views if not v.intrinsics_known}
+    if unknown:
+        refine_photo_intrinsics(best, unknown)
     log.info("mapping: %d model(s), largest %s", len(recs), best.summary().replace("\n", " "))
     return best
+
+
+def refine_photo_intrinsics(rec: Any, unknown_names: set[str]) -> None:
+    """Global bundle adjustment refining focal and k1 of the cameras of ``unknown_names``
+    (photos with EXIF-only or no intrinsics); every other camera stays constant."""
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = True
+    ba.refine_extra_params = True
+    ba.refine_principal_point = False
+    ba.refine_sensor_from_rig = False
+    ba.print_summary = False
+    conf = pycolmap.BundleAdjustmentConfig()
+    free: set[int] = set()
+    for img in rec.images.values():
+        if img.has_pose:
+            conf.add_image(img.image_id)
+            if img.name in unknown_names:
+                free.add(img.camera_id)
+    for cam_id in rec.cameras:
+        if cam_id not in free:
+            conf.set_constant_cam_intrinsics(cam_id)
+    conf.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    before = {c: float(rec.cameras[c].params[0]) for c in free}
+    pycolmap.create_default_bundle_adjuster(ba, conf, rec).solve()
+    log.info(
+        "refined intrinsics of %d photo camera(s); focal before -> after, e.g. %s",
+        len(free),
+        {
+            c: (round(before[c], 1), round(float(rec.cameras[c].params[0]), 1))
+            for c in sorted(free)[:3]
+        },
+    )
 
 
 # --- registration ------------------------------------------------------------------

@@ -17,9 +17,11 @@ an artifact store, a run id and a frozen :class:`SiteJobConfig`, and returns a s
 Failure isolation: one camera's problem (bad frame, a crash or a hang of the native
 solver, a rejected pose) becomes that camera's ``failed``/``rejected`` record with its
 reason; it never raises out of the site. A site-level problem that is the site's own
-(no imagery, COLMAP failing) becomes a ``failed`` record for each of its cameras. Only a
-transient outage (:class:`SiteTransientError`: provider unavailable) raises, so that the
-flow's retries can try the site again.
+(no imagery, COLMAP reporting an error or running past its time) becomes a ``failed``
+record for each of its cameras. Only what may pass raises :class:`SiteTransientError`
+(a provider outage, the reconstruction process killed by a signal), so that the flow's
+retries try the site again; after the last retry the flow records the site's cameras
+as ``failed`` with the reason.
 
 Native calls are bounded by our own time limits (Prefect does not enforce
 ``timeout_seconds`` for sync tasks on Dask): reconstruction and each camera's
@@ -63,7 +65,12 @@ SITE_MODEL_DIR = "site"  # D's SITE_DIR inside a cached site-model folder of the
 
 
 class SiteTransientError(RuntimeError):
-    """The site could not run for a reason that may pass (a provider outage): retry it."""
+    """The site could not run for a reason that may pass (a provider outage, a native
+    crash such as running out of memory): the flow's retries try it again."""
+
+
+class ChildCrashed(RuntimeError):
+    """A child stage process died from a signal (segfault, out-of-memory kill)."""
 
 
 @dataclass(frozen=True)
@@ -207,16 +214,15 @@ def resolve_config(cfg: SiteJobConfig) -> SiteJobConfig:
     return replace(cfg, calibrate=cal)
 
 
-def _select(records: list[ImageryRecord], lat: float, lon: float, selection_cfg: Any) -> list[Any]:
-    """C's imagery selection; every record found when C's selection module is absent."""
-    try:
-        from tasks.providers.selection import select_imagery
-    except ImportError:
-        log.warning("tasks.providers.selection is not available: using all %d images", len(records))
-        return list(records)
-    if selection_cfg is None:
-        return list(select_imagery(records, lat, lon))  # type: ignore[call-arg]
-    return list(select_imagery(records, lat, lon, selection_cfg))
+def _select(site: SiteTask, records: list[ImageryRecord], selection_cfg: Any) -> list[Any]:
+    """C's imagery selection around the site's centre, its radius widened by the site's
+    own radius so that images near every member camera stay eligible."""
+    from tasks.providers.selection import SelectionConfig, select_imagery
+
+    sel = selection_cfg if selection_cfg is not None else SelectionConfig()
+    if site.radius_m > 0 and hasattr(sel, "radius_m"):
+        sel = replace(sel, radius_m=sel.radius_m + site.radius_m)
+    return list(select_imagery(records, site.lat, site.lon, sel))
 
 
 def failed_camera_record(
@@ -327,7 +333,8 @@ def _run_child(
             if proc.returncode < 0
             else f"exit code {proc.returncode}"
         )
-        raise RuntimeError(f"{mode} process failed ({how}): {' | '.join(tail)}")
+        cls = ChildCrashed if proc.returncode < 0 else RuntimeError
+        raise cls(f"{mode} process failed ({how}): {' | '.join(tail)}")
     try:
         with open(out_path, "rb") as f:
             answer = pickle.load(f)
@@ -433,7 +440,7 @@ def _gather_images(
     fetched is skipped with a warning)."""
     by_id = {(r.provider, r.image_id): p for p, r in found}
     selection_cfg = getattr(cfg.calibrate, "selection", None)
-    chosen = _select([r for _, r in found], site.lat, site.lon, selection_cfg)
+    chosen = _select(site, [r for _, r in found], selection_cfg)
     images: list[tuple[ImageryRecord, Path]] = []
     for r in chosen:
         try:
@@ -569,6 +576,8 @@ def _run_site(
             site_status = str(info.get("status", ""))
             if site_status != "ok":
                 site_reason = f"site_model: {site_status} {info.get('reason', '')}".strip()
+        except ChildCrashed as e:
+            raise SiteTransientError(f"reconstruction crashed: {e}") from e
         except (TimeoutError, RuntimeError) as e:
             site_reason = f"reconstruction: {e}"
         timings["reconstruct"] = time.perf_counter() - t0

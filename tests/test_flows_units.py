@@ -313,3 +313,36 @@ def test_site_job_and_ingest_through_a_remote_store(tmp_path: Path) -> None:
     assert out.rows["calibrations"] == 2
     got = query(tmp_path / "c.duckdb", "SELECT count(*) AS n FROM calibrations").to_pylist()
     assert got == [{"n": 2}]
+
+
+def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
+    """A child killed by a signal (a segfault, the OOM killer) is ChildCrashed, which the
+    site job turns into a retryable site error; an ordinary error is not."""
+    import signal
+    import threading
+    import time
+
+    import psutil
+
+    from tasks.site_job import ChildCrashed, _run_child
+
+    work = tmp_path / "work" / "site-b"
+    me = psutil.Process()
+
+    def kill_child() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            kids = [p for p in me.children() if "tasks.site_job" in " ".join(p.cmdline())]
+            if kids:
+                time.sleep(0.3)
+                kids[0].send_signal(signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    t = threading.Thread(target=kill_child, daemon=True)
+    t.start()
+    # Images that do not exist: the child would fail on them, but it is killed first
+    # while it imports the reconstruction stage.
+    with pytest.raises(ChildCrashed, match="killed by signal 9"):
+        _run_child("reconstruct", {"images": [], "out_dir": str(tmp_path), "cfg": None}, 120, work)
+    t.join(timeout=5)

@@ -76,3 +76,33 @@ def test_evaluate_records_folder(tmp_path):
     assert abs(s["intrinsics_mean_pct_error"]["fx"] - 2.0) < 1e-9
     assert s["num_accepted"] == 1
     assert "| run |" in (tmp_path / "e.md").read_text()
+
+
+def test_evaluate_from_the_duckdb_catalog(tmp_path):
+    from catalog.db import ingest_run, write_part
+    from tasks.evaluate import records_from_db
+
+    frame = EnuFrame(52.52, 13.40, 34.0)
+    cam = CameraIntrinsics(960, 540, 500.0, 500.0, 480.0, 270.0)
+    R = world_from_cam_rotation(0.0, 90.0, 0.0).T
+    t = -R @ np.array([0.0, 0.0, 10.0])
+
+    class Site:
+        plane = (np.array([0.0, 0.0, 1.0]), 0.0)
+
+    Site.frame = frame  # type: ignore[attr-defined]
+    res = LocalizationResult(ok=True, width=960, height=540, intrinsics=cam.with_(fx=505.0),
+                             R_cam_from_enu=R, t_cam_from_enu=t)  # fmt: skip
+    rec = build_record("c0", "r1", res, Site(), "accepted", [])
+    run_dir = tmp_path / "run"
+    write_part(run_dir, "calibrations", [rec], "part-0")
+    db = tmp_path / "cat.duckdb"
+    ingest_run(db, run_dir, {"run_id": "r1"})
+    back = records_from_db(db, "r1")
+    assert (
+        len(back) == 1
+        and back[0].fx == 505.0
+        and back[0].ground_homography == rec.ground_homography
+    )
+    assert [r.camera_id for r in records_from_db(db)] == ["c0"]  # latest_calibrations view
+    assert records_from_db(db, "other") == []

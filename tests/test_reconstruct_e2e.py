@@ -130,7 +130,7 @@ def test_lund_photos_register_and_match_gps(tmp_path, shared_data):
     images = [(r, Path(r.uri)) for r in prov.records]
     assert len(images) == 29
     cfg = PRESETS["default"].with_(
-        features=FeatureConfig(name="sift", max_keypoints=2048, resize_max=1024)
+        features=FeatureConfig(name="sift", max_keypoints=4096, resize_max=1024, ratio=0.85)
     )
     res = reconstruct_site(images, tmp_path / "lund", cfg)
     print(

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -207,9 +208,10 @@ class Renderer:
         if self.sky is not None:
             sh, sw = self.sky.shape
             az = np.arctan2(d[:, 0], d[:, 1])
-            u = ((az * np.float32(0.5 / np.pi)) % 1.0) * (sw - 1)
-            v = np.clip(1.0 - el * np.float32(2 / np.pi), 0.0, 1.0) * (sh - 1)
-            c = self.sky[v.astype(np.int64), u.astype(np.int64)][:, None]
+            u = ((az * np.float32(0.5 / np.pi)) % 1.0) * sw - 0.5
+            v = np.clip(1.0 - el * np.float32(2 / np.pi), 0.0, 1.0) * sh - 0.5
+            c = _remap_points(self.sky, u.astype(np.float32), v.astype(np.float32), cv2.BORDER_WRAP)
+            c = c.reshape(-1, 1)
             cloud = np.asarray([0.9, 0.9, 0.92], np.float32)[None] * (0.8 + 0.2 * s)
             col = col * (1 - c) + cloud * c
         sun_cos = np.einsum("ij,j->i", d, lighting.sun_dir.astype(np.float32))
@@ -336,28 +338,35 @@ def _trilinear(tex: Texture, uv: F32, lod: F32) -> F32:
 _REMAP_COLS = 1024
 
 
-def _bilinear(img: NDArray[np.uint8], uv: F32) -> F32:
-    """Bilinear lookup (N, 3) float32 at texture coordinates ``uv`` (N, 2) in [0, 1]
-    (clamped at the border), through ``cv2.remap`` (fast and multi-threaded)."""
-    h, w = img.shape[:2]
-    n = len(uv)
+def _remap_points(img: NDArray[Any], x: F32, y: F32, border: int) -> NDArray[Any]:
+    """Bilinear samples of ``img`` at N texel-centre coordinates ``x``, ``y`` (cv2.remap:
+    fast and multi-threaded); returns (N, C) or (N,) for a one-channel image."""
+    n = len(x)
     rows = -(-n // _REMAP_COLS)
     mx = np.zeros(rows * _REMAP_COLS, np.float32)
     my = np.zeros(rows * _REMAP_COLS, np.float32)
-    # Texel i covers [i, i + 1) / w in uv; cv2 addresses texel centres by integers.
-    mx[:n] = uv[:, 0] * np.float32(w) - np.float32(0.5)
-    my[:n] = uv[:, 1] * np.float32(h) - np.float32(0.5)
+    mx[:n] = x
+    my[:n] = y
     out = cv2.remap(
         img,
         mx.reshape(rows, _REMAP_COLS),
         my.reshape(rows, _REMAP_COLS),
         cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
+        borderMode=border,
     )
-    return out.reshape(-1, 3)[:n].astype(np.float32)
+    chans = img.shape[2] if img.ndim == 3 else 1
+    flat = out.reshape(-1, chans)[:n]
+    return flat if img.ndim == 3 else flat[:, 0]
 
 
-# --- camera models --------------------------------------------------------------------
+def _bilinear(img: NDArray[np.uint8], uv: F32) -> F32:
+    """Bilinear lookup (N, 3) float32 at texture coordinates ``uv`` (N, 2) in [0, 1],
+    clamped at the border. Texel i covers [i, i + 1) / w in uv; cv2 addresses texel
+    centres by integers, hence the -0.5."""
+    h, w = img.shape[:2]
+    x = uv[:, 0] * np.float32(w) - np.float32(0.5)
+    y = uv[:, 1] * np.float32(h) - np.float32(0.5)
+    return _remap_points(img, x, y, cv2.BORDER_REPLICATE).astype(np.float32)
 
 
 def _rotate(v: F64, R: F64) -> F64:
