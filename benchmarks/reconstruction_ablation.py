@@ -98,12 +98,12 @@ def main(argv: list[str] | None = None) -> int:
         for rig in (True, False):
             cfg = base.with_(use_rig=rig)
             with tempfile.TemporaryDirectory() as tmp:
+                tag = f"n{n}_{'rig' if rig else 'norig'}"
+                sdir = args.keep / tag if args.keep else Path(tmp) / "site"
                 t = time.perf_counter()
-                reconstruct_site(
-                    [(r, Path(str(r.uri))) for r in records[:n]], Path(tmp) / "site", cfg
-                )
+                reconstruct_site([(r, Path(str(r.uri))) for r in records[:n]], sdir, cfg)
                 wall = time.perf_counter() - t
-                row = {"n": n, "rig": rig, "wall_s": wall, **evaluate(Path(tmp) / "site", site)}
+                row = {"n": n, "rig": rig, "wall_s": wall, **evaluate(sdir, site)}
             rows.append(row)
             print(json.dumps(row))
     doc = {

@@ -35,8 +35,11 @@ class GeoRegistrationConfig:
     max_rmse_m: float = 6.0
     # Altitude is trusted this much less than horizontal position (for reporting weights).
     altitude_weight: float = 0.1
-    # Estimate one GPS bias per capture run (rotation and scale from within-run geometry).
+    # GPS error = a bias shared by one capture run + jitter between its positions; the
+    # fit weights positions by this covariance (generalised least squares).
     per_run_bias: bool = True
+    run_bias_sigma_m: float = 1.5
+    jitter_sigma_m: float = 0.3
 
 
 @dataclass
@@ -84,6 +87,8 @@ class RegistrationResult:
     per_run_bias: bool = False
     # Horizontal residual once each run's bias is removed (the jitter; = rmse without runs).
     rmse_within_runs_m: float = float("nan")
+    # Relative standard deviation of the scale from the fit's covariance.
+    scale_rel_sigma: float = float("nan")
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -97,6 +102,7 @@ class RegistrationResult:
             "up_source": self.up_source,
             "per_run_bias": self.per_run_bias,
             "rmse_within_runs_m": self.rmse_within_runs_m,
+            "scale_rel_sigma": self.scale_rel_sigma,
         }
 
 
@@ -128,31 +134,31 @@ def _fit_similarity_2d(
     return a, complex(zm - a * wm)
 
 
-def _fit_with_run_offsets(
-    w: NDArray[np.complex128], z: NDArray[np.complex128], runs: NDArray[np.int64]
-) -> tuple[complex, complex] | None:
-    """``z ≈ a w + c_run``: rotation and scale from the geometry within each capture run,
-    one offset per run (its GPS bias); the translation is the count-weighted mean offset
-    (biases of independent runs average out). None when no run has two positions."""
-    num = 0j
-    den = 0.0
-    for r in np.unique(runs):
-        sel = runs == r
-        if sel.sum() < 2:
-            continue
-        wc = w[sel] - w[sel].mean()
-        zc = z[sel] - z[sel].mean()
-        num += complex(np.sum(np.conj(wc) * zc))
-        den += float(np.sum(np.abs(wc) ** 2))
-    if den <= 1e-12:
-        return None
-    a = num / den
-    offsets = [
-        (int((runs == r).sum()), complex(np.mean(z[runs == r] - a * w[runs == r])))
-        for r in np.unique(runs)
-    ]
-    b = sum(n * c for n, c in offsets) / sum(n for n, _ in offsets)
-    return a, b
+def _fit_gls(
+    w: NDArray[np.complex128],
+    z: NDArray[np.complex128],
+    runs: NDArray[np.int64],
+    sigma_bias: float,
+    sigma_jitter: float,
+) -> tuple[complex, complex, float]:
+    """Generalised least squares ``z ≈ a w + b`` with GPS errors correlated within a run.
+
+    Error covariance: ``sigma_jitter^2 I + sigma_bias^2 S`` (S: 1 where two positions share
+    a run), so positions of one run count as one biased group: long within-run baselines
+    fix the scale, across-run geometry helps only as much as the biases allow. Returns
+    (a, b, relative standard deviation of |a|).
+    """
+    same = (runs[:, None] == runs[None, :]).astype(float)
+    C = sigma_jitter**2 * np.eye(len(w)) + sigma_bias**2 * same
+    Ci = np.linalg.inv(C)
+    X = np.stack([w, np.ones_like(w)], axis=1)
+    A = X.conj().T @ Ci @ X
+    theta = np.linalg.solve(A, X.conj().T @ Ci @ z)
+    cov = np.linalg.inv(A)
+    a, b = complex(theta[0]), complex(theta[1])
+    # Per real component variance of a is cov[0, 0] / 2 for complex isotropic noise.
+    rel = float(np.sqrt(max(cov[0, 0].real, 0.0) / 2.0) / max(abs(a), 1e-12))
+    return a, b, rel
 
 
 def register_to_enu(
@@ -205,14 +211,22 @@ def register_to_enu(
             a, b = _fit_similarity_2d(w[inl], z[inl])
         inl = np.abs(a * w + b - z) < cfg.inlier_threshold_m
     run_model = False
+    rel_sigma = float("nan")
     if cfg.per_run_bias and runs is not None and inl.sum() >= 3:
         r_inl = np.asarray(runs)[inl]
-        multi = [r for r in np.unique(r_inl) if (r_inl == r).sum() >= 2]
-        if len(np.unique(r_inl)) >= 2 and multi:
-            fit = _fit_with_run_offsets(w[inl], z[inl], r_inl)
-            if fit is not None:
-                a, b = fit
-                run_model = True
+        if len(np.unique(r_inl)) >= 2:
+            a, b, rel_sigma = _fit_gls(
+                w[inl], z[inl], r_inl, cfg.run_bias_sigma_m, cfg.jitter_sigma_m
+            )
+            run_model = True
+    if not run_model and inl.sum() >= 3:
+        _, _, rel_sigma = _fit_gls(
+            w[inl],
+            z[inl],
+            np.arange(int(inl.sum())),
+            0.0,
+            max(cfg.run_bias_sigma_m, cfg.jitter_sigma_m),
+        )
     scale = abs(a)
     if inl.sum() < max(2, cfg.min_inliers) or scale <= 0:
         fail.reason = (
@@ -238,6 +252,7 @@ def register_to_enu(
         residuals_m=[float(x) for x in np.hypot(dh, cfg.altitude_weight * dv)],
         up_source=up_source,
         per_run_bias=run_model,
+        scale_rel_sigma=rel_sigma,
     )
     res.rmse_within_runs_m = res.rmse_horizontal_m
     if run_model and runs is not None:

@@ -29,7 +29,7 @@ class GroundPlaneConfig:
     distance_threshold_m: float = 0.05
     ransac_iterations: int = 2000
     max_tilt_deg: float = 10.0
-    min_inliers: int = 30
+    min_inliers: int = 15
     # Up to this many near-level planes compete; "near" means within near_radius_m of a centre.
     max_planes: int = 4
     near_radius_m: float = 6.0

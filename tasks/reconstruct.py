@@ -543,11 +543,8 @@ def georegister_and_fit_plane(
         # with the GPS scale by inverse variance (relative sigmas).
         h = plane.camera_height_m
         factor_h = cfg.camera_height_m / h
-        inl = np.array(reg.inliers)
-        spread = float(np.sqrt(np.mean(np.sum((gps[inl, :2] - gps[inl, :2].mean(0)) ** 2, axis=1))))
-        sig_gps = (
-            max(reg.rmse_horizontal_m, 0.05) / max(spread, 1e-6) / np.sqrt(max(1, len(inl) - 2))
-        )
+        sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
+        sig_gps = max(sig_gps, 1e-3)
         sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
         w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
         factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)

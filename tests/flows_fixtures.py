@@ -33,16 +33,6 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.fixture(scope="session")
-def prefect_harness() -> Iterator[str]:
-    """One ephemeral Prefect server for the whole session; yields its API URL."""
-    from prefect.settings import PREFECT_API_URL
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=180):
-        yield str(PREFECT_API_URL.value())
-
-
 @dataclass
 class LoopbackCluster:
     """A real multi-process Dask cluster on 127.0.0.1: one scheduler, N workers."""
@@ -76,7 +66,7 @@ class LoopbackCluster:
                 p.wait(timeout=30)
 
 
-def start_cluster(log_dir: Path, n_workers: int = 2) -> LoopbackCluster:
+def start_cluster(log_dir: Path, n_workers: int = 2, wait: bool = True) -> LoopbackCluster:
     log_dir.mkdir(parents=True, exist_ok=True)
     port = free_port()
     log = open(log_dir / "scheduler.log", "wb")  # noqa: SIM115
@@ -89,7 +79,8 @@ def start_cluster(log_dir: Path, n_workers: int = 2) -> LoopbackCluster:
     try:
         for i in range(n_workers):
             cluster.add_worker(f"w{i}")
-        cluster.wait_for_workers(n_workers)
+        if wait:
+            cluster.wait_for_workers(n_workers)
     except BaseException:
         cluster.close()
         raise
@@ -97,11 +88,29 @@ def start_cluster(log_dir: Path, n_workers: int = 2) -> LoopbackCluster:
 
 
 @pytest.fixture(scope="session")
-def session_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LoopbackCluster]:
-    """Scheduler + two workers shared by the tests that do not kill workers."""
-    cluster = start_cluster(tmp_path_factory.mktemp("dask-session"), 2)
+def booting_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LoopbackCluster]:
+    """Scheduler + two workers, started without waiting for them."""
+    cluster = start_cluster(tmp_path_factory.mktemp("dask-session"), 2, wait=False)
     yield cluster
     cluster.close()
+
+
+@pytest.fixture(scope="session")
+def session_cluster(booting_cluster: LoopbackCluster) -> LoopbackCluster:
+    """The session's scheduler with its two workers up."""
+    booting_cluster.wait_for_workers(2)
+    return booting_cluster
+
+
+@pytest.fixture(scope="session")
+def prefect_harness(booting_cluster: LoopbackCluster) -> Iterator[str]:
+    """One ephemeral Prefect server for the whole session; yields its API URL. (The Dask
+    processes boot meanwhile: both take tens of seconds on a busy machine.)"""
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=180):
+        yield str(PREFECT_API_URL.value())
 
 
 def textured_jpeg(path: Path, seed: int, size: tuple[int, int] = (320, 240)) -> Path:

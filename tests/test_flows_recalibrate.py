@@ -21,7 +21,6 @@ from flows_fixtures import (
     LoopbackCluster,
     empty_imagery_folder,
     spread_cameras,
-    start_cluster,
     textured_jpeg,
 )
 
@@ -29,6 +28,7 @@ from catalog.cameras import write_cameras
 from catalog.db import query
 
 # The fixtures this module uses (flows_fixtures is shared; the harness lives here only).
+booting_cluster = flows_fixtures.booting_cluster
 prefect_harness = flows_fixtures.prefect_harness
 session_cluster = flows_fixtures.session_cluster
 frame_server = flows_fixtures.frame_server
@@ -128,40 +128,6 @@ def test_failure_isolation_and_idempotence(
     s3 = _run(session_cluster.address, catalog=str(catalog), db=str(db), retry_after_hours=0.0)
     assert s3["cameras_due"] == 5 and s3["due_reasons"] == {"retry": 5}
     assert _scalar(db, "SELECT count(*) FROM calibrations") == before["calibrations"] + 5
-
-
-def test_worker_killed_mid_run_loses_no_camera(
-    tmp_path: Path, prefect_harness: str, frame_server: FrameServer
-) -> None:
-    n = 8
-    frame_server.delay_s = 1.5
-    catalog = _slow_catalog(tmp_path, frame_server, n)
-    db = tmp_path / "catalog.duckdb"
-    cluster = start_cluster(tmp_path / "dask", 2)
-    victim = cluster.workers[0]
-    killed = threading.Event()
-
-    def killer() -> None:
-        deadline = time.monotonic() + 120
-        while frame_server.count() < 3 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        victim.send_signal(signal.SIGKILL)  # mid-request: both workers are busy now
-        killed.set()
-
-    t = threading.Thread(target=killer, daemon=True)
-    try:
-        t.start()
-        summary = _run(cluster.address, catalog=str(catalog), db=str(db))
-    finally:
-        cluster.close()
-    assert killed.is_set() and victim.poll() is not None
-    assert summary["cameras_due"] == n
-    rows = query(db, "SELECT camera_id, status, reason FROM calibrations").to_pylist()
-    assert sorted(r["camera_id"] for r in rows) == [f"slow{i:02d}" for i in range(n)]
-    # Every camera went through its real chain (no 'site job failed' from a lost worker).
-    assert all("no images within" in r["reason"] for r in rows), rows
-    # The site the dead worker was fetching was run again on the other worker.
-    assert frame_server.count() > n
 
 
 def test_resume_after_killing_flow_process(
@@ -302,3 +268,40 @@ def test_end_to_end_tiny_world_via_cli(
     assert second["site_models_cached"] == 1 and second["site_models_built"] == 0
     assert second["seconds"] < 0.5 * first["seconds"], (first["seconds"], second["seconds"])
     assert _scalar(db, "SELECT count(*) FROM runs") == 2
+
+
+def test_worker_killed_mid_run_loses_no_camera(
+    tmp_path: Path,
+    prefect_harness: str,
+    session_cluster: LoopbackCluster,
+    frame_server: FrameServer,
+) -> None:
+    """Kill one of the two worker processes while both are busy (this test runs last: it
+    leaves the session's cluster with a replacement worker)."""
+    n = 8
+    frame_server.delay_s = 1.5
+    catalog = _slow_catalog(tmp_path, frame_server, n)
+    db = tmp_path / "catalog.duckdb"
+    cluster = session_cluster
+    victim = cluster.workers[0]
+    killed = threading.Event()
+
+    def killer() -> None:
+        deadline = time.monotonic() + 120
+        while frame_server.count() < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        victim.send_signal(signal.SIGKILL)  # mid-request: both workers are busy now
+        killed.set()
+
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    summary = _run(cluster.address, catalog=str(catalog), db=str(db))
+    cluster.add_worker("w-replacement")
+    assert killed.is_set() and victim.poll() is not None
+    assert summary["cameras_due"] == n
+    rows = query(db, "SELECT camera_id, status, reason FROM calibrations").to_pylist()
+    assert sorted(r["camera_id"] for r in rows) == [f"slow{i:02d}" for i in range(n)]
+    # Every camera went through its real chain (no 'site job failed' from a lost worker).
+    assert all("no images within" in r["reason"] for r in rows), rows
+    # The site the dead worker was fetching was run again on the other worker.
+    assert frame_server.count() > n
