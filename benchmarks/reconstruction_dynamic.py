@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import RESULTS_DIR, machine_info, write_json  # noqa: E402
 from tasks.geo import EnuFrame  # noqa: E402
+from tasks.georegister import GeoRegistrationConfig, register_to_enu  # noqa: E402
 from tasks.site_model import SiteModel  # noqa: E402
 
 
@@ -83,8 +84,32 @@ def main(argv: list[str] | None = None) -> int:
     rp = args.site_dir / "points_removed.ply"
     removed = read_ply_xyz(rp) if rp.is_file() else np.zeros((0, 3))
 
+    # Take the GPS error out: align the model's panorama centres to the true ones first
+    # (a similarity about the known vertical), so distances measure the geometry only.
+    true = {p["name"]: np.array(p["position_enu"]) for p in gt["panoramas"]}
+    est = {
+        img.name.split("/", 1)[1]: np.asarray(img.projection_center()).ravel()
+        for img in model.reconstruction.images.values()
+        if img.has_pose and img.name.startswith("v00/")
+    }
+    names = sorted(n for n in est if n in true)
+    e_gt = gt_frame.enu_from_ecef(model.frame.ecef_from_enu(np.array([est[n] for n in names])))
+    fit = register_to_enu(
+        e_gt,
+        np.array([true[n] for n in names]),
+        np.array([0.0, 0.0, 1.0]),
+        GeoRegistrationConfig(per_run_bias=False),
+    )
+    if not fit.ok:
+        raise SystemExit(f"cannot align the model to the ground truth: {fit.reason}")
+    fit.enu_from_model.t[2] += float(
+        np.median(np.array([true[n] for n in names])[:, 2] - fit.enu_from_model.apply(e_gt)[:, 2])
+    )
+
     def to_gt(p: np.ndarray) -> np.ndarray:
-        return gt_frame.enu_from_ecef(model.frame.ecef_from_enu(p)) if len(p) else p
+        if not len(p):
+            return p
+        return fit.enu_from_model.apply(gt_frame.enu_from_ecef(model.frame.ecef_from_enu(p)))
 
     d_kept = static_distance(args.world, args.site_index, to_gt(kept))
     d_removed = (

@@ -134,6 +134,69 @@ def predict(
     }
 
 
+def render(result: dict[str, Any]) -> str:
+    """The benchmark's Markdown report from its JSON result."""
+    w = result["world"]
+    rerun = result["cached_rerun"]
+    figures = result
+    table = markdown_table(
+        [
+            "workers",
+            "cameras",
+            "sites",
+            "accepted",
+            "seconds",
+            "cameras/hour",
+            "speed-up",
+            "efficiency",
+        ],
+        [
+            [
+                r["workers"],
+                r["cameras"],
+                r["sites"],
+                r["counts"].get("accepted", 0),
+                r["seconds"],
+                r["cameras_per_hour"],
+                r["speedup"],
+                r["efficiency"],
+            ]
+            for r in result["runs"]
+        ],  # fmt: skip
+        digits=2,
+    )
+    p = result["prediction_100_workers_10000_cameras"]
+    return (
+        f"## Scaling: recalibrate flow, {w['preset']} world x {w['sites']} sites (2-core CPU dev box)\n\n"
+        + table
+        + f"\nRe-run of every camera on the same store ({rerun['workers']} workers): "
+        f"{rerun['seconds']:.1f} s = {100 * result['cached_rerun']['fraction_of_first']:.0f} % "
+        f"of the first run ({rerun['site_models_cached']} models from the cache, "
+        f"{rerun['site_models_built']} rebuilt"
+        + (
+            ": their content keys (imagery ids + reconstruction config hash) changed "
+            "between the runs, e.g. the reconstruction code's config gained a field"
+            if rerun["site_models_built"]
+            else ""
+        )
+        + ").\n\n"
+        f"Per-stage figures (1 worker): reconstruction {figures['reconstruct_s_per_site']:.1f} s/site, "
+        f"imagery {figures['imagery_s_per_site']:.1f} s/site, frame {figures['frame_s_per_camera']:.2f} s/camera, "
+        f"localization {figures['localize_s_per_camera']:.1f} s/camera, overhead "
+        f"{figures['overhead_s_per_site']:.1f} s/site.\n\n"
+        f"Prediction for {p['cameras']:,} cameras on {p['workers']} workers: the US list's site sizes "
+        f"give {p['sites']:,} sites ({p['cameras_per_site_mean']:.2f} cameras/site), "
+        f"{p['worker_hours']:.0f} worker-hours; at the measured 2-worker efficiency "
+        f"({result['runs'][-1]['efficiency']:.2f}) about {p['wall_s'] / 3600:.1f} h wall ({p['cameras_per_hour']:.0f} cameras/hour); "
+        f"a re-run with cached site models about {p['rerun_wall_s'] / 3600:.1f} h. Sites are "
+        "independent tasks, so the curve stays near-linear until the scheduler, the shared "
+        "artifact store or the single ingest step become the bottleneck; most sites hold one "
+        "camera, so reconstruction dominates and caching site models is what makes nightly "
+        "re-runs cheap.\n\n"
+        f"Machine: {result['load_note']}.\n"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--preset", default="tiny", help="synthetic world preset")
@@ -142,7 +205,14 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2", help="comma list of worker counts")
     ap.add_argument("--reconstruction", default="small", help="reconstruction preset")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    ap.add_argument(
+        "--render-only", action="store_true", help="rewrite scaling.md from scaling.json"
+    )
     args = ap.parse_args()
+    if args.render_only:
+        result = json.loads((args.out / "scaling.json").read_text())
+        write_markdown(args.out / "scaling.md", render(result))
+        return
     counts = [int(w) for w in args.workers.split(",")]
 
     load_before = list(os.getloadavg())
@@ -212,55 +282,7 @@ def main() -> None:
         "load_note": load_note(load_before, load_after, os.cpu_count()),
     }
     write_json(args.out / "scaling.json", result)
-    table = markdown_table(
-        [
-            "workers",
-            "cameras",
-            "sites",
-            "accepted",
-            "seconds",
-            "cameras/hour",
-            "speed-up",
-            "efficiency",
-        ],
-        [
-            [
-                r["workers"],
-                r["cameras"],
-                r["sites"],
-                r["counts"].get("accepted", 0),
-                r["seconds"],
-                r["cameras_per_hour"],
-                r["speedup"],
-                r["efficiency"],
-            ]
-            for r in runs
-        ],  # fmt: skip
-        digits=2,
-    )
-    p = prediction
-    md = (
-        f"## Scaling: recalibrate flow, {args.preset} world x {args.sites} sites (2-core CPU dev box)\n\n"
-        + table
-        + f"\nRe-run with every site model cached ({counts[-1]} workers): "
-        f"{rerun['seconds']:.1f} s = {100 * result['cached_rerun']['fraction_of_first']:.0f} % "
-        f"of the first run ({rerun['site_models_cached']} models from the cache, "
-        f"{rerun['site_models_built']} rebuilt).\n\n"
-        f"Per-stage figures (1 worker): reconstruction {figures['reconstruct_s_per_site']:.1f} s/site, "
-        f"imagery {figures['imagery_s_per_site']:.1f} s/site, frame {figures['frame_s_per_camera']:.2f} s/camera, "
-        f"localization {figures['localize_s_per_camera']:.1f} s/camera, overhead "
-        f"{figures['overhead_s_per_site']:.1f} s/site.\n\n"
-        f"Prediction for {p['cameras']:,} cameras on {p['workers']} workers: the US list's site sizes "
-        f"give {p['sites']:,} sites ({p['cameras_per_site_mean']:.2f} cameras/site), "
-        f"{p['worker_hours']:.0f} worker-hours; at the measured 2-worker efficiency "
-        f"({eff:.2f}) about {p['wall_s'] / 3600:.1f} h wall ({p['cameras_per_hour']:.0f} cameras/hour); "
-        f"a re-run with cached site models about {p['rerun_wall_s'] / 3600:.1f} h. Sites are "
-        "independent tasks, so the curve stays near-linear until the scheduler, the shared "
-        "artifact store or the single ingest step become the bottleneck; most sites hold one "
-        "camera, so reconstruction dominates and caching site models is what makes nightly "
-        "re-runs cheap.\n\n"
-        f"Machine: {result['load_note']}.\n"
-    )
+    md = render(result)
     write_markdown(args.out / "scaling.md", md)
     print(md)  # noqa: T201 - a benchmark's report for people
     shutil.rmtree(tmp_root, ignore_errors=True)

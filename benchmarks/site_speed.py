@@ -331,6 +331,12 @@ def evaluation(world: Path, site_id: str, records: list[Any]) -> dict[str, Any]:
     return {k: s.get(k) for k in keep}
 
 
+def _rss_at_start(prof_dict: dict[str, Any]) -> float:
+    """Process RSS (GiB) when the run's first stage began: what earlier parts left."""
+    st = list(prof_dict["stages"].values())
+    return min((v["rss_start_bytes"] for v in st if v["rss_start_bytes"]), default=0) / GIB
+
+
 def _stage_table(prof_dict: dict[str, Any]) -> dict[str, dict[str, float]]:
     st = prof_dict["stages"]
     out: dict[str, dict[str, float]] = {}
@@ -406,6 +412,7 @@ def run_ours(
         "reconstruct_s": prof.seconds("reconstruct"),
         "localize_s": prof.seconds("localize"),
         "peak_rss_gib": pd["peak_rss_bytes"] / GIB,
+        "rss_at_start_gib": _rss_at_start(pd),
         "stages": _stage_table(pd),
         "profile": pd,
         "site_timings_s": st.get("timings", {}),
@@ -462,6 +469,7 @@ def run_peer_chain(
         "reconstruct_s": prof.seconds("reconstruct"),
         "localize_s": prof.seconds("localize"),
         "peak_rss_gib": pd["peak_rss_bytes"] / GIB,
+        "rss_at_start_gib": _rss_at_start(pd),
         "stages": _stage_table(pd),
         "profile": pd,
         "pairs": {
@@ -744,6 +752,7 @@ def to_markdown(doc: dict[str, Any]) -> str:
     rows.append(["**total**"] + [f"**{runs[c]['total_s']:.1f}** ({cpu_total(runs[c]):.1f})"
                                   for c in cols])  # fmt: skip
     rows.append(["peak RSS GiB"] + [runs[c]["peak_rss_gib"] for c in cols])
+    rows.append(["RSS at start GiB"] + [runs[c].get("rss_at_start_gib") for c in cols])
     lines.append(markdown_table(head, rows))
     lines += ["## Model and accuracy", ""]
     acc_rows = []
@@ -855,8 +864,8 @@ def _past(deadline: str | None) -> bool:
 
 
 def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str, Any]:
-    """All parts in order -- unit costs, ours with the first features, the peer, the
-    re-run, pair selection, ours with the other features -- writing the JSON and Markdown
+    """All parts in order -- ours with the first features, the peer, the re-run, pair
+    selection, ours with the other features, unit costs -- writing the JSON and Markdown
     after each part to ``out`` (if given), so parts skipped by ``--deadline`` (or a run
     stopped early) lose nothing done before them."""
     from tasks.features.base import FeatureConfig
@@ -945,8 +954,6 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
                                           tuning=tuning)  # fmt: skip
 
     steps: list[tuple[str, Any]] = []
-    if not args.no_costs:
-        steps.append(("costs", costs))
     if features:
         steps.append((f"ours:{features[0]}", lambda: ours(features[0])))
     if not args.no_peer:
@@ -956,6 +963,9 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
     if not args.no_pairs:
         steps.append(("pairs", pairs))
     steps += [(f"ours:{f}", (lambda f=f: ours(f))) for f in features[1:]]
+    # Last: the learned models it loads stay resident and would inflate the RSS of the runs.
+    if not args.no_costs:
+        steps.append(("costs", costs))
     for name, fn in steps:
         if _past(args.deadline):
             log.warning("past the deadline %s UTC: skipping %s", args.deadline, name)

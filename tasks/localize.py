@@ -47,6 +47,10 @@ class LocalizationConfig:
     with the frame's width (a 1920 px frame gets twice the threshold)."""
 
     top_k: int = 15  # views retrieved by global descriptor
+    # Sites with at most this many views are matched against every view: on the tiny world
+    # the views richest in 3D matches for a pole camera were not in VLAD's top 15 (which
+    # held ~150 of the 1400 matches with 3D points). 0 = always retrieve.
+    match_all_views_up_to: int = 100
     # The frame's features: more keypoints than a view's (one frame against many views),
     # and a looser Lowe ratio for SIFT (RANSAC removes the extra outliers; the strict
     # ratio kept only a few dozen matches across the height and focal change between a
@@ -636,7 +640,13 @@ def localize_frame(
         res.timings_s = timings
         return res
     t1 = time.perf_counter()
-    views = site.retrieve(feats, cfg.top_k)
+    all_views = [str(v) for v in getattr(site, "view_names", [])]
+    if all_views and len(all_views) <= cfg.match_all_views_up_to:
+        # Retrieval order first (for the record), then the rest.
+        ranked = site.retrieve(feats, cfg.top_k)
+        views = ranked + [v for v in all_views if v not in set(ranked)]
+    else:
+        views = site.retrieve(feats, cfg.top_k)
     res.retrieved_views = list(views)
     corr = collect_correspondences(feats, site, list(views), get_matcher(fcfg))
     timings["match"] = time.perf_counter() - t1

@@ -286,7 +286,9 @@ def test_per_run_gps_bias_is_estimated_so_it_cannot_distort_scale():
     plain = register_to_enu(
         p_model, p_gps, up, GeoRegistrationConfig(per_run_bias=False), runs=runs
     )
-    per_run = register_to_enu(p_model, p_gps, up, GeoRegistrationConfig(), runs=runs)
+    per_run = register_to_enu(
+        p_model, p_gps, up, GeoRegistrationConfig(jitter_sigma_m=0.01), runs=runs
+    )
     assert per_run.per_run_bias and not plain.per_run_bias
     err_plain = abs(plain.enu_from_model.scale / sim.scale - 1)
     err_run = abs(per_run.enu_from_model.scale / sim.scale - 1)
