@@ -39,8 +39,8 @@ ENV_CLUSTER = "PLANETCAL_DASK_CLUSTER"
 
 DEMO_QUERY = (
     "SELECT camera_id, status, round(fx, 1) AS fx, round(heading_deg, 1) AS heading, "
-    "round(tilt_deg, 1) AS tilt, round(camera_height_m, 2) AS height_m, num_inliers, "
-    "left(reason, 60) AS reason FROM calibrations WHERE run_id = '{run_id}' ORDER BY camera_id"
+    "round(tilt_deg, 1) AS tilt, round(camera_height_m, 2) AS height_m, num_inliers "
+    "FROM calibrations WHERE run_id = '{run_id}' ORDER BY camera_id"
 )
 
 
@@ -369,14 +369,14 @@ def demo_command(
     report.write_json(out / "evaluation.json")
     md = report.to_markdown(f"Demo accuracy ({preset}, seed {seed})")
     (out / "evaluation.md").write_text(md)
-    from rich.markdown import Markdown
-
-    _out().print(Markdown(md))
+    # Plain Markdown: the table has 16 columns, too wide to lay out in most terminals.
+    typer.echo(md)
     from catalog.db import query
 
     sql = DEMO_QUERY.format(run_id=summary["run_id"])
     table = query(db, sql)
-    t = Table(title="SQL: " + sql.split(" FROM ")[0][:60] + " ...")
+    typer.echo(f'planetcal query --db {db} "{sql}"')
+    t = Table()
     for name in table.column_names:
         t.add_column(name)
     for row in table.to_pylist():

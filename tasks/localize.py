@@ -47,10 +47,11 @@ class LocalizationConfig:
     with the frame's width (a 1920 px frame gets twice the threshold)."""
 
     top_k: int = 15  # views retrieved by global descriptor
-    # Sites with at most this many views are matched against every view: on the tiny world
+    # Sites with at most this many views are matched against every view. On the tiny world
     # the views richest in 3D matches for a pole camera were not in VLAD's top 15 (which
-    # held ~150 of the 1400 matches with 3D points). 0 = always retrieve.
-    match_all_views_up_to: int = 100
+    # held ~150 of the 1400 matches with 3D points), but matching all 72 views also let
+    # RANSAC settle on wrong cameras (the gates rejected them): off until measured better.
+    match_all_views_up_to: int = 0
     # The frame's features: more keypoints than a view's (one frame against many views),
     # and a looser Lowe ratio for SIFT (RANSAC removes the extra outliers; the strict
     # ratio kept only a few dozen matches across the height and focal change between a

@@ -548,6 +548,15 @@ def georegister_and_fit_plane(
         sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
         w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
         factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
+        if abs(factor_h - 1.0) > 3.0 * float(np.hypot(sig_gps, sig_h)):
+            # The two cues disagree beyond their errors: the plane is likely not the road
+            # (a pavement or car tops): keep the GPS scale.
+            log.warning(
+                "camera-height scale cue %.3f disagrees with GPS (sigma %.3f): not used",
+                factor_h,
+                sig_gps,
+            )
+            factor = 1.0
         pivot = pano_centres.mean(axis=0)
         sim = rescale_about(sim, factor, pivot)
         extra.update(
