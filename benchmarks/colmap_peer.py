@@ -314,7 +314,11 @@ def run_peer(
                 stats["levelled"] = True
                 stats["registration"]["model_tilt_after_levelling_deg"] = model_tilt_deg(rec)
         stats["points"] = int(rec.num_points3D())
-        stats["plane"] = plane.to_dict() if plane.ok else {"ok": False, "reason": plane.reason}
+        stats["plane"] = (
+            plane.to_dict()
+            if plane.ok
+            else {"ok": False, "reason": plane.reason, "candidates": plane.candidates}
+        )
         if not plane.ok:
             return _write_rejected(out_dir, f"road plane not found: {plane.reason}", stats)
         with stage("write"):
