@@ -126,12 +126,14 @@ def textured_jpeg(path: Path, seed: int, size: tuple[int, int] = (320, 240)) -> 
 
 class FrameServer:
     """HTTP on 127.0.0.1 serving ``/slow/<name>.jpg`` (a JPEG after ``delay_s``) and
-    ``/html/<name>.jpg`` (an HTML error page with status 200). Counts requests."""
+    ``/html/<name>.jpg`` (an HTML error page with status 200). Counts requests, and the
+    slow ones in flight."""
 
     def __init__(self, jpeg: bytes, delay_s: float = 1.0) -> None:
         self.jpeg = jpeg
         self.delay_s = delay_s
         self.requests: list[str] = []
+        self.inflight = 0  # slow requests being answered right now
         self.lock = threading.Lock()
         server = self
 
@@ -140,7 +142,13 @@ class FrameServer:
                 with server.lock:
                     server.requests.append(self.path)
                 if self.path.startswith("/slow/"):
-                    time.sleep(server.delay_s)
+                    with server.lock:
+                        server.inflight += 1
+                    try:
+                        time.sleep(server.delay_s)
+                    finally:
+                        with server.lock:
+                            server.inflight -= 1
                     body, ctype = server.jpeg, "image/jpeg"
                 elif self.path.startswith("/html/"):
                     body, ctype = b"<html><body>camera offline</body></html>", "text/html"

@@ -288,9 +288,13 @@ def test_worker_killed_mid_run_loses_no_camera(
 
     def killer() -> None:
         deadline = time.monotonic() + 120
-        while frame_server.count() < 3 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        victim.send_signal(signal.SIGKILL)  # mid-request: both workers are busy now
+        # Wait until both workers are inside a frame request (one worker thread each),
+        # so that the victim is certainly in the middle of a site.
+        while time.monotonic() < deadline and not (
+            frame_server.count() >= 3 and frame_server.inflight == 2
+        ):
+            time.sleep(0.01)
+        victim.send_signal(signal.SIGKILL)
         killed.set()
 
     t = threading.Thread(target=killer, daemon=True)
