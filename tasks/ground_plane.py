@@ -1,5 +1,7 @@
 """The road plane: RANSAC (open3d) on 3D points about one camera height below the
-panorama centres, normal near up, refined by least squares on the inliers.
+panorama centres, normal near up, refined by least squares on the inliers; and the road
+level right under the capture track (:func:`road_height_under_track`), the metric scale cue
+(the capture camera's known height above the road it drives on).
 
 Everything is in ENU metres; the plane is ``n . p + d = 0`` with ``n`` unit and up.
 """
@@ -34,6 +36,16 @@ class GroundPlaneConfig:
     max_planes: int = 4
     near_radius_m: float = 6.0
     seed: int = 0
+    # Road under the capture track (the scale cue): points within track_radius_m of the
+    # path between panorama centres; the road is the lowest well-supported height level
+    # (kerbs and pavements stand 15 cm above it).
+    track_radius_m: float = 8.0
+    road_bandwidth_m: float = 0.03
+    road_window_m: float = 0.05
+    road_min_support: int = 4
+    road_peak_fraction: float = 0.1
+    # Systematic error of the road height (triangulation bias, road camber), metres.
+    road_systematic_m: float = 0.02
 
 
 @dataclass
@@ -140,3 +152,87 @@ def fit_ground_plane(points: FloatArray, centres: FloatArray, cfg: GroundPlaneCo
     fit = PlaneFit(True, "", n, d, rmse, len(inl), len(cand), heights)
     log.info("road plane: %s", fit.to_dict())
     return fit
+
+
+@dataclass
+class TrackRoad:
+    """The road level under the capture track: centres' median height above it (metres in
+    the frame of the inputs), its standard error, and the supporting points."""
+
+    height: float
+    sigma: float
+    support: int
+    candidates: int
+    spread: float
+
+
+def _distance_to_track(
+    p_xy: FloatArray, centres: FloatArray, segments: list[tuple[int, int]]
+) -> tuple[FloatArray, FloatArray]:
+    """Horizontal distance (N,) of points (N, 2) to the track (centres (M, 3) and segments
+    between them) and the track's height (N,) at the nearest place (interpolated)."""
+    best = np.linalg.norm(p_xy[:, None, :] - centres[None, :, :2], axis=-1)  # (N, M)
+    k = np.argmin(best, axis=1)
+    dist = best[np.arange(len(p_xy)), k]
+    z = centres[k, 2].copy()
+    for a, b in segments:
+        ab = centres[b, :2] - centres[a, :2]
+        L2 = float(ab @ ab)
+        if L2 < 1e-12:
+            continue
+        t = np.clip(((p_xy - centres[a, :2]) @ ab) / L2, 0.0, 1.0)
+        d = np.linalg.norm(p_xy - (centres[a, :2] + t[:, None] * ab), axis=1)
+        closer = d < dist
+        dist = np.where(closer, d, dist)
+        z = np.where(closer, centres[a, 2] + t * (centres[b, 2] - centres[a, 2]), z)
+    return dist, z
+
+
+def road_height_under_track(
+    points: FloatArray,
+    centres: FloatArray,
+    segments: list[tuple[int, int]],
+    cfg: GroundPlaneConfig,
+) -> TrackRoad | None:
+    """Height of the capture track above the road, from points (N, 3) in a levelled frame
+    (z up, units of the inputs; ``cfg.camera_height_m`` in those units sets the search
+    band), panorama centres (M, 3) and track segments (index pairs of consecutive centres).
+
+    The car drives on the road, so points near its path and about one camera height below
+    it are road surface, kerbs, pavement or noise. A kernel density of their depths below
+    the track has a peak per surface; the road is the deepest peak with real support
+    (nothing lies below the road, kerbs and pavements lie above it). Returns None when
+    there is no such peak.
+    """
+    points = np.asarray(points, float)
+    centres = np.asarray(centres, float)
+    if len(points) == 0 or len(centres) == 0:
+        return None
+    dist, z_track = _distance_to_track(points[:, :2], centres, segments)
+    h = z_track - points[:, 2]
+    band = 0.4 * cfg.camera_height_m
+    h = h[(dist <= cfg.track_radius_m) & (np.abs(h - cfg.camera_height_m) <= band)]
+    if len(h) < cfg.road_min_support:
+        return None
+    grid = np.arange(h.min(), h.max() + 1e-9, cfg.road_bandwidth_m / 6.0)
+    dens = np.exp(-0.5 * ((grid[:, None] - h[None, :]) / cfg.road_bandwidth_m) ** 2).sum(axis=1)
+    peaks = [
+        k
+        for k in range(len(grid))
+        if (k == 0 or dens[k] >= dens[k - 1]) and (k == len(grid) - 1 or dens[k] >= dens[k + 1])
+    ]
+    good = []
+    for k in peaks:
+        support = int(np.sum(np.abs(h - grid[k]) <= cfg.road_window_m))
+        if support >= cfg.road_min_support and dens[k] >= cfg.road_peak_fraction * dens.max():
+            good.append(k)
+    if not good:
+        return None
+    k = max(good, key=lambda q: grid[q])
+    sel = h[np.abs(h - grid[k]) <= cfg.road_window_m]
+    height = float(np.median(sel))
+    spread = float(1.4826 * np.median(np.abs(sel - height)))
+    sigma = float(np.hypot(1.25 * max(spread, 0.01) / np.sqrt(len(sel)), cfg.road_systematic_m))
+    road = TrackRoad(height, sigma, len(sel), len(h), spread)
+    log.info("road under the capture track: %s", road)
+    return road

@@ -43,7 +43,13 @@ from tasks.georegister import (
     register_to_enu,
     rescale_about,
 )
-from tasks.ground_plane import GroundPlaneConfig, PlaneFit, fit_ground_plane
+from tasks.ground_plane import (
+    GroundPlaneConfig,
+    PlaneFit,
+    TrackRoad,
+    fit_ground_plane,
+    road_height_under_track,
+)
 from tasks.log import get_logger
 from tasks.masks import ConsistencyReport, MaskConfig, filter_inconsistent_points, geometric_mask
 from tasks.panorama import PRESETS as CUT_PRESETS
@@ -494,6 +500,23 @@ def _sim3_to_pycolmap(sim: Sim3) -> Any:
     return pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t)
 
 
+def _plane_from_track_road(road: TrackRoad, pano_centres: FloatArray, fit: PlaneFit) -> PlaneFit:
+    """The level road plane (ENU up) ``road.height`` below the panorama centres (M, 3)."""
+    z_road = float(np.median(pano_centres[:, 2])) - road.height
+    n = np.array([0.0, 0.0, 1.0])
+    heights = [float(z - z_road) for z in pano_centres[:, 2]]
+    return PlaneFit(
+        True,
+        "",
+        n,
+        -z_road,
+        road.spread,
+        road.support,
+        max(fit.candidates, road.candidates),
+        heights,
+    )
+
+
 def georegister_and_fit_plane(
     rec: Any,
     images: dict[str, _Image],
@@ -502,7 +525,9 @@ def georegister_and_fit_plane(
     cfg: ReconstructionConfig,
 ) -> tuple[RegistrationResult, PlaneFit, dict[str, Any]]:
     """Register ``rec`` to ENU in place (transform applied), then fit the road plane and use
-    the capture height as a second scale cue (panorama sites)."""
+    the capture height as a second scale cue (panorama sites): measured on the road under
+    the capture track when it has points there; the road plane is then level (the levelled
+    panoramas' up) at that road height, else the RANSAC plane."""
     groups, c_model, down_model = _group_centres(rec, group_of)
     gps = np.array(
         [
@@ -538,14 +563,35 @@ def georegister_and_fit_plane(
     )
     plane = fit_ground_plane(pts, pano_centres, gcfg)
     extra["scale_gps"] = sim.scale
-    if plane.ok and is_pano.any() and cfg.use_height_scale:
-        # Second scale cue: the capture camera's known height above the road. Combine
-        # with the GPS scale by inverse variance (relative sigmas).
-        h = plane.camera_height_m
+    # The capture track: consecutive panoramas of one run (by capture time).
+    pano_groups = [g for g, p in zip(groups, is_pano, strict=True) if p]
+    order = sorted(
+        range(len(pano_groups)),
+        key=lambda k: (images[pano_groups[k]].date, _iso(images[pano_groups[k]].record) or ""),
+    )
+    segments = [
+        (a, b)
+        for a, b in zip(order, order[1:], strict=False)
+        if images[pano_groups[a]].date == images[pano_groups[b]].date
+    ]
+    road = (
+        road_height_under_track(pts, pano_centres, segments, gcfg)
+        if is_pano.any() and cfg.use_height_scale
+        else None
+    )
+    if (plane.ok or road is not None) and is_pano.any() and cfg.use_height_scale:
+        # Second scale cue: the capture camera's known height above the road, measured on
+        # the road right under the capture track when it has points there (the car drives
+        # on it: no pavement), else on the fitted plane. Combine with the GPS scale by
+        # inverse variance (relative sigmas).
+        if road is not None:
+            h, sig_h = road.height, road.sigma / road.height
+        else:
+            h = plane.camera_height_m
+            sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
         factor_h = cfg.camera_height_m / h
         sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
         sig_gps = max(sig_gps, 1e-3)
-        sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
         w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
         factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
         if abs(factor_h - 1.0) > 3.0 * float(np.hypot(sig_gps, sig_h)):
@@ -562,6 +608,7 @@ def georegister_and_fit_plane(
         extra.update(
             {
                 "scale_height_factor": factor_h,
+                "scale_height_source": "road under track" if road is not None else "plane",
                 "scale_sigma_gps": sig_gps,
                 "scale_sigma_height": sig_h,
                 "scale_factor_applied": factor,
@@ -572,6 +619,12 @@ def georegister_and_fit_plane(
         centres = sim.apply(c_model)
         pano_centres = centres[is_pano]
         plane = fit_ground_plane(pts, pano_centres, gcfg)
+        road = road_height_under_track(pts, pano_centres, segments, gcfg)
+        if road is not None:
+            # The levelled panoramas' up is far better than a plane through a few dozen
+            # noisy road points (hundredths of a degree against tenths), so the road plane
+            # is level, at the road's height under the track.
+            plane = _plane_from_track_road(road, pano_centres, plane)
     rec.transform(_sim3_to_pycolmap(sim))
     extra["centre_error_vs_gps_m"] = {
         g: float(np.linalg.norm(centres[i] - gps[i])) for i, g in enumerate(groups)
