@@ -108,10 +108,12 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
         "gps_rmse_m": float(np.sqrt(np.mean(gps_h**2))),
     }
     print("tiny-world figures:", figures)
-    # What the SIFT baseline reaches on this world (targets: 1 %, 0.5 deg, 5 cm).
-    assert abs(scale_err) <= 0.06, figures
-    assert normal_err <= 1.0, figures
-    assert abs(height_err) <= 0.3, figures
+    # Targets: 1 %, 0.5 deg, 5 cm. With the scale from the road under the capture track
+    # this world gives 0.25 %, 0.0 deg (the levelled rig), 0.02 m; bounds leave margin for
+    # run-to-run SfM differences (the height cue's sigma is ~1 %).
+    assert abs(scale_err) <= 0.02, figures
+    assert normal_err <= 0.5, figures
+    assert abs(height_err) <= 0.1, figures
     # The model answers E's queries.
     some = model.view_names[0]
     f = model.features(some)
