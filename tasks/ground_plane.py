@@ -43,7 +43,10 @@ class GroundPlaneConfig:
     road_bandwidth_m: float = 0.03
     road_window_m: float = 0.05
     road_min_support: int = 4
-    road_peak_fraction: float = 0.1
+    road_peak_fraction: float = 0.5
+    # Points count less with horizontal distance from the track (the road is right under
+    # it, pavements beside it): weight 1 / (1 + (distance / track_weight_m)^2).
+    track_weight_m: float = 4.0
     # Systematic error of the road height (triangulation bias, road camber), metres.
     road_systematic_m: float = 0.02
 
@@ -211,11 +214,13 @@ def road_height_under_track(
     dist, z_track = _distance_to_track(points[:, :2], centres, segments)
     h = z_track - points[:, 2]
     band = 0.4 * cfg.camera_height_m
-    h = h[(dist <= cfg.track_radius_m) & (np.abs(h - cfg.camera_height_m) <= band)]
+    keep = (dist <= cfg.track_radius_m) & (np.abs(h - cfg.camera_height_m) <= band)
+    h, weight = h[keep], 1.0 / (1.0 + (dist[keep] / cfg.track_weight_m) ** 2)
     if len(h) < cfg.road_min_support:
         return None
     grid = np.arange(h.min(), h.max() + 1e-9, cfg.road_bandwidth_m / 6.0)
-    dens = np.exp(-0.5 * ((grid[:, None] - h[None, :]) / cfg.road_bandwidth_m) ** 2).sum(axis=1)
+    kernel = np.exp(-0.5 * ((grid[:, None] - h[None, :]) / cfg.road_bandwidth_m) ** 2)
+    dens = kernel @ weight
     peaks = [
         k
         for k in range(len(grid))

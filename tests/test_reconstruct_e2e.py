@@ -1,6 +1,6 @@
 """End-to-end reconstruction: the `tiny` synthetic world through the CLI, and the Lund
 street's real photos. Figures are compared with the ground truth; thresholds are what the
-SIFT baseline reaches here (see the issue note for the targets it does not yet meet)."""
+SIFT baseline reaches here, with margin (the tiny world meets the issue's targets)."""
 
 from __future__ import annotations
 

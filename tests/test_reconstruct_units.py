@@ -159,20 +159,21 @@ def test_plane_reports_missing_ground():
 
 
 def test_road_under_the_track_is_the_lowest_supported_level_not_the_pavement():
-    # Few road points near a bent track, many pavement points (15 cm up) beside it, some
-    # car-roof-like clutter higher up and one stray point below: the road level wins.
+    # Few road points near the track, more pavement points (15 cm up) beside it, car-roof
+    # clutter higher up and scattered strays below the road: the road level wins.
     rng = np.random.default_rng(1)
-    centres = np.array([[0.0, 0.0, 2.5], [6.0, 0.0, 2.52], [10.0, 5.0, 2.54]])
-    road = np.c_[rng.uniform(-2, 12, 8), rng.uniform(-3, 3, 8), rng.normal(0, 0.015, 8)]
-    pav = np.c_[rng.uniform(-2, 12, 40), rng.uniform(4, 7, 40), 0.15 + rng.normal(0, 0.01, 40)]
+    centres = np.array([[0.0, 0.0, 2.5], [6.0, 0.0, 2.52], [12.0, 1.0, 2.54]])
+    road = np.c_[rng.uniform(-2, 14, 12), rng.uniform(-3, 3, 12), rng.normal(0, 0.015, 12)]
+    side = rng.choice([-1, 1], 30)
+    pav = np.c_[rng.uniform(-2, 14, 30), side * rng.uniform(5, 8, 30), rng.normal(0.15, 0.01, 30)]
     clutter = np.c_[rng.uniform(0, 8, 15), rng.uniform(-3, 3, 15), rng.uniform(0.4, 1.2, 15)]
-    stray = np.array([[3.0, 1.0, -0.4]])
+    strays = np.c_[rng.uniform(0, 12, 5), rng.uniform(-2, 2, 5), rng.uniform(-0.45, -0.25, 5)]
     far_road = np.c_[rng.uniform(30, 40, 50), rng.uniform(30, 40, 50), np.full(50, -0.5)]
-    pts = np.concatenate([road, pav, clutter, stray, far_road])
+    pts = np.concatenate([road, pav, clutter, strays, far_road])
     road_fit = road_height_under_track(pts, centres, [(0, 1), (1, 2)], GroundPlaneConfig())
     assert road_fit is not None
     assert road_fit.height == pytest.approx(2.52, abs=0.02)
-    assert road_fit.support >= 6
+    assert road_fit.support >= 8
     assert 0.005 < road_fit.sigma < 0.05
     # Nothing under the track: no cue (the caller falls back to the plane fit).
     assert road_height_under_track(far_road, centres, [(0, 1)], GroundPlaneConfig()) is None
