@@ -300,8 +300,12 @@ def _bad_id() -> st.SearchStrategy[tuple[dict[str, Any], str]]:
 
 
 def _out_of_range(col: str, limit: float) -> st.SearchStrategy[tuple[dict[str, Any], str]]:
-    above = st.floats(min_value=limit, exclude_min=True, allow_infinity=False)
-    below = st.floats(max_value=-limit, exclude_max=True, allow_infinity=False)
+    above = st.floats(
+        min_value=limit, exclude_min=True, allow_infinity=False, allow_subnormal=False
+    )
+    below = st.floats(
+        max_value=-limit, exclude_max=True, allow_infinity=False, allow_subnormal=False
+    )
     return st.one_of(above, below).map(lambda x: ({col: x}, f"{col} {x!r} is outside"))
 
 

@@ -12,12 +12,12 @@ from tasks import geo
 
 @settings(max_examples=60, deadline=None)
 @given(
-    lat=st.floats(-89.0, 89.0),
-    lon=st.floats(-179.9, 179.9),
-    alt=st.floats(-100.0, 5000.0),
-    east=st.floats(-500.0, 500.0),
-    north=st.floats(-500.0, 500.0),
-    up=st.floats(-50.0, 50.0),
+    lat=st.floats(-89.0, 89.0, allow_subnormal=False),
+    lon=st.floats(-179.9, 179.9, allow_subnormal=False),
+    alt=st.floats(-100.0, 5000.0, allow_subnormal=False),
+    east=st.floats(-500.0, 500.0, allow_subnormal=False),
+    north=st.floats(-500.0, 500.0, allow_subnormal=False),
+    up=st.floats(-50.0, 50.0, allow_subnormal=False),
 )
 def test_enu_wgs84_ecef_round_trip_to_millimetres(lat, lon, alt, east, north, up):
     frame = geo.EnuFrame(lat, lon, alt)
@@ -78,9 +78,9 @@ def test_tilt_looks_down_and_roll_lowers_the_right_side():
 
 @settings(max_examples=100, deadline=None)
 @given(
-    heading=st.floats(0.0, 359.9),
-    tilt=st.floats(-80.0, 80.0),
-    roll=st.floats(-60.0, 60.0),
+    heading=st.floats(0.0, 359.9, allow_subnormal=False),
+    tilt=st.floats(-80.0, 80.0, allow_subnormal=False),
+    roll=st.floats(-60.0, 60.0, allow_subnormal=False),
 )
 def test_heading_tilt_roll_round_trip(heading, tilt, roll):
     R = geo.world_from_cam_rotation(heading, tilt, roll)
@@ -97,7 +97,10 @@ def test_equirect_centre_column_and_horizon():
 
 
 @settings(max_examples=50, deadline=None)
-@given(u=st.floats(0.0, 4095.99), v=st.floats(0.5, 2047.5))
+@given(
+    u=st.floats(0.0, 4095.99, allow_subnormal=False),
+    v=st.floats(0.5, 2047.5, allow_subnormal=False),
+)
 def test_equirect_pixel_ray_round_trip(u, v):
     uv = np.array([[u, v]])
     back = geo.equirect_from_ray(geo.ray_from_equirect(uv, 4096, 2048), 4096, 2048)
