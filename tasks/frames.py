@@ -35,7 +35,7 @@ import shutil
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -85,6 +85,14 @@ _STILL_CONTENT_TYPES = ("image/", "application/octet-stream", "binary/octet-stre
 _TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
 
 
+def allowed_hosts_from_env() -> tuple[str, ...] | None:
+    """Hosts from ``PLANETCAL_ALLOWED_HOSTS`` (comma-separated), or None (any host) if unset."""
+    raw = os.environ.get("PLANETCAL_ALLOWED_HOSTS")
+    if raw is None:
+        return None
+    return tuple(h.strip() for h in raw.split(",") if h.strip())
+
+
 @dataclass(frozen=True)
 class FrameConfig:
     """How frames are fetched and judged.
@@ -113,7 +121,9 @@ class FrameConfig:
     # None: any host. A tuple: only these host names/addresses may be contacted (tests and
     # sandboxed runs pass ("127.0.0.1", "localhost") so that no worker process can reach
     # the internet, whatever its socket policy).
-    allowed_hosts: tuple[str, ...] | None = None
+    # Default from PLANETCAL_ALLOWED_HOSTS (comma-separated), so a sandboxed run can fence
+    # every worker without passing a config through the flow.
+    allowed_hosts: tuple[str, ...] | None = field(default_factory=lambda: allowed_hosts_from_env())
     user_agent: str = f"planetcal/{__version__} (traffic camera calibration)"
 
 

@@ -309,3 +309,54 @@ def test_worker_killed_mid_run_loses_no_camera(
     assert all("no images within" in r["reason"] for r in rows), rows
     # The site the dead worker was fetching was run again on the other worker.
     assert frame_server.count() > n
+
+
+@pytest.mark.slow
+def test_mixed_real_and_synthetic_catalog(
+    tmp_path: Path,
+    prefect_harness: str,
+    session_cluster: LoopbackCluster,
+    shared_data: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 9's check: the synthetic world's cameras plus 20 real cameras imported from
+    OpenTrafficCamMap in one run. The synthetic ones calibrate; the real ones, whose URLs
+    cannot be reached from here, fail with a network reason; the run completes."""
+    from synth_cache import synth_world
+    from typer.testing import CliRunner
+
+    from catalog.cameras import read_cameras
+    from catalog.importers import import_list
+    from flows.cli import app
+    from tasks.evaluate import records_from_db
+
+    # Fence every frame fetch to loopback, so no process of this test reaches the internet.
+    monkeypatch.setenv("PLANETCAL_ALLOWED_HOSTS", "127.0.0.1,localhost")
+    world = synth_world("tiny", 0)
+    cat = read_cameras(world / "cameras.parquet")
+    rows: list[dict[str, Any]] = []
+    for r in cat.rows:
+        row = r.to_row()
+        row.update(image_uri=cat.resolve(r.image_uri), imagery_uri=cat.resolve(r.imagery_uri or ""))
+        rows.append(row)
+    synthetic_ids = {r["camera_id"] for r in rows}
+    report = import_list("opentrafficcammap", shared_data / "opentrafficcammap" / "USA.json")
+    real = [r.to_row() for r in report.rows[::300][:20]]
+    assert len(real) == 20
+    real_ids = {r["camera_id"] for r in real}
+    catalog = write_cameras(rows + real, tmp_path / "mixed.parquet")
+    db = tmp_path / "catalog.duckdb"
+    args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(tmp_path / "store"),
+            "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 1, res.output  # the run completed, and some cameras failed
+    run_id = _scalar(db, "SELECT run_id FROM runs")
+    recs = {r.camera_id: r for r in records_from_db(db, run_id)}
+    assert set(recs) == synthetic_ids | real_ids
+    for cid in real_ids:
+        assert recs[cid].status == "failed"
+        assert "network" in recs[cid].reason or "host" in recs[cid].reason, recs[cid].reason
+        assert recs[cid].fx is None  # nothing that could pass for a calibration
+    for cid in synthetic_ids:
+        assert recs[cid].status in ("accepted", "rejected"), recs[cid].reason
+    assert any(recs[cid].status == "accepted" for cid in synthetic_ids)
