@@ -31,8 +31,14 @@ def calibrate_cmd(
     image: Path = typer.Option(..., "--image", help="The camera's still frame (JPEG/PNG)."),
     lat: float = typer.Option(..., "--lat", help="Camera latitude from the catalog, degrees."),
     lon: float = typer.Option(..., "--lon", help="Camera longitude from the catalog, degrees."),
-    provider: str = typer.Option("synthetic", "--provider", help="synthetic or local."),
-    imagery: Path = typer.Option(..., "--imagery", help="Imagery folder (or synthetic world)."),
+    provider: str = typer.Option(
+        "synthetic",
+        "--provider",
+        help="Any registered imagery provider (planetcal providers list): synthetic, local, ...",
+    ),
+    imagery: Path | None = typer.Option(
+        None, "--imagery", help="Imagery folder, for folder-based providers (local, synthetic)."
+    ),
     out: Path = typer.Option(..., "--out", help="Output folder for the record and work files."),
     camera_id: str = typer.Option("", "--camera-id", help="Camera id (default: frame name)."),
     features: str | None = typer.Option(None, "--features", help="aliked, xfeat or sift."),
@@ -43,17 +49,15 @@ def calibrate_cmd(
     from tasks.calibrate import CalibrateConfig, calibrate_camera, write_record
     from tasks.export import write_opencv_json, write_opencv_yaml
     from tasks.providers.base import ProviderError
-    from tasks.providers.registry import get_provider
+    from tasks.providers.registry import open_provider
 
-    if provider not in ("synthetic", "local"):
-        typer.echo(f"--provider must be synthetic or local, got {provider!r}", err=True)
-        raise typer.Exit(EXIT_USAGE)
     if not image.is_file():
         typer.echo(f"--image {image} does not exist", err=True)
         raise typer.Exit(EXIT_USAGE)
     try:
-        prov = get_provider(provider, root=imagery)
-    except ProviderError as e:
+        # Options a provider's class does not take (root for HTTP ones) are not passed.
+        prov = open_provider(provider, root=imagery)
+    except (ProviderError, KeyError, ValueError, TypeError) as e:
         typer.echo(str(e), err=True)
         raise typer.Exit(EXIT_USAGE) from e
     if features is not None and features not in ("aliked", "xfeat", "sift"):

@@ -72,3 +72,42 @@ def test_cli_lists_the_plugin(toy_installed: None) -> None:
     assert res.exit_code == 0, res.output
     names = {d["name"] for d in json.loads(res.stdout)}
     assert {TOY_NAME, "local", "synthetic", "mapillary", "gsv", "bing", "panoramax"} <= names
+
+
+@pytest.mark.slow
+def test_planetcal_calibrate_uses_the_plugin(toy_installed: None, tmp_path: Path) -> None:
+    """Issue 6: a provider from a separately installed package serves `planetcal calibrate`
+    with no change to planetcal: the synthetic world's panoramas, re-indexed for the toy
+    provider, build the site model and the camera is localized and gated."""
+    import csv
+    import shutil
+
+    from synth_cache import synth_world
+
+    from flows.cli import app
+
+    world = synth_world("tiny", 0)
+    folder = tmp_path / "toy"
+    folder.mkdir()
+    items = []
+    with open(world / "imagery" / "images.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            shutil.copyfile(world / "imagery" / "images" / row["name"], folder / row["name"])
+            items.append({"file": row["name"], "lat": float(row["lat"]), "lon": float(row["lon"]),
+                          "alt": float(row["alt"]), "heading": float(row["heading_deg"]),
+                          "width": 2048, "height": 1024})  # fmt: skip
+    (folder / "index.json").write_text(json.dumps(items))
+    truth = json.loads((world / "ground_truth.json").read_text())
+    cam = truth["cameras"][1]
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, [
+        "calibrate", "--image", str(world / cam["image"]), "--lat", str(cam["lat"]),
+        "--lon", str(cam["lon"]), "--provider", TOY_NAME, "--imagery", str(folder),
+        "--out", str(out), "--camera-id", cam["camera_id"], "--features", "sift",
+    ])  # fmt: skip
+    assert res.exit_code in (0, 1), res.output
+    rec = json.loads((out / f"{cam['camera_id']}.json").read_text())
+    assert rec["status"] in ("accepted", "rejected"), rec["reason"]
+    assert rec["fx"] is not None and rec["imagery_ids"]
+    # The site model was built from the toy provider's records (its image ids are file names).
+    assert set(rec["imagery_ids"]) <= {it["file"] for it in items}

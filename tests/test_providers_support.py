@@ -165,7 +165,7 @@ class ToyFolderProvider:
                 kind = "spherical" if w and h and w == 2 * h else "perspective"
                 recs.append((d, ImageryRecord(
                     provider=self.name, image_id=it["file"], lat=it["lat"], lon=it["lon"],
-                    camera_type=kind, heading_deg=it.get("heading"), pitch_deg=0.0,
+                    alt=it.get("alt"), camera_type=kind, heading_deg=it.get("heading"), pitch_deg=0.0,
                     roll_deg=0.0, width=w, height=h, uri=str((self.root / it["file"]).resolve()),
                     licence="CC0",
                 )))
