@@ -35,6 +35,7 @@ from tasks.geo import (
     world_from_pano_rotation,
 )
 from tasks.log import get_logger
+from tasks.providers.local import CSV_COLUMNS
 from tasks.simulate.config import SynthConfig
 from tasks.simulate.mesh import Mesh, Texture, box
 from tasks.simulate.render import Lighting, Renderer, render_camera, render_panorama, to_srgb8
@@ -65,21 +66,8 @@ CITIES: tuple[tuple[str, float, float, float], ...] = (
 
 IMAGERY_DIR = "imagery"
 CAMERAS_DIR = "cameras"
-PANO_CSV_COLUMNS = (
-    "name",
-    "lat",
-    "lon",
-    "alt",
-    "camera_type",
-    "heading_deg",
-    "pitch_deg",
-    "roll_deg",
-    "fx",
-    "fy",
-    "cx",
-    "cy",
-    "captured_at",
-)
+# The local-provider folder format (DESIGN.md) is defined once, by the provider that reads it.
+PANO_CSV_COLUMNS = CSV_COLUMNS
 
 
 class OutputExistsError(FileExistsError):
