@@ -51,7 +51,14 @@ from tasks.providers.pano_math import (
     encode_jpeg,
     level_equirect,
 )
-from tasks.providers.remote import BBox, RemoteProvider, as_float, bbox_around, split_bbox
+from tasks.providers.remote import (
+    BBox,
+    RemoteProvider,
+    as_float,
+    bbox_around,
+    records_from,
+    split_bbox,
+)
 
 log = get_logger(__name__)
 
@@ -199,12 +206,7 @@ class BingStreetsideProvider(RemoteProvider):
 
     def _search_remote(self, lat: float, lon: float, radius_m: float) -> list[ImageryRecord]:
         self._tile_template(lat, lon)  # checks the key before anything else
-        out = []
-        for b in self._bubbles(bbox_around(lat, lon, radius_m), 0):
-            rec = self._record(b)
-            if rec is not None:
-                out.append(rec)
-        return out
+        return records_from(self._bubbles(bbox_around(lat, lon, radius_m), 0), self._record)
 
     def _record(self, b: dict[str, Any]) -> ImageryRecord | None:
         try:

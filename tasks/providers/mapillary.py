@@ -33,6 +33,7 @@ from tasks.providers.remote import (
     as_float,
     bbox_around,
     bbox_param,
+    records_from,
     split_bbox,
 )
 
@@ -108,12 +109,7 @@ class MapillaryProvider(RemoteProvider):
         return items
 
     def _search_remote(self, lat: float, lon: float, radius_m: float) -> list[ImageryRecord]:
-        records = []
-        for item in self._query_box(bbox_around(lat, lon, radius_m), 0):
-            rec = self._record(item)
-            if rec is not None:
-                records.append(rec)
-        return records
+        return records_from(self._query_box(bbox_around(lat, lon, radius_m), 0), self._record)
 
     def _record(self, item: dict[str, Any]) -> ImageryRecord | None:
         image_id = str(item.get("id", "")).strip()

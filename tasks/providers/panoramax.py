@@ -33,6 +33,7 @@ from tasks.providers.remote import (
     as_float,
     bbox_around,
     bbox_param,
+    records_from,
     split_bbox,
 )
 
@@ -116,12 +117,7 @@ class PanoramaxProvider(RemoteProvider):
         return items
 
     def _search_remote(self, lat: float, lon: float, radius_m: float) -> list[ImageryRecord]:
-        out = []
-        for f in self._query_box(bbox_around(lat, lon, radius_m), 0):
-            rec = self._record(f)
-            if rec is not None:
-                out.append(rec)
-        return out
+        return records_from(self._query_box(bbox_around(lat, lon, radius_m), 0), self._record)
 
     def _record(self, f: dict[str, Any]) -> ImageryRecord | None:
         image_id = str(f.get("id") or "").strip()

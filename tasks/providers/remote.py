@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -28,6 +29,13 @@ log = get_logger(__name__)
 EARTH_M_PER_DEG = 111_195.0  # metres per degree of latitude on the mean sphere
 
 BBox = tuple[float, float, float, float]  # (min_lon, min_lat, max_lon, max_lat), degrees
+
+
+def records_from(
+    items: Iterable[dict[str, Any]], to_record: Callable[[dict[str, Any]], ImageryRecord | None]
+) -> list[ImageryRecord]:
+    """A service's items as records; ``to_record`` returns None for an item it cannot read."""
+    return [r for r in map(to_record, items) if r is not None]
 
 
 def bbox_around(lat: float, lon: float, radius_m: float) -> BBox:
