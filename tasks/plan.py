@@ -32,6 +32,7 @@ from tasks.log import get_logger
 from tasks.sites import (
     DEFAULT_MAX_GAP_M,
     DEFAULT_MAX_SPAN_M,
+    HasPosition,
     SitePlan,
     cameras_per_site,
     group_sites,
@@ -75,17 +76,8 @@ BENCHMARK_KEYS: dict[str, tuple[str, ...]] = {
 """For each figure, the JSON keys (at any depth in a results file) that provide it."""
 
 
-class PlannedCamera(Protocol):
+class PlannedCamera(HasPosition, Protocol):
     """What the planner reads of a camera (``catalog.cameras.CameraRow`` has it all)."""
-
-    @property
-    def camera_id(self) -> str: ...
-
-    @property
-    def lat(self) -> float: ...
-
-    @property
-    def lon(self) -> float: ...
 
     @property
     def image_uri(self) -> str: ...

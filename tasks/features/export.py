@@ -983,32 +983,30 @@ def _export_matchers(net: Any, prefix: str, d: int, out: Path) -> list[tuple[Pat
     return written
 
 
-def export_aliked(out: Path) -> list[tuple[Path, dict[str, Any]]]:
-    """Write ALIKED-n16 and its LightGlue graphs into ``out``; returns (path, io) pairs."""
+def _export_set(
+    name: str, graph: Any, matcher: Any, prefix: str, dim: int, out: Path
+) -> list[tuple[Path, dict[str, Any]]]:
+    """Write one extractor graph and its matcher's graphs into ``out``; (path, io) pairs."""
     torch = _torch()
-    graph = _aliked_graph(load_aliked())
     h, w = 256, 320
     args = (_sample_image(h, w), torch.ones(1, 1, h, w), torch.tensor([512], dtype=torch.int64))
-    extractor = out / MODEL_SETS["aliked"][0]
+    extractor = out / MODEL_SETS[name][0]
     _export(graph, args, extractor, EXTRACTOR_IO)
-    return [
-        (extractor, EXTRACTOR_IO),
-        *_export_matchers(load_lightglue(), "lightglue_aliked", 128, out),
-    ]
+    return [(extractor, EXTRACTOR_IO), *_export_matchers(matcher, prefix, dim, out)]
+
+
+def export_aliked(out: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """Write ALIKED-n16 and its LightGlue graphs into ``out``; returns (path, io) pairs."""
+    return _export_set(
+        "aliked", _aliked_graph(load_aliked()), load_lightglue(), "lightglue_aliked", 128, out
+    )
 
 
 def export_xfeat(out: Path) -> list[tuple[Path, dict[str, Any]]]:
     """Write XFeat and LighterGlue graphs into ``out``; returns (path, io) pairs."""
-    torch = _torch()
-    graph = _xfeat_graph(load_xfeat())
-    h, w = 256, 320
-    args = (_sample_image(h, w), torch.ones(1, 1, h, w), torch.tensor([512], dtype=torch.int64))
-    extractor = out / MODEL_SETS["xfeat"][0]
-    _export(graph, args, extractor, EXTRACTOR_IO)
-    return [
-        (extractor, EXTRACTOR_IO),
-        *_export_matchers(load_lighterglue().net, "lighterglue", 64, out),
-    ]
+    return _export_set(
+        "xfeat", _xfeat_graph(load_xfeat()), load_lighterglue().net, "lighterglue", 64, out
+    )
 
 
 def sha256_file(path: Path) -> str:
