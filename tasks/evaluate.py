@@ -55,6 +55,12 @@ class CameraEval:
     abs_error: dict[str, float] = field(default_factory=dict)
     rotation_error_deg: float | None = None
     position_error_m: float | None = None
+    # The position error split in the camera's local ENU (the vertical carries the GPS
+    # altitude noise of the panoramas, about 3x the horizontal's), and the error of the
+    # camera's height above the estimated road plane (what measurement depends on).
+    horizontal_error_m: float | None = None
+    vertical_error_m: float | None = None
+    height_above_road_error_m: float | None = None
     # Per marker pair: (true distance m, estimated distance m).
     distances: list[tuple[float, float]] = field(default_factory=list)
 
@@ -189,6 +195,15 @@ def evaluate_camera(rec: CalibrationRecord, gt: dict[str, Any]) -> CameraEval:
     c_est = -R_est.T @ t_est
     c_true = -R_true.T @ t_true
     ev.position_error_m = float(np.linalg.norm(c_est - c_true))
+    if gt.get("lat") is not None and gt.get("lon") is not None:
+        local = EnuFrame(float(gt["lat"]), float(gt["lon"]), float(gt.get("alt") or 0.0))
+        d_enu = local.enu_from_ecef(c_est.reshape(1, 3))[0]
+        ev.horizontal_error_m = float(np.hypot(d_enu[0], d_enu[1]))
+        ev.vertical_error_m = float(abs(d_enu[2]))
+    if rec.camera_height_m is not None and gt.get("height_above_road_m") is not None:
+        ev.height_above_road_error_m = abs(
+            float(rec.camera_height_m) - float(gt["height_above_road_m"])
+        )
     plane = [rec.plane_nx, rec.plane_ny, rec.plane_nz, rec.plane_d]
     origin = [rec.enu_origin_lat, rec.enu_origin_lon, rec.enu_origin_alt]
     if any(v is None for v in plane + origin):
@@ -253,9 +268,9 @@ def summarize(
     s["rotation_error_deg"] = _stats(
         [c.rotation_error_deg for c in used if c.rotation_error_deg is not None]
     )
-    s["position_error_m"] = _stats(
-        [c.position_error_m for c in used if c.position_error_m is not None]
-    )
+    for key in ("position_error_m", "horizontal_error_m", "vertical_error_m",
+                "height_above_road_error_m"):  # fmt: skip
+        s[key] = _stats([v for c in used if (v := getattr(c, key)) is not None])
     return s
 
 
@@ -354,9 +369,10 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
     """One row per named summary: coverage, intrinsic % errors, distance and pose errors."""
     head = (
         "| run | accepted | localized | fx % | fy % | cx % | cy % | k1 % | k2 % | p1 % | p2 % "
-        "| dist median % | dist RMSE % | dist max % | rot median ° | pos median m |"
+        "| dist median % | dist RMSE % | dist max % | rot median ° | pos median m "
+        "| horiz median m | vert median m | height error median m |"
     )
-    sep = "|" + "---|" * 16
+    sep = "|" + "---|" * 19
     lines = [head, sep]
     for name, s in summaries.items():
         pct = s.get("intrinsics_mean_pct_error", {})
@@ -368,5 +384,9 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
         cells = [name, acc, loc] + [_fmt(pct.get(k)) for k in INTRINSIC_NAMES]
         cells += [_fmt(d.get("median")), _fmt(d.get("rmse")), _fmt(d.get("max"))]
         cells += [_fmt(rot.get("median"), 3), _fmt(pos.get("median"), 3)]
+        cells += [
+            _fmt(s.get(k, {}).get("median"), 3)
+            for k in ("horizontal_error_m", "vertical_error_m", "height_above_road_error_m")
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -63,6 +63,13 @@ class LocalizationConfig:
     # point twice; kept for learned matchers). A pole camera's frame has
     # finer detail than the views see, and a detector's budget goes to the fine scales.
     frame_scales: tuple[float, ...] = (1.0,)
+    # Simulated tilts (ASIFT's idea): the frame is also squashed vertically by these
+    # factors before extraction, each squash matched to the views on its own. A pole camera
+    # sees the road 2-3x less foreshortened than a view from 2.5 m does; squashing the frame
+    # brings the road's markings back to the views' appearance, where SIFT's invariance ends.
+    frame_tilts: tuple[float, ...] = (1.0,)
+    # Longest side of the frame the extractor sees (None: the site's resize_max).
+    frame_resize_max: int | None = None
     min_view_correspondences: int = 8  # a view counts as "matched" with this many inliers
     min_correspondences: int = 12  # below this, don't even try RANSAC
     ransac_max_error_px: float = 12.0  # generous: distortion is unknown during RANSAC
@@ -442,13 +449,25 @@ class Correspondences:
 
 
 def collect_correspondences(
-    frame_features: Features, site: SiteLike, view_names: list[str], matcher: Any
+    frame_features: Features | list[Features],
+    site: SiteLike,
+    view_names: list[str],
+    matcher: Any,
 ) -> Correspondences:
     """Match the frame to each view and lift the matches through the views' tracks.
 
-    A frame keypoint matched to several views may reach different 3D points; it keeps the
-    one most views agree on (ties: the longer track), so each keypoint appears once.
+    ``frame_features`` may be several extractions of the frame (scales, simulated tilts),
+    each matched to the views on its own so that a point found twice does not fail the
+    ratio test against itself. A frame keypoint matched to several views may reach
+    different 3D points; it keeps the one most views agree on (ties: the longer track).
+    Then each 3D point keeps one keypoint (most votes; ties: the first part), so no point
+    is counted twice by RANSAC.
     """
+    parts = frame_features if isinstance(frame_features, list) else [frame_features]
+    offsets = np.cumsum([0] + [len(f) for f in parts])
+    keypoints = (
+        np.concatenate([f.keypoints for f in parts]) if parts else np.zeros((0, 2), np.float32)
+    )
     rec = site.reconstruction
     votes: dict[int, dict[int, list[str]]] = defaultdict(lambda: defaultdict(list))
     for name in view_names:
@@ -464,15 +483,21 @@ def collect_correspondences(
                 name, len(vf), len(pts2d),
             )  # fmt: skip
             continue
-        matches = np.asarray(matcher.match(frame_features, vf), dtype=np.int64).reshape(-1, 2)
-        for qi, vi in matches:
-            p2 = pts2d[int(vi)]
-            if p2.has_point3D():
-                votes[int(qi)][int(p2.point3D_id)].append(name)
-    uv, xyz, ids, views = [], [], [], []
+        for part, off in zip(parts, offsets[:-1], strict=True):
+            matches = np.asarray(matcher.match(part, vf), dtype=np.int64).reshape(-1, 2)
+            for qi, vi in matches:
+                p2 = pts2d[int(vi)]
+                if p2.has_point3D():
+                    votes[int(qi) + int(off)][int(p2.point3D_id)].append(name)
+    best_of_point: dict[int, tuple[int, int, list[str]]] = {}  # pid -> (votes, -qi, views)
     for qi, cands in votes.items():
         pid, vs = max(cands.items(), key=lambda kv: (len(kv[1]), rec.point3D(kv[0]).track.length()))
-        uv.append(frame_features.keypoints[qi].astype(np.float64))
+        key = (len(set(vs)), -qi)
+        if pid not in best_of_point or key > best_of_point[pid][:2]:
+            best_of_point[pid] = (key[0], key[1], vs)
+    uv, xyz, ids, views = [], [], [], []
+    for pid, (_, neg_qi, vs) in sorted(best_of_point.items(), key=lambda kv: -kv[1][1]):
+        uv.append(keypoints[-neg_qi].astype(np.float64))
         xyz.append(np.asarray(rec.point3D(pid).xyz, dtype=np.float64))
         ids.append(pid)
         views.append(sorted(set(vs)))
@@ -560,45 +585,65 @@ def guided_correspondences(
 
 
 def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> FeatureConfig:
-    """The site's feature config with the frame's keypoint budget and match ratio."""
+    """The site's feature config with the frame's keypoint budget, match ratio and size."""
     changes: dict[str, Any] = {}
     if cfg.frame_max_keypoints is not None:
         changes["max_keypoints"] = cfg.frame_max_keypoints
     if cfg.match_ratio is not None:
         changes["ratio"] = cfg.match_ratio
+    if cfg.frame_resize_max is not None:
+        changes["resize_max"] = cfg.frame_resize_max
     return dataclasses.replace(site_cfg, **changes)
 
 
-def extract_frame_features(
-    image: NDArray[np.uint8], fcfg: FeatureConfig, scales: tuple[float, ...] = (1.0,)
-) -> Features:
-    """Features of the frame (H, W, 3) pooled over image scales; keypoints in full-size
-    pixels (centres at +0.5), image_size the full size."""
+def extract_frame_parts(
+    image: NDArray[np.uint8],
+    fcfg: FeatureConfig,
+    scales: tuple[float, ...] = (1.0,),
+    tilts: tuple[float, ...] = (1.0,),
+) -> list[Features]:
+    """The frame (H, W, 3) extracted at each scale (isotropic, factor of the size) and each
+    simulated tilt (vertical squash by the factor, at scale 1): one Features per
+    extraction, keypoints in full-size pixels (centres at +0.5), image_size the full size."""
     import cv2
 
     from tasks.features import get_extractor
 
     ext = get_extractor(fcfg)
     h, w = image.shape[:2]
+    shapes = [(s, s) for s in scales] + [(1.0, 1.0 / t) for t in tilts if t != 1.0]
     parts: list[Features] = []
-    for s in scales:
-        if s == 1.0:
+    for sx_f, sy_f in dict.fromkeys(shapes):
+        if sx_f == 1.0 and sy_f == 1.0:
             parts.append(ext.extract(image))
             continue
-        size = (max(16, round(w * s)), max(16, round(h * s)))
+        size = (max(16, round(w * sx_f)), max(16, round(h * sy_f)))
         small = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
         f = ext.extract(small)
         sx, sy = w / size[0], h / size[1]
         kp = f.keypoints.astype(np.float64) * [sx, sy]  # +0.5 centres scale with the image
         parts.append(Features(kp.astype(np.float32), f.descriptors, f.scores, (w, h)))
+    return parts
+
+
+def pooled(parts: list[Features]) -> Features:
+    """One Features holding every part's keypoints (for retrieval and guided matching)."""
     if len(parts) == 1:
         return parts[0]
+    w, h = parts[0].image_size
     return Features(
         np.concatenate([p.keypoints for p in parts]).astype(np.float32),
         np.concatenate([p.descriptors for p in parts]).astype(np.float32),
         np.concatenate([p.scores for p in parts]).astype(np.float32),
         (w, h),
     )
+
+
+def extract_frame_features(
+    image: NDArray[np.uint8], fcfg: FeatureConfig, scales: tuple[float, ...] = (1.0,)
+) -> Features:
+    """Features of the frame (H, W, 3) pooled over image scales (see extract_frame_parts)."""
+    return pooled(extract_frame_parts(image, fcfg, scales))
 
 
 def read_frame(frame: Path) -> NDArray[np.uint8]:
@@ -633,7 +678,8 @@ def localize_frame(
     height, width = image.shape[:2]
     res = LocalizationResult(ok=False, width=width, height=height, prior_latlon=prior_latlon)
     fcfg = frame_feature_config(site.feature_config, cfg)
-    feats = extract_frame_features(image, fcfg, cfg.frame_scales)
+    parts = extract_frame_parts(image, fcfg, cfg.frame_scales, cfg.frame_tilts)
+    feats = pooled(parts)
     res.num_keypoints = len(feats)
     timings["extract"] = time.perf_counter() - t0
     if len(feats) < cfg.min_correspondences:
@@ -649,7 +695,7 @@ def localize_frame(
     else:
         views = site.retrieve(feats, cfg.top_k)
     res.retrieved_views = list(views)
-    corr = collect_correspondences(feats, site, list(views), get_matcher(fcfg))
+    corr = collect_correspondences(parts, site, list(views), get_matcher(fcfg))
     timings["match"] = time.perf_counter() - t1
     res.num_correspondences = len(corr.uv)
     t2 = time.perf_counter()

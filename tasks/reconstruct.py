@@ -52,8 +52,15 @@ from tasks.ground_plane import (
 )
 from tasks.log import get_logger
 from tasks.masks import ConsistencyReport, MaskConfig, filter_inconsistent_points, geometric_mask
+from tasks.panorama import (
+    CUBE_FACES,
+    PanoramaCutConfig,
+    PerspectiveView,
+    cut_cubemap,
+    cut_equirectangular,
+    view_name,
+)
 from tasks.panorama import PRESETS as CUT_PRESETS
-from tasks.panorama import PanoramaCutConfig, cut_equirectangular, view_name
 from tasks.providers.base import ImageryRecord
 from tasks.retrieval import PairReport, RetrievalConfig, RetrievalIndex, ViewGeometry, select_pairs
 
@@ -118,7 +125,8 @@ class SiteResult:
 
 @dataclass
 class _Image:
-    """One usable input image."""
+    """One usable input image; a panorama is equirectangular or a cube map (one rig frame
+    either way)."""
 
     record: ImageryRecord
     path: Path
@@ -181,14 +189,16 @@ def _check_inputs(
             why = "no GPS position"
         elif not Path(path).is_file():
             why = f"file {path} not found"
-        elif rec.camera_type not in ("spherical", "perspective"):
-            why = f"camera type {rec.camera_type!r} needs its cube faces cut first (cut_cubemap)"
+        elif rec.camera_type not in ("spherical", "perspective", "cubemap"):
+            why = f"camera type {rec.camera_type!r} is not spherical, cubemap or perspective"
         else:
             try:
                 with Image.open(path) as im:
                     w, h = im.size
                 if rec.camera_type == "spherical" and w != 2 * h:
                     why = f"panorama is {w}x{h}, not 2:1 equirectangular"
+                elif rec.camera_type == "cubemap":
+                    why = _cube_layout_problem(rec, w, h)
             except Exception as exc:
                 why = f"not a readable image ({exc})"
         if why:
@@ -196,7 +206,7 @@ def _check_inputs(
             skipped.append({"image_id": rec.image_id, "reason": why})
             continue
         kind: Literal["panorama", "photo"] = (
-            "panorama" if rec.camera_type == "spherical" else "photo"
+            "photo" if rec.camera_type == "perspective" else "panorama"
         )
         date = (
             (rec.captured_at.date().isoformat() if rec.captured_at else "")
@@ -205,6 +215,54 @@ def _check_inputs(
         )
         usable.append(_Image(rec, Path(path), _safe_id(rec.image_id, taken), kind, date))
     return usable, skipped
+
+
+def cube_face_order(rec: ImageryRecord) -> tuple[str, ...]:
+    """The faces of a ``cubemap`` record's strip, left to right: the record's
+    ``extra["face_order"]`` (Bing writes it) or :data:`tasks.panorama.CUBE_FACES`."""
+    order = rec.extra.get("face_order") or CUBE_FACES
+    return tuple(str(f) for f in order)
+
+
+def _cube_layout_problem(rec: ImageryRecord, w: int, h: int) -> str:
+    """Why a ``cubemap`` file of w x h pixels cannot be read as six faces ('' if it can)."""
+    order = cube_face_order(rec)
+    if sorted(order) != sorted(CUBE_FACES):
+        return f"cube map face order {list(order)} is not a permutation of {list(CUBE_FACES)}"
+    if w != 6 * h:
+        return (
+            f"cube map is {w}x{h}, not six square faces side by side (6:1, faces "
+            f"{', '.join(order)})"
+        )
+    return ""
+
+
+def cube_faces_from_strip(
+    strip: NDArray[np.generic], order: tuple[str, ...] = CUBE_FACES
+) -> dict[str, NDArray[np.generic]]:
+    """Six S x S faces from a ``cubemap`` image (S, 6 S, C): faces side by side in ``order``
+    (how the ``bing`` provider stores them; face orientation as in :mod:`tasks.panorama`
+    and :mod:`tasks.providers.pano_math`). Raises ValueError naming the expected layout."""
+    h, w = strip.shape[:2]
+    if w != 6 * h or sorted(order) != sorted(CUBE_FACES):
+        raise ValueError(
+            f"cube map image is {w}x{h} with faces {list(order)}; expected six square faces "
+            f"side by side (6:1), one each of {list(CUBE_FACES)}"
+        )
+    # Contiguous copies: cv2.remap reads a face as its own image.
+    return {f: np.ascontiguousarray(strip[:, k * h : (k + 1) * h]) for k, f in enumerate(order)}
+
+
+def cut_panorama(
+    rgb: NDArray[np.uint8], rec: ImageryRecord, cut: PanoramaCutConfig
+) -> list[PerspectiveView]:
+    """The rig's views of one panorama record, equirectangular (H, 2H, 3) or a cube map
+    (S, 6S, 3): the same views either way (view j at azimuth 360 j / T, the provider's
+    heading, pitch and roll applied)."""
+    h, p, r = rec.heading_deg or 0.0, rec.pitch_deg or 0.0, rec.roll_deg or 0.0
+    if rec.camera_type == "cubemap":
+        return cut_cubemap(cube_faces_from_strip(rgb, cube_face_order(rec)), cut, h, p, r)
+    return cut_equirectangular(rgb, cut, h, p, r)
 
 
 def default_origin(images: list[_Image], camera_height_m: float) -> EnuFrame:
@@ -248,9 +306,7 @@ def make_views(img: _Image, cfg: ReconstructionConfig, views_dir: Path | None) -
     rec = img.record
     heading_known = rec.heading_deg is not None
     if img.kind == "panorama":
-        views = cut_equirectangular(
-            rgb, cfg.cut, rec.heading_deg or 0.0, rec.pitch_deg or 0.0, rec.roll_deg or 0.0
-        )
+        views = cut_panorama(rgb, rec, cfg.cut)
         for v in views:
             name = view_name(v.index, img.group)
             mask = geometric_mask(v.image, v.intrinsics, v.world_from_view, cfg.masks, v.valid)  # type: ignore[arg-type]
@@ -548,7 +604,14 @@ def georegister_and_fit_plane(
     up_model = up_model / max(np.linalg.norm(up_model), 1e-12)
     run_names = sorted({images[g].date for g in groups})
     runs = np.array([run_names.index(images[g].date) for g in groups], np.int64)
-    reg = register_to_enu(c_model, gps, up_model, cfg.georegistration, up_source, runs)
+    # Phone GPS (photos) is metres worse than a capture vehicle's fused GPS and would only
+    # pull the fit: with two or more registered panoramas they alone fix the transform and
+    # the photos are placed by SfM (their GPS residuals are reported).
+    fit = is_pano if int(is_pano.sum()) >= 2 else np.ones(len(groups), bool)
+    extra["registration_positions"] = "panoramas" if not fit.all() else "all images"
+    reg = register_to_enu(
+        c_model[fit], gps[fit], up_model, cfg.georegistration, up_source, runs[fit]
+    )
     if not reg.ok:
         return reg, PlaneFit(False, "not registered"), extra
     sim = reg.enu_from_model
@@ -629,6 +692,9 @@ def georegister_and_fit_plane(
     extra["centre_error_vs_gps_m"] = {
         g: float(np.linalg.norm(centres[i] - gps[i])) for i, g in enumerate(groups)
     }
+    if (~is_pano).any():
+        d_photo = np.linalg.norm((centres[~is_pano] - gps[~is_pano])[:, :2], axis=1)
+        extra["photo_gps_rmse_horizontal_m"] = float(np.sqrt(np.mean(d_photo**2)))
     return reg, plane, extra
 
 
@@ -795,8 +861,12 @@ def reconstruct_site(
         # Dynamic objects: consistency across panoramas and capture dates.
         cons: ConsistencyReport | None = None
         if cfg.consistency_filter:
+            # Capture dates are those of the panorama runs: a photo is a capture of its own
+            # (it counts as a second date for the points it sees), but photos taken on other
+            # days must not make every point seen by one panorama run look dynamic.
+            pano_dates = {g: i.date for g, i in by_group.items() if i.kind == "panorama"}
             cons = filter_inconsistent_points(
-                rec, group_of, {g: i.date for g, i in by_group.items()}, cfg.masks
+                rec, group_of, pano_dates or {g: i.date for g, i in by_group.items()}, cfg.masks
             )
             stats["consistency"] = cons.to_dict()
         # Geo-registration and plane.
