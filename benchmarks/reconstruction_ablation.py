@@ -26,46 +26,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import RESULTS_DIR, machine_info, markdown_table, write_json, write_markdown  # noqa: E402
+from tasks.evaluate import evaluate_site  # noqa: E402
 from tasks.features.base import FeatureConfig  # noqa: E402
-from tasks.geo import EnuFrame  # noqa: E402
 from tasks.providers.synthetic import SyntheticProvider  # noqa: E402
 from tasks.reconstruct import PRESETS, reconstruct_site  # noqa: E402
 from tasks.site_model import SiteModel  # noqa: E402
 
 
 def evaluate(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
-    """Compare a site model with the ground truth of its site (frames reconciled via ECEF)."""
-    model = SiteModel.load(site_dir)
-    out: dict[str, Any] = {"status": model.status, "reason": model.reason}
-    st = model.stats
-    out["views_registered"] = st.get("views_registered", 0)
-    out["views_total"] = st.get("views_total", 0)
-    if model.status != "ok":
-        return out
-    o = gt_site["origin"]
-    gt_frame = EnuFrame(o["lat"], o["lon"], o["alt"])
-    true = {p["name"]: np.array(p["position_enu"]) for p in gt_site["panoramas"]}
-    est: dict[str, list[np.ndarray]] = {}
-    rec = model.reconstruction
-    for img in rec.images.values():
-        if img.has_pose and img.name.startswith("v"):
-            est.setdefault(img.name.split("/", 1)[1], []).append(
-                np.asarray(img.projection_center()).ravel()
-            )
-    names = sorted(n for n in est if n in true)
-    E_site = np.array([np.mean(est[n], axis=0) for n in names])
-    E = gt_frame.enu_from_ecef(model.frame.ecef_from_enu(E_site))
-    T = np.array([true[n] for n in names])
-    out["centre_rmse_m"] = float(np.sqrt(np.mean(np.sum((E - T)[:, :2] ** 2, axis=1))))
-    if len(names) >= 2:
-        i, j = np.triu_indices(len(names), 1)
-        r = np.linalg.norm(E[i] - E[j], axis=1) / np.linalg.norm(T[i] - T[j], axis=1)
-        out["scale_error_pct"] = float(100 * (np.median(r) - 1))
-    n, d = model.plane
-    n_gt = np.array(gt_site["road_plane_enu"]["normal"])
-    out["normal_error_deg"] = float(np.degrees(np.arccos(min(1.0, float(n @ n_gt)))))
-    out["camera_height_error_m"] = float(np.median(E_site @ n + d) - np.median(T[:, 2]))
-    return out
+    """Compare a site model with the ground truth of its site (tasks.evaluate.evaluate_site)."""
+    return evaluate_site(SiteModel.load(site_dir), gt_site)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,10 +102,10 @@ def main(argv: list[str] | None = None) -> int:
             "yes" if r["rig"] else "no",
             r["status"],
             f"{r['views_registered']}/{r['views_total']}",
-            r.get("centre_rmse_m"),
+            r.get("centre_rmse_horizontal_m"),
             r.get("scale_error_pct"),
-            r.get("normal_error_deg"),
-            r.get("camera_height_error_m"),
+            r.get("plane_normal_error_deg"),
+            r.get("capture_height_error_m"),
             r["wall_s"],
         ]
         for r in rows
@@ -163,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
             ns, [r["views_registered"] / max(1, r["views_total"]) for r in sel], style, label=label
         )
         axes[1].plot(ns, [abs(r.get("scale_error_pct", np.nan)) for r in sel], style, label=label)
-        axes[2].plot(ns, [r.get("centre_rmse_m", np.nan) for r in sel], style, label=label)
+        axes[2].plot(
+            ns, [r.get("centre_rmse_horizontal_m", np.nan) for r in sel], style, label=label
+        )
     for ax, title in zip(
         axes, ("views registered", "|scale error| %", "centre RMSE m"), strict=True
     ):

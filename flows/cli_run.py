@@ -118,6 +118,7 @@ def summary_table(summary: dict[str, Any]) -> Table:
         ("failed", counts.get("failed", 0)),
         ("site models built", summary["site_models_built"]),
         ("site models from cache", summary["site_models_cached"]),
+        ("calibrations from cache", summary.get("calibrations_cached", 0)),
         ("sites reused (resumed run)", summary["sites_reused"]),
         ("time", _fmt_s(summary["seconds"])),
         ("cameras / hour", f"{summary['cameras_per_hour']:.0f}"),

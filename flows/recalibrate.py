@@ -662,6 +662,8 @@ def recalibrate(
                 1 for r in results if r.site_model_key and not r.model_cached and not r.reused
             ),
             "site_models_cached": sum(1 for r in results if r.model_cached),
+            # Cameras whose record came from the calibration cache (no localization ran).
+            "calibrations_cached": sum(r.cameras_cached for r in results),
             "counts": counts,
             "due_reasons": _count_values(due_reasons),
             "failure_reasons": _top_reasons(results),

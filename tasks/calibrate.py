@@ -6,14 +6,26 @@ wrong frame size, no imagery, no site model, too few points, a stage error): it 
 record with status ``failed`` and the reason, and no intrinsics or pose, so nothing
 written for it could pass for a calibration. Programming errors in arguments (a bad
 config type) still raise.
+
+The calibration cache: localizing a camera whose inputs did not change gives the same
+record (RANSAC is seeded), so an ``accepted`` or ``rejected`` record is kept in an
+:class:`~tasks.store.ArtifactStore` under :func:`calibration_cache_key` (the frame's
+bytes, the site model's content, the localization and gate configs, the camera prior,
+the ONNX models' manifest, library versions, and this code) and reused on a re-run
+(:func:`cached_calibration`), re-stamped with the new run. ``failed`` records are never
+kept: a crash or a time-out may pass. Both ``planetcal calibrate``
+(:func:`calibrate_camera`) and the site job (:mod:`tasks.site_job`) use it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from functools import lru_cache
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +34,41 @@ import numpy as np
 from tasks import __version__
 from tasks.config import config_hash, content_hash
 from tasks.evaluate import ground_homography, quat_wxyz_from_matrix
-from tasks.gates import GateConfig, apply_gates, camera_height_above_plane, site_plane
+from tasks.gates import (
+    GateConfig,
+    apply_gates,
+    camera_height_above_plane,
+    plausibility_check,
+    site_plane,
+)
 from tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
 from tasks.localize import LocalizationConfig, LocalizationResult, localize_frame, read_frame
 from tasks.log import get_logger
 from tasks.record import CalibrationRecord
+from tasks.store import ArtifactStore, StoreError, dir_content_hash
 
 log = get_logger(__name__)
+
+# Bump when what a cached record holds changes without a change to the sources hashed by
+# localization_code_digest() (a library behaving differently, a record field's meaning).
+CALIBRATION_CACHE_VERSION = 1
+CALIBRATION_CACHE_PREFIX = "calibrations"
+# The statuses worth keeping: results of a deterministic computation. A ``failed`` record
+# (a crash, a time-out, a stage error) may not recur and is always recomputed.
+_CACHEABLE_STATUSES = ("accepted", "rejected")
+# The code that turns (frame, site model, config) into a record, relative to tasks/: any
+# edit to it invalidates the cache, so that a cached record is never one the present
+# code would not write.
+_LOCALIZATION_SOURCES: tuple[str, ...] = (
+    "calibrate.py", "localize.py", "gates.py", "evaluate.py", "geo.py", "camera.py",
+    "site_model.py", "retrieval.py", "record.py", "features",
+)  # fmt: skip
+# Libraries whose numerics decide the record (feature extraction, matching, RANSAC, the
+# refinement); a version change invalidates the cache.
+_LOCALIZATION_LIBRARIES: tuple[str, ...] = (
+    "numpy", "scipy", "opencv-python", "opencv-python-headless", "opencv-contrib-python",
+    "opencv-contrib-python-headless", "pycolmap", "onnxruntime",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -193,13 +233,50 @@ def calibrate_in_site(
     lon: float | None = None,
     expected_size: tuple[int, int] | None = None,
     site_id: str | None = None,
+    cache: ArtifactStore | None = None,
 ) -> CalibrationRecord:
     """Localize ``frame`` in a loaded site model and gate it (never raises for the camera).
 
     ``expected_size`` (width, height) is the catalog's frame size when it knows one.
+    ``cache``: a store holding the calibration cache; a record cached there for the same
+    inputs (:func:`calibration_cache_key`) is reused instead of localizing, and a new
+    ``accepted``/``rejected`` record is kept there. Needs ``site.site_dir``.
     """
     chash = config_hash(cfg)
     fhash = frame_sha256(Path(frame))
+    key: str | None = None
+    site_hash = ""
+    site_dir = getattr(site, "site_dir", None)
+    if cache is not None and fhash is not None and site_dir is not None:
+        prior_ll = (lat, lon) if lat is not None and lon is not None else None
+        site_hash = site_content_hash(Path(site_dir))
+        key = calibration_cache_key(fhash, site_hash, cfg, prior_ll, expected_size)
+        hit = cached_calibration(cache, key)
+        if hit is not None:
+            return reuse_calibration(hit, camera_id, run_id, site_id, chash)
+    rec = _calibrate_in_site(
+        camera_id, Path(frame), site, run_id, cfg, lat, lon, expected_size, site_id, chash, fhash
+    )
+    if cache is not None and key is not None:
+        cache_calibration(cache, key, rec, {"frame_sha256": fhash, "site_hash": site_hash})
+    return rec
+
+
+def _calibrate_in_site(
+    camera_id: str,
+    frame: Path,
+    site: Any,
+    run_id: str,
+    cfg: CalibrateConfig,
+    lat: float | None,
+    lon: float | None,
+    expected_size: tuple[int, int] | None,
+    site_id: str | None,
+    chash: str,
+    fhash: str | None,
+) -> CalibrationRecord:
+    """:func:`calibrate_in_site` without the cache; ``chash``/``fhash`` are the config's and
+    the frame's hashes."""
     try:
         image = read_frame(Path(frame))
     except ValueError as e:
@@ -228,7 +305,10 @@ def calibrate_in_site(
         )  # fmt: skip
     prior = (lat, lon) if lat is not None and lon is not None else None
     try:
-        result = localize_frame(image, site, cfg.localization, prior_latlon=prior)
+        result = localize_frame(
+            image, site, cfg.localization, prior_latlon=prior,
+            plausible=plausibility_check(site, cfg.gates, prior),
+        )  # fmt: skip
         status, reasons = apply_gates(result, site, cfg.gates)
         return build_record(camera_id, run_id, result, site, status, reasons, chash, site_id, fhash)
     except Exception as e:  # one camera's stage error must not lose the others
@@ -237,6 +317,181 @@ def calibrate_in_site(
             camera_id, run_id, f"localization error: {type(e).__name__}: {e}",
             site_id=site_id, config_hash=chash, frame_sha256=fhash,
         )  # fmt: skip
+
+
+@lru_cache(maxsize=1)
+def localization_code_digest() -> str:
+    """sha256 (16 hex) of the sources in :data:`_LOCALIZATION_SOURCES`, once per process."""
+    base = Path(__file__).resolve().parent
+    parts: list[str] = []
+    for name in _LOCALIZATION_SOURCES:
+        p = base / name
+        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
+        for f in files:
+            try:
+                parts += [
+                    f.relative_to(base).as_posix(),
+                    hashlib.sha256(f.read_bytes()).hexdigest(),
+                ]
+            except OSError:  # an installation without sources: only the version counts
+                parts += [name, "missing"]
+    return content_hash(*parts)
+
+
+@lru_cache(maxsize=1)
+def localization_library_versions() -> str:
+    """``name=version`` of the installed :data:`_LOCALIZATION_LIBRARIES`, once per process."""
+    out: list[str] = []
+    for name in _LOCALIZATION_LIBRARIES:
+        try:
+            out.append(f"{name}={metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            continue
+    return ",".join(out)
+
+
+def feature_models_digest() -> str:
+    """sha256 (16 hex) of the ONNX models' manifest (it lists every model file's sha256),
+    or ``"no-manifest"`` when none is built (SIFT needs none). Read on every call: the
+    models may be rebuilt while a worker runs."""
+    from tasks.features.models import MANIFEST_NAME, models_dir
+
+    try:
+        return content_hash((models_dir() / MANIFEST_NAME).read_bytes())
+    except OSError:
+        return "no-manifest"
+
+
+def calibration_cache_key(
+    frame_sha256: str,
+    site_hash: str,
+    cfg: CalibrateConfig,
+    prior_latlon: tuple[float, float] | None = None,
+    expected_size: tuple[int, int] | None = None,
+) -> str:
+    """The cache key (32 hex) of a camera's calibration record: everything
+    :func:`calibrate_in_site` reads. ``frame_sha256`` is the frame bytes' sha256,
+    ``site_hash`` the site model folder's :func:`site_content_hash` (the site model's
+    feature config is in its site.json), ``prior_latlon`` the catalog position
+    (degrees), ``expected_size`` the catalog's frame size (width, height) in pixels.
+
+    Not in the key: the camera id, run id and site id, which only label the record and
+    are re-stamped on reuse (:func:`reuse_calibration`).
+    """
+    return content_hash(
+        f"calibration-cache-v{CALIBRATION_CACHE_VERSION}",
+        __version__,
+        localization_code_digest(),
+        localization_library_versions(),
+        feature_models_digest(),
+        frame_sha256,
+        site_hash,
+        config_hash(cfg.localization),
+        config_hash(cfg.gates),
+        # repr of floats round-trips exactly: a moved camera misses.
+        json.dumps(list(prior_latlon) if prior_latlon is not None else None),
+        json.dumps(list(expected_size) if expected_size is not None else None),
+        length=32,
+    )
+
+
+# site folder -> (stat signature of its files, content hash): a site model is written once
+# into a new folder renamed into place and never changed in place, so its files' inodes,
+# sizes and times stand for its bytes between two cameras of one process, and each
+# camera need not re-read ~100 MB.
+_site_hash_memo: dict[str, tuple[tuple[tuple[str, int, int, int], ...], str]] = {}
+_SITE_HASH_MEMO_MAX = 16
+
+
+def site_content_hash(site_dir: Path) -> str:
+    """:func:`tasks.store.dir_content_hash` of a site model folder, memoized per process
+    while none of its files' paths, inodes, sizes or modification times change."""
+    root = Path(site_dir).resolve()
+    sig_items: list[tuple[str, int, int, int]] = []
+    for f in root.rglob("*"):
+        if f.is_file():
+            st = f.stat()
+            rel = f.relative_to(root).as_posix()
+            sig_items.append((rel, st.st_ino, st.st_size, st.st_mtime_ns))
+    sig = tuple(sorted(sig_items))
+    memo = _site_hash_memo.get(str(root))
+    if memo is not None and memo[0] == sig:
+        return memo[1]
+    digest = dir_content_hash(root)
+    if len(_site_hash_memo) >= _SITE_HASH_MEMO_MAX:
+        _site_hash_memo.pop(next(iter(_site_hash_memo)))
+    _site_hash_memo[str(root)] = (sig, digest)
+    return digest
+
+
+def calibration_cache_path(key: str) -> str:
+    """Store key of a cached record: ``calibrations/<2 hex>/<key>.json``."""
+    return f"{CALIBRATION_CACHE_PREFIX}/{key[:2]}/{key}.json"
+
+
+def cached_calibration(store: ArtifactStore, key: str) -> CalibrationRecord | None:
+    """The record cached under ``key``, as it was written (see :func:`reuse_calibration`
+    to re-stamp it), or None when there is none or it is unreadable (then it is redone)."""
+    path = calibration_cache_path(key)
+    try:
+        entry = store.read_json(path)
+        rec = CalibrationRecord.from_row(entry["record"])
+    except StoreError:
+        return None
+    except (ValueError, KeyError, TypeError) as e:  # a damaged entry: recompute, rewrite
+        log.warning("calibration cache entry %s is unreadable (%s): recomputing", path, e)
+        return None
+    if entry.get("key") != key or rec.status not in _CACHEABLE_STATUSES:
+        log.warning("calibration cache entry %s does not match its key: recomputing", path)
+        return None
+    return rec
+
+
+def cache_calibration(
+    store: ArtifactStore, key: str, rec: CalibrationRecord, inputs: dict[str, Any] | None = None
+) -> bool:
+    """Keep ``rec`` under ``key`` when its status is cacheable (accepted, rejected); returns
+    whether it was written. ``inputs`` (what the key was made of) is written beside it, for
+    people reading the store. A store error is logged, not raised: the cache is an
+    optimisation, the record is still good."""
+    if rec.status not in _CACHEABLE_STATUSES:
+        return False
+    entry = {
+        "key": key,
+        "cache_version": CALIBRATION_CACHE_VERSION,
+        "inputs": inputs or {},
+        "record": rec.to_row(),
+    }
+    try:
+        store.write_json(calibration_cache_path(key), entry)
+    except (OSError, StoreError) as e:
+        log.warning("camera %s: could not write the calibration cache: %s", rec.camera_id, e)
+        return False
+    return True
+
+
+def reuse_calibration(
+    cached: CalibrationRecord,
+    camera_id: str,
+    run_id: str,
+    site_id: str | None,
+    cfg_hash: str,
+) -> CalibrationRecord:
+    """A cached record re-stamped for this run: its labels (camera, run, site), the full
+    config hash of this run, and ``created_at`` now (the catalog orders a camera's
+    records by it; the computation's own run and time stay in the cache entry)."""
+    log.info(
+        "camera %s: calibration reused from the cache (computed in run %s at %s)",
+        camera_id, cached.run_id, cached.created_at,
+    )  # fmt: skip
+    return dataclasses.replace(
+        cached,
+        camera_id=camera_id,
+        run_id=run_id,
+        site_id=site_id,
+        config_hash=cfg_hash,
+        created_at=datetime.now(UTC).isoformat(),
+    )
 
 
 def site_cache_key(images: list[tuple[Any, Path]], recon_cfg: Any) -> str:
@@ -310,6 +565,8 @@ def calibrate_camera(
         return failed_record(
             camera_id, run_id, f"no site model ({type(e).__name__}): {e}", config_hash=chash
         )
+    # The calibration cache lives beside the site models, in work_dir.
     return calibrate_in_site(
-        camera_id, Path(frame), site, run_id, cfg, lat, lon, expected_size, site_id=site_dir.name
-    )
+        camera_id, Path(frame), site, run_id, cfg, lat, lon, expected_size,
+        site_id=site_dir.name, cache=ArtifactStore(Path(work_dir)),
+    )  # fmt: skip

@@ -390,3 +390,81 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+# --- site models ----------------------------------------------------------------------
+
+
+def evaluate_site(site: Any, gt_site: dict[str, Any]) -> dict[str, Any]:
+    """Compare a site model (``tasks.site_model.SiteModel``) with its site's ground truth
+    (a ``ground_truth.json`` site entry); frames are reconciled through ECEF.
+
+    Returns views registered of total, panorama centre errors (horizontal RMSE, metres)
+    beside the error of the GPS the model was registered from (same panoramas), the scale
+    error (%, median ratio of pairwise centre distances, estimated over true), the road
+    plane's normal error (degrees) and offset error (metres, the estimated plane's height
+    under the true panorama positions, median), and the capture cameras' height error.
+    """
+    out: dict[str, Any] = {"status": site.status, "reason": site.reason}
+    st = site.stats
+    out["views_registered"] = st.get("views_registered", 0)
+    out["views_total"] = st.get("views_total", 0)
+    if site.status != "ok":
+        return out
+    o = gt_site["origin"]
+    gt_frame = EnuFrame(float(o["lat"]), float(o["lon"]), float(o["alt"]))
+    truth = {p["name"]: p for p in gt_site["panoramas"]}
+    est: dict[str, list[FloatArray]] = {}
+    for img in site.reconstruction.images.values():
+        if img.has_pose and "/" in img.name:
+            est.setdefault(img.name.split("/", 1)[1], []).append(
+                np.asarray(img.projection_center(), dtype=np.float64).ravel()
+            )
+    names = sorted(n for n in est if n in truth)
+    out["panoramas_registered"] = len(names)
+    out["panoramas_total"] = len(truth)
+    if not names:
+        return out
+    c_site = np.array([np.mean(est[n], axis=0) for n in names])
+    c_gt = gt_frame.enu_from_ecef(site.frame.ecef_from_enu(c_site))
+    t_gt = np.array([truth[n]["position_enu"] for n in names], dtype=np.float64)
+    gps = np.array(
+        [
+            gt_frame.enu_from_wgs84(
+                truth[n]["reported"]["lat"],
+                truth[n]["reported"]["lon"],
+                truth[n]["reported"]["alt"],
+            )[0]
+            for n in names
+        ]
+    )
+    out["centre_rmse_horizontal_m"] = float(np.sqrt(np.mean(np.sum((c_gt - t_gt)[:, :2] ** 2, 1))))
+    out["centre_rmse_vertical_m"] = float(np.sqrt(np.mean((c_gt - t_gt)[:, 2] ** 2)))
+    out["gps_rmse_horizontal_m"] = float(np.sqrt(np.mean(np.sum((gps - t_gt)[:, :2] ** 2, 1))))
+    out["gps_rmse_vertical_m"] = float(np.sqrt(np.mean((gps - t_gt)[:, 2] ** 2)))
+    if len(names) >= 2:
+        i, j = np.triu_indices(len(names), 1)
+        r = np.linalg.norm(c_gt[i] - c_gt[j], axis=1) / np.linalg.norm(t_gt[i] - t_gt[j], axis=1)
+        out["scale_error_pct"] = float(100.0 * (np.median(r) - 1.0))
+    n_site, d_site = site.plane
+    n_site = np.asarray(n_site, dtype=np.float64)
+    # The estimated plane, expressed in the ground truth's ENU frame.
+    R = gt_frame.ecef_from_enu_rotation.T @ site.frame.ecef_from_enu_rotation
+    n_gt_frame = R @ n_site
+    p0_site = -float(d_site) * n_site  # a point on the plane
+    p0 = gt_frame.enu_from_ecef(site.frame.ecef_from_enu(p0_site.reshape(1, 3)))[0]
+    n_true = np.asarray(gt_site["road_plane_enu"]["normal"], dtype=np.float64)
+    d_true = float(gt_site["road_plane_enu"]["d"])
+    cosang = abs(float(n_gt_frame @ n_true)) / float(
+        np.linalg.norm(n_gt_frame) * np.linalg.norm(n_true)
+    )
+    out["plane_normal_error_deg"] = float(np.degrees(np.arccos(min(1.0, cosang))))
+    # Height of the estimated plane above the true one, under each true panorama position.
+    feet = t_gt.copy()
+    feet[:, 2] = -(d_true + feet[:, :2] @ n_true[:2]) / n_true[2]
+    lift = (p0 - feet) @ n_gt_frame / float(n_gt_frame[2])  # vertical gap to the estimate
+    out["plane_offset_error_m"] = float(np.median(np.abs(lift)))
+    h_est = c_site @ n_site + float(d_site)
+    h_true = t_gt @ n_true + d_true
+    out["capture_height_error_m"] = float(np.median(h_est - h_true))
+    return out

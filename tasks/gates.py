@@ -8,13 +8,14 @@ problem at once.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
 from tasks.geo import EnuFrame
-from tasks.localize import LocalizationResult
+from tasks.localize import LocalizationConfig, LocalizationResult, PoseSolution, fill_result
 from tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -108,6 +109,32 @@ def apply_gates(
         )
     if result.matched_views < cfg.min_matched_views:
         reasons.append(f"matched_views: {result.matched_views} < {cfg.min_matched_views}")
+    reasons += geometry_reasons(result, site, cfg)
+    cam = result.intrinsics
+    if cam is not None:
+        f_sigma_frac = result.focal_sigma_px / cam.fx
+        if not f_sigma_frac <= cfg.max_focal_sigma_frac:
+            reasons.append(
+                f"focal_sigma: {result.focal_sigma_px:.1f} px "
+                f"({100 * f_sigma_frac:.1f} %) > {100 * cfg.max_focal_sigma_frac:.1f} %"
+            )
+    if not result.position_sigma_m <= cfg.max_position_sigma_m:
+        reasons.append(
+            f"position_sigma: {result.position_sigma_m:.2f} m > {cfg.max_position_sigma_m} m"
+        )
+    if site_plane(site) is None:
+        reasons.append("road_plane: the site model has no road plane")
+    status: GateStatus = "rejected" if reasons else "accepted"
+    if reasons:
+        log.info("gates rejected the camera: %s", "; ".join(reasons))
+    return status, reasons
+
+
+def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> list[str]:
+    """The gates on what the camera is, not on how well it was measured: field of view,
+    distortion that keeps the frame monotonic, height above the road, distance from the
+    catalog location. One reason per failed gate."""
+    reasons: list[str] = []
     cam = result.intrinsics
     if cam is not None:
         fov = cam.hfov_deg
@@ -120,20 +147,8 @@ def apply_gates(
             reasons.append(
                 f"distortion: folds over inside the frame (k1={cam.k1:.4f}, k2={cam.k2:.4f})"
             )
-        f_sigma_frac = result.focal_sigma_px / cam.fx
-        if not f_sigma_frac <= cfg.max_focal_sigma_frac:
-            reasons.append(
-                f"focal_sigma: {result.focal_sigma_px:.1f} px "
-                f"({100 * f_sigma_frac:.1f} %) > {100 * cfg.max_focal_sigma_frac:.1f} %"
-            )
-    if not result.position_sigma_m <= cfg.max_position_sigma_m:
-        reasons.append(
-            f"position_sigma: {result.position_sigma_m:.2f} m > {cfg.max_position_sigma_m} m"
-        )
     h = camera_height_above_plane(result, site)
-    if h is None:
-        reasons.append("road_plane: the site model has no road plane")
-    elif not cfg.min_height_above_road_m <= h <= cfg.max_height_above_road_m:
+    if h is not None and not cfg.min_height_above_road_m <= h <= cfg.max_height_above_road_m:
         reasons.append(
             f"height_above_road: {h:.2f} m outside "
             f"[{cfg.min_height_above_road_m}, {cfg.max_height_above_road_m}] m"
@@ -143,7 +158,19 @@ def apply_gates(
         reasons.append(
             f"position: {dist:.1f} m from the catalog location > {cfg.search_radius_m} m"
         )
-    status: GateStatus = "rejected" if reasons else "accepted"
-    if reasons:
-        log.info("gates rejected the camera: %s", "; ".join(reasons))
-    return status, reasons
+    return reasons
+
+
+def plausibility_check(
+    site: Any, cfg: GateConfig, prior_latlon: tuple[float, float] | None
+) -> Callable[[PoseSolution], str | None]:
+    """For :func:`tasks.localize.localize_frame`: why a candidate camera cannot be the
+    answer by :func:`geometry_reasons` (joined), or None."""
+
+    def check(sol: PoseSolution) -> str | None:
+        res = LocalizationResult(ok=True, prior_latlon=prior_latlon)
+        fill_result(res, sol, [], LocalizationConfig())
+        why = geometry_reasons(res, site, cfg)
+        return "; ".join(why) if why else None
+
+    return check

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -70,6 +71,8 @@ class LocalizationConfig:
     frame_tilts: tuple[float, ...] = (1.0,)
     # Longest side of the frame the extractor sees (None: the site's resize_max).
     frame_resize_max: int | None = None
+    # Cameras tried when one is implausible (see localize_frame's ``plausible``).
+    max_hypotheses: int = 3
     min_view_correspondences: int = 8  # a view counts as "matched" with this many inliers
     min_correspondences: int = 12  # below this, don't even try RANSAC
     ransac_max_error_px: float = 12.0  # generous: distortion is unknown during RANSAC
@@ -355,10 +358,13 @@ def solve_camera(
     width: int,
     height: int,
     cfg: LocalizationConfig = LocalizationConfig(),
+    init: PoseSolution | None = None,
 ) -> PoseSolution:
     """Pose and full OpenCV intrinsics from 2D-3D correspondences.
 
     uv: (N, 2) distorted pixels of the frame; xyz: (N, 3) ENU metres; outliers allowed.
+    ``init``: start from this camera instead of RANSAC (inliers: the pairs it reprojects
+    within the RANSAC threshold), for correspondences found with its help.
     Raises :class:`LocalizationError` when no camera fits.
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
@@ -370,7 +376,12 @@ def solve_camera(
             f"only {len(uv)} 2D-3D correspondences (need {cfg.min_correspondences})"
         )
     scale = width / 1000.0
-    cam, R, t, inl = _ransac_pose_focal(uv, xyz, width, height, cfg)
+    if init is None:
+        cam, R, t, inl = _ransac_pose_focal(uv, xyz, width, height, cfg)
+    else:
+        cam, R, t = init.intrinsics, init.R_cam_from_enu, init.t_cam_from_enu
+        err0 = np.linalg.norm(project_params(_params_from(cam, R, t), xyz) - uv, axis=1)
+        inl = err0 < cfg.ransac_max_error_px * scale
     if int(inl.sum()) < cfg.min_correspondences:
         raise LocalizationError(
             f"RANSAC kept only {int(inl.sum())} inliers (need {cfg.min_correspondences})"
@@ -661,11 +672,15 @@ def localize_frame(
     site: SiteLike,
     cfg: LocalizationConfig = LocalizationConfig(),
     prior_latlon: tuple[float, float] | None = None,
+    plausible: Callable[[PoseSolution], str | None] | None = None,
 ) -> LocalizationResult:
     """Localize a still frame (path or (H, W, 3) RGB array) in ``site``.
 
     Never raises for the frame's own problems: the result has ``ok=False`` and a reason.
     ``prior_latlon`` (the catalog location) is recorded for the gates, not required.
+    ``plausible`` says why a camera cannot be the answer (None: it can), e.g. one below
+    the road; an implausible camera's inliers are set aside and RANSAC tries again (up to
+    ``cfg.max_hypotheses`` cameras), as a repeated structure can outvote the true one.
     """
     from tasks.features import get_matcher
 
@@ -700,7 +715,7 @@ def localize_frame(
     res.num_correspondences = len(corr.uv)
     t2 = time.perf_counter()
     try:
-        sol = solve_camera(corr.uv, corr.xyz, width, height, cfg)
+        sol, corr = _plausible_solution(corr, width, height, cfg, plausible)
     except LocalizationError as e:
         res.reason = str(e)
         res.timings_s = timings
@@ -716,7 +731,10 @@ def localize_frame(
         if len(guided.uv) <= int(sol.inliers.sum()):
             break
         try:
-            sol2 = solve_camera(guided.uv, guided.xyz, width, height, cfg)
+            # From the current camera, not a fresh RANSAC: the guided pairs were chosen
+            # near its projections, and a fresh RANSAC over them can settle on another
+            # camera that the window's ambiguous matches happen to support.
+            sol2 = solve_camera(guided.uv, guided.xyz, width, height, cfg, init=sol)
         except LocalizationError as e:
             log.info("guided matching at %.0f px gave no better camera: %s", radius, e)
             break
@@ -732,6 +750,45 @@ def localize_frame(
         sol.intrinsics.fx, res.reprojection_error_px,
     )  # fmt: skip
     return res
+
+
+def _subset(corr: Correspondences, keep: NDArray[np.bool_]) -> Correspondences:
+    idx = np.flatnonzero(keep)
+    return Correspondences(
+        corr.uv[idx], corr.xyz[idx], corr.point3D_ids[idx], [corr.views[i] for i in idx]
+    )
+
+
+def _plausible_solution(
+    corr: Correspondences,
+    width: int,
+    height: int,
+    cfg: LocalizationConfig,
+    plausible: Callable[[PoseSolution], str | None] | None,
+) -> tuple[PoseSolution, Correspondences]:
+    """Sequential RANSAC: the first plausible camera, each implausible one's inliers set
+    aside before the next try; when none is plausible, the first (the gates reject it).
+    Returns the solution and the correspondences it was solved from."""
+    first: tuple[PoseSolution, Correspondences] | None = None
+    remaining = np.ones(len(corr.uv), dtype=bool)
+    for attempt in range(max(1, cfg.max_hypotheses)):
+        sub = _subset(corr, remaining)
+        try:
+            sol = solve_camera(sub.uv, sub.xyz, width, height, cfg)
+        except LocalizationError:
+            if first is None:
+                raise
+            break
+        why = plausible(sol) if plausible is not None else None
+        if why is None:
+            return sol, sub
+        log.info("camera hypothesis %d (%d inliers) is implausible: %s", attempt + 1,
+                 int(sol.inliers.sum()), why)  # fmt: skip
+        if first is None:
+            first = (sol, sub)
+        remaining[np.flatnonzero(remaining)[sol.inliers]] = False
+    assert first is not None
+    return first
 
 
 def fill_result(

@@ -8,12 +8,21 @@ views differ from view 0 by fixed yaw rotations, whatever the panorama's heading
 
 Conventions follow :mod:`tasks.geo`: camera axes x right, y down, z forward; pixel
 centres at +0.5 (``cv2.remap`` addresses centres by integers, hence the ``-0.5``).
+
+Speed: for a levelled panorama (provider pitch and roll 0, the usual case) view ``j`` is
+view 0 of the panorama frame turned about the vertical by ``azimuth_j - heading``, and a
+turn about the vertical is a horizontal shift of the equirectangular image. So the remap
+grid of one (panorama size, view size, FoV, pitch) is computed once per process
+(:func:`base_equirect_grid`) and every view of every panorama of that size samples it
+with its own column offset, wrapped around the seam (:func:`equirect_view_maps`).
+Panoramas with a provider pitch or roll take the direct path (:func:`direct_equirect_maps`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -121,6 +130,97 @@ def _interp(cfg: PanoramaCutConfig) -> int:
     return cv2.INTER_CUBIC if cfg.interpolation == "cubic" else cv2.INTER_LINEAR
 
 
+# Columns copied from the other side of the seam on each side of the panorama (bicubic
+# taps reach 2 pixels out). Rows must clamp at the poles, not wrap to the other pole, so
+# cv2's BORDER_WRAP (which wraps rows too) is not used; the copy costs ~4 ms CPU per
+# 4096 x 2048 panorama, a few % of cutting its 12 views.
+_SEAM_PAD = 2
+
+
+def direct_equirect_maps(
+    pano_width: int,
+    pano_height: int,
+    intr: CameraIntrinsics,
+    pano_from_view: FloatArray,
+    rays: FloatArray | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """cv2.remap maps (H, W) float32 of one view, computed ray by ray (any rotation).
+
+    ``rays`` (H * W, 3) are :func:`view_rays` of ``intr`` flattened, when the caller has
+    them already (they are the same for every view of a rig).
+
+    ``map_x`` is in [-0.5, pano_width - 0.5) and ``map_y`` in [-0.5, pano_height - 0.5],
+    pixel centres at integers (the module's ``-0.5`` already applied); the caller adds
+    the seam padding to ``map_x``.
+    """
+    if rays is None:
+        rays = view_rays(intr).reshape(-1, 3)
+    uv = equirect_from_ray(rays @ np.asarray(pano_from_view).T, pano_width, pano_height)
+    map_x = (uv[:, 0] - 0.5).reshape(intr.height, intr.width).astype(np.float32)
+    map_y = (uv[:, 1] - 0.5).reshape(intr.height, intr.width).astype(np.float32)
+    return map_x, map_y
+
+
+def _base_pano_from_view(pitch_deg: float) -> FloatArray:
+    """Rotation (3, 3) panorama frame <- the view at yaw 0 (the panorama's centre column)
+    and ``pitch_deg`` (up +) of a levelled panorama."""
+    return world_from_pano_rotation(0.0).T @ world_from_cam_rotation(0.0, -pitch_deg, 0.0)
+
+
+@lru_cache(maxsize=8)
+def base_equirect_grid(
+    pano_width: int,
+    pano_height: int,
+    view_width: int,
+    view_height: int,
+    hfov_deg: float,
+    pitch_deg: float,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """cv2.remap maps (H, W) float32 of the yaw-0 view (looking at the centre column) of a
+    levelled ``pano_width`` x ``pano_height`` panorama, as :func:`direct_equirect_maps`
+    gives them. Cached per process (8 entries, 8 MB each at 1024 x 1024); read-only.
+    """
+    intr = CameraIntrinsics.from_fov(view_width, view_height, hfov_deg)
+    map_x, map_y = direct_equirect_maps(
+        pano_width, pano_height, intr, _base_pano_from_view(pitch_deg)
+    )
+    map_x.setflags(write=False)
+    map_y.setflags(write=False)
+    return map_x, map_y
+
+
+def view_column_offset(pano_width: int, view_yaw_deg: float) -> float:
+    """Equirectangular column shift (px, in [0, pano_width)) of a view turned by
+    ``view_yaw_deg`` (clockwise, degrees) about the vertical of a levelled panorama:
+    azimuth grows to the right at ``pano_width / 360`` px per degree."""
+    return float(np.mod(view_yaw_deg / 360.0 * pano_width, pano_width))
+
+
+def equirect_view_maps(
+    pano_width: int,
+    pano_height: int,
+    cfg: PanoramaCutConfig,
+    view_yaw_deg: float,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """cv2.remap maps (H, W) float32 of the view at ``view_yaw_deg`` (the view's azimuth
+    minus the panorama's heading, degrees) of a levelled panorama, from the cached grid.
+
+    The same maps as :func:`direct_equirect_maps` to within 1e-3 px (float32 rounding of
+    the offset and the sum; the 0.1 px accuracy budget is 100 times that): ``map_x`` is
+    the base grid shifted by :func:`view_column_offset` and wrapped into
+    [-0.5, pano_width - 0.5). ``map_x`` is a new array; ``map_y`` is the cached one
+    (read-only).
+    """
+    base_x, map_y = base_equirect_grid(
+        pano_width, pano_height, cfg.width, cfg.height, cfg.hfov_deg, cfg.pitch_deg
+    )
+    # float32 throughout: a float64 pass costs as much as the remap itself.
+    map_x = base_x + np.float32(view_column_offset(pano_width, view_yaw_deg))
+    # Both terms lie in [-0.5, W - 0.5) and [0, W): one conditional subtraction wraps.
+    np.subtract(map_x, np.float32(pano_width), out=map_x, where=map_x >= pano_width - 0.5)
+    return map_x, map_y
+
+
 def pano_from_view_rotations(
     cfg: PanoramaCutConfig, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0
 ) -> list[FloatArray]:
@@ -135,11 +235,14 @@ def cut_equirectangular(
     heading_deg: float = 0.0,
     pitch_deg: float = 0.0,
     roll_deg: float = 0.0,
+    use_cache: bool = True,
 ) -> list[PerspectiveView]:
     """Cut a full-resolution equirectangular panorama (H, 2H, C) into ``cfg.num_views`` views.
 
     Angles in degrees are the provider's: compass heading of the centre column, pitch (up +)
     and roll of the panorama. Works for uint8 and float32 images (cv2.remap types).
+    ``use_cache=False`` computes every view's grid ray by ray (the reference the cached,
+    shifted grids are tested against); the views are the same either way.
     """
     if pano.ndim not in (2, 3):
         raise ValueError(f"panorama must be (H, W) or (H, W, C), got shape {pano.shape}")
@@ -149,19 +252,26 @@ def cut_equirectangular(
             f"panorama is {width}x{height}, not 2:1 equirectangular; give a full 360x180 image"
         )
     intr = cfg.intrinsics
-    rays = view_rays(intr).reshape(-1, 3)
     world_from_pano = world_from_pano_rotation(heading_deg, pitch_deg, roll_deg)
-    # Columns wrap around the seam (2 columns each side cover bicubic taps); rows clamp.
-    padded = np.concatenate([pano[:, -2:], pano, pano[:, :2]], axis=1)
+    # Only a levelled panorama's views are shifts of one grid; any pitch or roll tilts the
+    # vertical, and those views are computed ray by ray.
+    levelled = use_cache and pitch_deg == 0.0 and roll_deg == 0.0
+    rays = None if levelled else view_rays(intr).reshape(-1, 3)
+    # Columns wrap around the seam (_SEAM_PAD columns each side); rows clamp.
+    pad = _SEAM_PAD
+    padded = np.concatenate([pano[:, -pad:], pano, pano[:, :pad]], axis=1)
     views = []
     for j, pano_from_view in enumerate(
         pano_from_view_rotations(cfg, heading_deg, pitch_deg, roll_deg)
     ):
-        uv = equirect_from_ray(rays @ pano_from_view.T, width, height)
-        # cv2.remap samples integer positions at pixel centres: shift by -0.5.
-        map_x = (uv[:, 0] - 0.5).reshape(intr.height, intr.width).astype(np.float32)
-        map_y = (uv[:, 1] - 0.5).reshape(intr.height, intr.width).astype(np.float32)
-        image = cv2.remap(padded, map_x + 2.0, map_y, _interp(cfg), borderMode=cv2.BORDER_REPLICATE)
+        if levelled:
+            yaw = cfg.view_azimuth_deg(j) - heading_deg
+            map_x, map_y = equirect_view_maps(width, height, cfg, yaw)
+        else:
+            map_x, map_y = direct_equirect_maps(width, height, intr, pano_from_view, rays)
+        # In place: map_x is this view's own array (never the cached grid).
+        map_x += float(pad)
+        image = cv2.remap(padded, map_x, map_y, _interp(cfg), borderMode=cv2.BORDER_REPLICATE)
         views.append(
             PerspectiveView(
                 index=j,

@@ -10,7 +10,11 @@ an artifact store, a run id and a frozen :class:`SiteJobConfig`, and returns a s
 3. the site model is built by :func:`tasks.reconstruct.reconstruct_site`, **cached in the
    store under the content hash of the imagery ids and the reconstruction config**, so a
    re-run with the same imagery does no reconstruction;
-4. each camera is localized in the model and gated (E's :mod:`tasks.calibrate`);
+4. each camera is localized in the model and gated (E's :mod:`tasks.calibrate`), **unless
+   the calibration cache of the store holds its record** for the same frame bytes, site
+   model content, localization/gate configs, camera prior, models and code
+   (:func:`tasks.calibrate.calibration_cache_key`): then that record is reused, re-stamped
+   with this run, and the camera's ``camera.calibration_cached`` metric is 1;
 5. the records go to Parquet parts under the run's folder
    (:func:`catalog.db.write_part`), and a small per-site marker says the site is done.
 
@@ -121,16 +125,22 @@ class SiteJobConfig:
 
 @dataclass
 class CameraOutcome:
+    """A camera's outcome in a site job; ``cached``: its record came from the calibration
+    cache (no localization ran for it in this run)."""
+
     camera_id: str
     status: str
     reason: str = ""
+    cached: bool = False
 
 
 @dataclass
 class SiteJobResult:
     """What crosses back to the flow: small and JSON-able. ``cameras`` lists every camera
     of the site with its outcome; ``model_cached`` says the site model came from the
-    store (no reconstruction in this run)."""
+    store (no reconstruction in this run); ``cameras_cached`` counts the cameras whose
+    record came from the calibration cache (``timings_s["localize"]`` covers the others
+    only, and is absent when no camera was localized)."""
 
     site_id: str
     run_id: str
@@ -138,6 +148,7 @@ class SiteJobResult:
     site_model_key: str | None = None
     site_status: str = ""
     model_cached: bool = False
+    cameras_cached: int = 0
     reused: bool = False  # this run's marker already existed: nothing was redone
     n_images: int = 0
     seconds: float = 0.0
@@ -417,6 +428,68 @@ def localize_camera(
     return failed_camera_record(cam, run_id, site_id, f"localization: {last}", _record_hash(cfg))
 
 
+def localize_cameras(
+    store: ArtifactStore,
+    cameras: Sequence[CameraTask],
+    frames: dict[str, tuple[Path, str]],
+    site_dir: Path,
+    site_id: str,
+    run_id: str,
+    cfg: SiteJobConfig,
+    work: Path,
+    records: dict[str, CalibrationRecord],
+    timings: dict[str, float],
+) -> set[str]:
+    """Step 4: each camera's record into ``records``, from the store's calibration cache
+    when its key is there, else from :func:`localize_camera` (then cached when accepted or
+    rejected). ``frames`` maps camera id -> (local frame path, its sha256); ``cfg`` is
+    resolved. Adds ``calibration_cache`` (hashing and lookups) and, when a camera was
+    localized, ``localize`` seconds to ``timings``. Returns the ids taken from the cache.
+    """
+    from tasks.calibrate import (
+        cache_calibration,
+        cached_calibration,
+        calibration_cache_key,
+        reuse_calibration,
+        site_content_hash,
+    )
+
+    t0 = time.perf_counter()
+    cfg_hash = _record_hash(cfg)
+    # Once per site: the key needs the model's content, not just its store key, so that a
+    # model rebuilt from the same imagery (reconstruction is not bit-exact) misses.
+    site_hash = site_content_hash(site_dir)
+    keys: dict[str, str] = {}
+    hits: set[str] = set()
+    for cam in cameras:
+        # The same inputs the child's calibrate_in_site gets: prior = catalog position,
+        # no expected size.
+        key = calibration_cache_key(frames[cam.camera_id][1], site_hash, cfg.calibrate,
+                                    (cam.lat, cam.lon), None)  # fmt: skip
+        keys[cam.camera_id] = key
+        hit = cached_calibration(store, key)
+        if hit is not None:
+            records[cam.camera_id] = reuse_calibration(
+                hit, cam.camera_id, run_id, site_id, cfg_hash
+            )
+            hits.add(cam.camera_id)
+    timings["calibration_cache"] = time.perf_counter() - t0
+    todo = [c for c in cameras if c.camera_id not in hits]
+    if not todo:
+        return hits
+    t0 = time.perf_counter()
+    for cam in todo:
+        path, sha = frames[cam.camera_id]
+        rec = localize_camera(cam, path, site_dir, site_id, run_id, cfg, work)
+        rec.frame_sha256 = rec.frame_sha256 or sha
+        records[cam.camera_id] = rec
+        if rec.frame_sha256 == sha:  # the record is of the frame the key was made of
+            inputs = {"frame_sha256": sha, "site_hash": site_hash, "site_id": site_id}
+            cache_calibration(store, keys[cam.camera_id], rec, inputs)
+    timings["localize"] = time.perf_counter() - t0
+    return hits
+
+
 def _try_resolve(cfg: SiteJobConfig) -> SiteJobConfig:
     try:
         return resolve_config(cfg)
@@ -586,16 +659,11 @@ def _run_site(
             fail(cam, site_reason)
         live = []
 
-    # 4. cameras, one child process each.
+    # 4. cameras: from the calibration cache, else one child process each.
+    cached_ids: set[str] = set()
     if live and site_dir is not None:
-        t0 = time.perf_counter()
-        for cam in live:
-            rec = localize_camera(
-                cam, frames[cam.camera_id][0], site_dir, site.site_id, run_id, cfg, work
-            )
-            rec.frame_sha256 = rec.frame_sha256 or frames[cam.camera_id][1]
-            records[cam.camera_id] = rec
-        timings["localize"] = time.perf_counter() - t0
+        cached_ids = localize_cameras(store, live, frames, site_dir, site.site_id, run_id, cfg,
+                                      work, records, timings)  # fmt: skip
 
     # 5. parts, then the marker (last: a site with a marker has all its parts).
     ordered = [records[c.camera_id] for c in site.cameras]
@@ -610,15 +678,26 @@ def _run_site(
     metric_rows.append(
         {"run_id": run_id, "camera_id": None, "name": "site.n_images", "value": len(images)}
     )
+    # Provenance of a reused record, without a new column in the catalog: 1 = taken from
+    # the calibration cache, 0 = localized in this run (cameras that reached step 4 only).
+    metric_rows += [
+        {"run_id": run_id, "camera_id": c.camera_id, "name": "camera.calibration_cached",
+         "value": float(c.camera_id in cached_ids)}
+        for c in live
+    ]  # fmt: skip
     written.append(write_part(run_dir, "metrics", metric_rows, site.site_id))
     publish_parts(store, run_id, run_dir, written)
     result = SiteJobResult(
         site_id=site.site_id,
         run_id=run_id,
-        cameras=[CameraOutcome(r.camera_id, r.status, r.reason) for r in ordered],
+        cameras=[
+            CameraOutcome(r.camera_id, r.status, r.reason, r.camera_id in cached_ids)
+            for r in ordered
+        ],
         site_model_key=model_key,
         site_status=site_status,
         model_cached=cached,
+        cameras_cached=len(cached_ids),
         n_images=len(images),
         seconds=time.perf_counter() - t_start,
         timings_s=timings,
@@ -626,9 +705,9 @@ def _run_site(
     )
     store.write_json(marker, result.to_dict())
     log.info(
-        "site %s: %s in %.1f s (model %s)",
+        "site %s: %s in %.1f s (model %s, %d calibration(s) from the cache)",
         site.site_id, result.counts(), result.seconds,
-        "cached" if cached else ("built" if model_key else "none"),
+        "cached" if cached else ("built" if model_key else "none"), len(cached_ids),
     )  # fmt: skip
     return result
 

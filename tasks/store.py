@@ -59,6 +59,36 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+# Files in a site-model folder that are not part of its content: the completion marker,
+# and SQLite's side files, which a reader opening database.db may create and remove.
+_NOT_CONTENT_SUFFIXES: tuple[str, ...] = ("-journal", "-wal", "-shm")
+
+
+def dir_content_hash(local_dir: Path) -> str:
+    """Hex sha256 (64 digits) of a local folder's content: every file's path relative to
+    ``local_dir`` and its bytes' sha256, in sorted path order.
+
+    Left out: the ``_COMPLETE`` marker, hidden files and SQLite side files, so that two
+    copies of one published artifact (a local store and a remote store's local copy) and
+    a folder before and after a reader opened it hash the same. Raises StoreError when
+    ``local_dir`` is not a folder. Streams the files (a site model of ~100 MB: ~0.2 s).
+    """
+    root = Path(local_dir)
+    if not root.is_dir():
+        raise StoreError(f"cannot hash {root}: not a folder")
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        rel = f.relative_to(root).as_posix()
+        if (
+            rel == COMPLETE_MARKER
+            or any(part.startswith(".") for part in rel.split("/"))
+            or rel.endswith(_NOT_CONTENT_SUFFIXES)
+        ):
+            continue
+        h.update(rel.encode() + b"\0" + sha256_file(f).encode() + b"\n")
+    return h.hexdigest()
+
+
 class ArtifactStore:
     """A store rooted at ``url`` (a folder path or any fsspec URL).
 

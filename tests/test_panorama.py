@@ -11,9 +11,13 @@ from tasks.panorama import (
     CUBE_FACES,
     PRESETS,
     PanoramaCutConfig,
+    base_equirect_grid,
     cut_cubemap,
     cut_equirectangular,
+    direct_equirect_maps,
+    equirect_view_maps,
     pano_from_cube_face,
+    pano_from_view_rotations,
     split_view_name,
     view_name,
     view_rays,
@@ -36,10 +40,20 @@ def _px_error(view, sampled: np.ndarray) -> np.ndarray:
     return np.arccos(cos) * view.intrinsics.fx
 
 
-@pytest.mark.parametrize(("heading", "pitch", "roll"), [(0.0, 0.0, 0.0), (123.4, 2.0, -1.5)])
-def test_equirect_cut_rays_match_to_a_tenth_of_a_pixel(heading, pitch, roll):
+# Levelled panoramas (pitch = roll = 0) take the cached, shifted grid; the others the
+# direct ray-by-ray path. Both must meet the same budget.
+@pytest.mark.parametrize(
+    ("heading", "pitch", "roll", "view_pitch"),
+    [
+        (0.0, 0.0, 0.0, 0.0),
+        (123.4, 0.0, 0.0, 0.0),
+        (301.7, 0.0, 0.0, 12.0),
+        (123.4, 2.0, -1.5, 0.0),
+    ],
+)
+def test_equirect_cut_rays_match_to_a_tenth_of_a_pixel(heading, pitch, roll, view_pitch):
     pano = _ray_field_pano(512)
-    cfg = PanoramaCutConfig(num_views=12, width=160, height=120)
+    cfg = PanoramaCutConfig(num_views=12, width=160, height=120, pitch_deg=view_pitch)
     views = cut_equirectangular(pano, cfg, heading, pitch, roll)
     assert len(views) == 12
     for view in views:
@@ -48,9 +62,9 @@ def test_equirect_cut_rays_match_to_a_tenth_of_a_pixel(heading, pitch, roll):
         assert view.valid.all()
 
 
-def test_world_direction_lands_on_the_same_pixel_in_panorama_and_view():
+@pytest.mark.parametrize(("heading", "pitch", "roll"), [(77.0, 1.0, -0.5), (77.0, 0.0, 0.0)])
+def test_world_direction_lands_on_the_same_pixel_in_panorama_and_view(heading, pitch, roll):
     """A known ENU direction: its equirectangular pixel and its view pixel see the same ray."""
-    heading, pitch, roll = 77.0, 1.0, -0.5
     pano = _ray_field_pano(512)
     cfg = PanoramaCutConfig(num_views=12, width=200, height=200)
     views = cut_equirectangular(pano, cfg, heading, pitch, roll)
@@ -75,6 +89,38 @@ def test_world_direction_lands_on_the_same_pixel_in_panorama_and_view():
     d_in_pano = world_from_pano_rotation(heading, pitch, roll).T @ d_in_world
     ang = np.arccos(np.clip(s @ d_in_pano / np.linalg.norm(s), -1, 1))
     assert ang * best.intrinsics.fx < 0.1
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "cubic"])
+def test_cached_grids_equal_the_direct_computation(interpolation: str) -> None:
+    """The shifted, cached grid of a levelled panorama gives the maps and the views the
+    ray-by-ray computation gives, for any heading, across the seam, for every view."""
+    rng = np.random.default_rng(3)
+    pano = rng.integers(0, 256, (256, 512, 3), dtype=np.uint8)
+    cfg = PanoramaCutConfig(
+        num_views=7, width=96, height=80, hfov_deg=75.0, pitch_deg=-5.0, interpolation=interpolation
+    )
+    base_equirect_grid.cache_clear()
+    for heading in (0.0, 13.37, 180.0, 359.99, -42.0, 725.0):
+        for j, pano_from_view in enumerate(pano_from_view_rotations(cfg, heading)):
+            dx, dy = direct_equirect_maps(512, 256, cfg.intrinsics, pano_from_view)
+            cx, cy = equirect_view_maps(512, 256, cfg, cfg.view_azimuth_deg(j) - heading)
+            assert cx.dtype == cy.dtype == np.float32
+            assert cx.min() >= -0.5 and cx.max() < 512 - 0.5
+            dxy = np.abs(dx.astype(np.float64) - cx)
+            dxy = np.minimum(dxy, 512 - dxy)  # the seam: -0.5 + e and W - 0.5 - e are neighbours
+            assert dxy.max() < 1e-3 and np.abs(dy - cy).max() < 1e-3
+        cached = cut_equirectangular(pano, cfg, heading)
+        direct = cut_equirectangular(pano, cfg, heading, use_cache=False)
+        for a, b in zip(cached, direct, strict=True):
+            np.testing.assert_array_equal(a.pano_from_view, b.pano_from_view)
+            np.testing.assert_array_equal(a.world_from_view, b.world_from_view)
+            # uint8 views: the maps differ by < 1e-3 px, which can flip a rounding by one.
+            assert np.abs(a.image.astype(int) - b.image.astype(int)).max() <= 1
+    # One grid for the panorama size and view config, whatever the heading.
+    assert base_equirect_grid.cache_info().currsize == 1
+    with pytest.raises(ValueError, match="read-only"):
+        base_equirect_grid(512, 256, 96, 80, 75.0, -5.0)[0][0, 0] = 0.0
 
 
 def test_views_are_levelled_and_north_based_and_the_rig_is_constant():

@@ -108,6 +108,16 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
         "gps_rmse_m": float(np.sqrt(np.mean(gps_h**2))),
     }
     print("tiny-world figures:", figures)
+    # The benchmarks' site evaluation agrees with this independent computation.
+    from tasks.evaluate import evaluate_site
+
+    ev = evaluate_site(model, gt)
+    assert ev["scale_error_pct"] == pytest.approx(100 * scale_err, abs=1e-6)
+    assert ev["centre_rmse_horizontal_m"] == pytest.approx(figures["centre_rmse_m"], abs=1e-6)
+    assert ev["gps_rmse_horizontal_m"] == pytest.approx(figures["gps_rmse_m"], abs=1e-6)
+    assert ev["plane_normal_error_deg"] == pytest.approx(normal_err, abs=1e-3)  # frames differ
+    assert ev["capture_height_error_m"] == pytest.approx(height_err, abs=1e-3)
+    assert ev["views_registered"] == stats["views_registered"]
     # Targets: 1 %, 0.5 deg, 5 cm. With the scale from the road under the capture track
     # this world gives 0.25 %, 0.0 deg (the levelled rig), 0.02 m; bounds leave margin for
     # run-to-run SfM differences (the height cue's sigma is ~1 %).
