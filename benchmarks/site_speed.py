@@ -294,9 +294,13 @@ def tapped(tap: Tap | None, feature_cfg: Any) -> Iterator[None]:
 def localize_cameras(
     site_dir: Path, cams: list[dict[str, Any]], world: Path, prof: Profiler, cfg: Any, run_id: str
 ) -> tuple[list[Any], list[dict[str, Any]]]:
-    """E's calibrate_in_site for each camera (stage ``localize``); records and per-camera rows."""
+    """calibrate_in_site for each camera (stage ``localize``), through the calibration cache
+    in the site's work folder as a run would; records and per-camera rows."""
     from tasks.calibrate import calibrate_in_site
     from tasks.site_model import SiteModel
+    from tasks.store import ArtifactStore
+
+    cache = ArtifactStore(site_dir.parent / "store")
 
     with prof.stage("load_model"):
         site = SiteModel.load(site_dir)
@@ -310,6 +314,7 @@ def localize_cameras(
             rec = calibrate_in_site(
                 c["camera_id"], world / c["image"], site, run_id, cfg,
                 c.get("catalog_lat"), c.get("catalog_lon"), size, site_id=c["site_id"],
+                cache=cache,
             )  # fmt: skip
         rows.append({"camera_id": c["camera_id"], "seconds": time.perf_counter() - t0,
                      "status": rec.status, "reason": rec.reason,
@@ -836,7 +841,8 @@ def to_markdown(doc: dict[str, Any]) -> str:
             f"{rr['rerun_total_s']:.1f} s = **{100 * rr['fraction']:.1f} %** (site model "
             f"{'cache hit' if rr['cached'] else 'REBUILT'}: {rr['rerun_reconstruct_s']:.2f} s vs "
             f"{rr['first_reconstruct_s']:.1f} s = {100 * rr['reconstruct_fraction']:.2f} %; the "
-            f"rest is re-localizing every camera, {rr['rerun_localize_s']:.1f} s).",
+            f"rest is the cameras, {rr['rerun_localize_s']:.1f} s, their calibrations from "
+            f"the cache when nothing changed).",
             "",
         ]
     ps = doc.get("pair_selection")

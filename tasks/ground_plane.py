@@ -167,6 +167,7 @@ class TrackRoad:
     support: int
     candidates: int
     spread: float
+    strength: float = 1.0  # the level's density peak over the strongest level's
 
 
 def _distance_to_track(
@@ -191,33 +192,35 @@ def _distance_to_track(
     return dist, z
 
 
-def road_height_under_track(
+def road_levels_under_track(
     points: FloatArray,
     centres: FloatArray,
     segments: list[tuple[int, int]],
     cfg: GroundPlaneConfig,
-) -> TrackRoad | None:
-    """Height of the capture track above the road, from points (N, 3) in a levelled frame
-    (z up, units of the inputs; ``cfg.camera_height_m`` in those units sets the search
-    band), panorama centres (M, 3) and track segments (index pairs of consecutive centres).
+) -> list[TrackRoad]:
+    """Every well-supported surface level under the capture track, deepest first, from
+    points (N, 3) in a levelled frame (z up, units of the inputs; ``cfg.camera_height_m``
+    in those units sets the search band), panorama centres (M, 3) and track segments
+    (index pairs of consecutive centres).
 
     The car drives on the road, so points near its path and about one camera height below
     it are road surface, kerbs, pavement or noise. A kernel density of their depths below
-    the track has a peak per surface; the road is the deepest peak with real support
-    (nothing lies below the road, kerbs and pavements lie above it). Returns None when
-    there is no such peak.
+    the track has a peak per surface; each peak with ``cfg.road_min_support`` points within
+    ``cfg.road_window_m`` is a level. Which level is the road is for the caller to decide
+    (:func:`road_height_under_track`: the deepest of the strong ones): asphalt has less
+    texture than paving, so the road's peak can be the weaker one.
     """
     points = np.asarray(points, float)
     centres = np.asarray(centres, float)
     if len(points) == 0 or len(centres) == 0:
-        return None
+        return []
     dist, z_track = _distance_to_track(points[:, :2], centres, segments)
     h = z_track - points[:, 2]
     band = 0.4 * cfg.camera_height_m
     keep = (dist <= cfg.track_radius_m) & (np.abs(h - cfg.camera_height_m) <= band)
     h, weight = h[keep], 1.0 / (1.0 + (dist[keep] / cfg.track_weight_m) ** 2)
     if len(h) < cfg.road_min_support:
-        return None
+        return []
     grid = np.arange(h.min(), h.max() + 1e-9, cfg.road_bandwidth_m / 6.0)
     kernel = np.exp(-0.5 * ((grid[:, None] - h[None, :]) / cfg.road_bandwidth_m) ** 2)
     dens = kernel @ weight
@@ -226,18 +229,34 @@ def road_height_under_track(
         for k in range(len(grid))
         if (k == 0 or dens[k] >= dens[k - 1]) and (k == len(grid) - 1 or dens[k] >= dens[k + 1])
     ]
-    good = []
-    for k in peaks:
-        support = int(np.sum(np.abs(h - grid[k]) <= cfg.road_window_m))
-        if support >= cfg.road_min_support and dens[k] >= cfg.road_peak_fraction * dens.max():
-            good.append(k)
-    if not good:
+    levels: list[TrackRoad] = []
+    for k in sorted(peaks, key=lambda q: -grid[q]):
+        sel = h[np.abs(h - grid[k]) <= cfg.road_window_m]
+        if len(sel) < cfg.road_min_support:
+            continue
+        height = float(np.median(sel))
+        spread = float(1.4826 * np.median(np.abs(sel - height)))
+        sigma = float(np.hypot(1.25 * max(spread, 0.01) / np.sqrt(len(sel)), cfg.road_systematic_m))
+        levels.append(
+            TrackRoad(height, sigma, len(sel), len(h), spread, float(dens[k] / dens.max()))
+        )
+    return levels
+
+
+def road_height_under_track(
+    points: FloatArray,
+    centres: FloatArray,
+    segments: list[tuple[int, int]],
+    cfg: GroundPlaneConfig,
+) -> TrackRoad | None:
+    """Height of the capture track above the road (see :func:`road_levels_under_track`):
+    the deepest level whose density is at least ``cfg.road_peak_fraction`` of the
+    strongest (nothing lies below the road; kerbs and pavements lie above it). None when
+    there is no such level."""
+    levels = road_levels_under_track(points, centres, segments, cfg)
+    strong = [lv for lv in levels if lv.strength >= cfg.road_peak_fraction]
+    if not strong:
         return None
-    k = max(good, key=lambda q: grid[q])
-    sel = h[np.abs(h - grid[k]) <= cfg.road_window_m]
-    height = float(np.median(sel))
-    spread = float(1.4826 * np.median(np.abs(sel - height)))
-    sigma = float(np.hypot(1.25 * max(spread, 0.01) / np.sqrt(len(sel)), cfg.road_systematic_m))
-    road = TrackRoad(height, sigma, len(sel), len(h), spread)
+    road = strong[0]
     log.info("road under the capture track: %s", road)
     return road

@@ -89,10 +89,10 @@ class LocalizationConfig:
     refine_aspect: bool = True  # fx and fy separately
     min_inliers_full_model: int = 80  # below: principal point centred, p1 = p2 = 0
     # Guided matching rounds after the first camera (search radius, px at 1000 px width);
-    # empty = off. Measured on the rendered street of tests/test_localize_frame.py, (40, 15)
-    # raised inliers by 40-70 % but left fx/fy errors as they were (< 0.1 %) at twice the
-    # time, so it is off by default; try it where unguided matching finds few inliers.
-    guided_radii_px: tuple[float, ...] = ()
+    # empty = off. Each round refines from the current camera (no fresh RANSAC). Measured on
+    # 11 synthcutc cameras (SIFT): inliers +40 %, fx error 0.63 -> 0.45 %, cx 3.8 -> 2.8 %,
+    # rotation 0.94 -> 0.63 deg, ground distances unchanged, localization time +15 %.
+    guided_radii_px: tuple[float, ...] = (40.0, 15.0)
     robust_loss: str = "huber"  # scipy least_squares loss
     loss_scale_px: float = 1.0
     # Weak Gaussian prior on the principal point around the frame centre, as a fraction of

@@ -48,7 +48,7 @@ from tasks.ground_plane import (
     PlaneFit,
     TrackRoad,
     fit_ground_plane,
-    road_height_under_track,
+    road_levels_under_track,
 )
 from tasks.log import get_logger
 from tasks.masks import ConsistencyReport, MaskConfig, filter_inconsistent_points, geometric_mask
@@ -556,6 +556,28 @@ def _sim3_to_pycolmap(sim: Sim3) -> Any:
     return pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t)
 
 
+def _road_level(
+    levels: list[TrackRoad], camera_height_m: float, sig_gps: float
+) -> TrackRoad | None:
+    """Which surface level under the track is the road: the deepest whose implied scale
+    (camera height over the level's height) agrees with the GPS scale within 3 sigma.
+    Asphalt carries less texture than paving, so the road's level can be the weaker peak
+    and the strongest one a pavement or kerb 10-20 cm higher -- about 6 % of scale, far
+    outside the GPS scale's 1-2 %. None when no level agrees (the plane fit decides)."""
+    for lv in levels:  # deepest first
+        rel = abs(camera_height_m / lv.height - 1.0)
+        if rel <= 3.0 * float(np.hypot(sig_gps, lv.sigma / lv.height)):
+            log.info("road under the capture track: %s", lv)
+            return lv
+    if levels:
+        log.warning(
+            "no surface level under the capture track agrees with the GPS scale "
+            "(levels %s m, GPS scale sigma %.3f): the road plane comes from the plane fit",
+            [round(lv.height, 3) for lv in levels], sig_gps,
+        )  # fmt: skip
+    return None
+
+
 def _plane_from_track_road(road: TrackRoad, pano_centres: FloatArray, fit: PlaneFit) -> PlaneFit:
     """The level road plane (ENU up) ``road.height`` below the panorama centres (M, 3)."""
     z_road = float(np.median(pano_centres[:, 2])) - road.height
@@ -637,11 +659,18 @@ def georegister_and_fit_plane(
         for a, b in zip(order, order[1:], strict=False)
         if images[pano_groups[a]].date == images[pano_groups[b]].date
     ]
-    road = (
-        road_height_under_track(pts, pano_centres, segments, gcfg)
+    sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
+    sig_gps = max(sig_gps, 1e-3)
+    levels = (
+        road_levels_under_track(pts, pano_centres, segments, gcfg)
         if is_pano.any() and cfg.use_height_scale
-        else None
+        else []
     )
+    road = _road_level(levels, cfg.camera_height_m, sig_gps)
+    if levels:
+        extra["road_levels"] = [
+            {"height": lv.height, "support": lv.support, "strength": lv.strength} for lv in levels
+        ]
     if (plane.ok or road is not None) and is_pano.any() and cfg.use_height_scale:
         # Second scale cue: the capture camera's known height above the road, measured on
         # the road right under the capture track when it has points there (the car drives
@@ -653,8 +682,6 @@ def georegister_and_fit_plane(
             h = plane.camera_height_m
             sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
         factor_h = cfg.camera_height_m / h
-        sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
-        sig_gps = max(sig_gps, 1e-3)
         w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
         factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
         if abs(factor_h - 1.0) > 3.0 * float(np.hypot(sig_gps, sig_h)):
@@ -682,7 +709,12 @@ def georegister_and_fit_plane(
         centres = sim.apply(c_model)
         pano_centres = centres[is_pano]
         plane = fit_ground_plane(pts, pano_centres, gcfg)
-        road = road_height_under_track(pts, pano_centres, segments, gcfg)
+        if road is not None:
+            # The same level, measured again in the rescaled frame.
+            again = road_levels_under_track(pts, pano_centres, segments, gcfg)
+            want = road.height * factor
+            near = [lv for lv in again if abs(lv.height - want) <= gcfg.road_window_m]
+            road = min(near, key=lambda lv: abs(lv.height - want)) if near else None
         if road is not None:
             # The levelled panoramas' up is far better than a plane through a few dozen
             # noisy road points (hundredths of a degree against tenths), so the road plane

@@ -364,7 +364,7 @@ def test_no_site_model_or_too_few_points(frame_image, tmp_path):
 
 def test_guided_matching_keeps_the_camera(site, frame_image):
     res = localize_frame(frame_image, site, LocalizationConfig(guided_radii_px=(40.0, 15.0)))
-    plain = localize_frame(frame_image, site, LocalizationConfig())
+    plain = localize_frame(frame_image, site, LocalizationConfig(guided_radii_px=()))
     assert res.ok and plain.ok
     assert res.num_inliers > plain.num_inliers  # more of the model's points found
     assert abs(res.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.005

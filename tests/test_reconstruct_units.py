@@ -179,6 +179,25 @@ def test_road_under_the_track_is_the_lowest_supported_level_not_the_pavement():
     assert road_height_under_track(far_road, centres, [(0, 1)], GroundPlaneConfig()) is None
 
 
+def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
+    # Measured on synthcutc (s01, s02): the asphalt's level was a weak peak of 4-5 points
+    # at 2.50-2.52 m, the paving's a strong one at 2.34-2.37 m. The strongest-peak rule
+    # took the paving (plane 15 cm high, distances 1.5-2.7 % short).
+    from tasks.ground_plane import TrackRoad
+    from tasks.reconstruct import _road_level
+
+    road = TrackRoad(2.524, 0.02, 4, 200, 0.01, strength=0.10)
+    paving = TrackRoad(2.369, 0.02, 31, 200, 0.01, strength=1.0)
+    kerb_top = TrackRoad(2.206, 0.02, 9, 200, 0.01, strength=0.33)
+    strays = TrackRoad(2.95, 0.03, 4, 200, 0.02, strength=0.05)  # below the road
+    assert _road_level([road, paving, kerb_top], 2.5, 0.011) is road
+    # A deeper level that the GPS scale rules out is skipped, not taken for the road.
+    assert _road_level([strays, road, paving], 2.5, 0.011) is road
+    # No level agrees (the road is not seen): none, the plane fit decides.
+    assert _road_level([paving, kerb_top], 2.5, 0.011) is None
+    assert _road_level([], 2.5, 0.011) is None
+
+
 # --- masks ----------------------------------------------------------------------------
 
 
