@@ -71,6 +71,15 @@ class LocalizationConfig:
     frame_tilts: tuple[float, ...] = (1.0,)
     # Longest side of the frame the extractor sees (None: the site's resize_max).
     frame_resize_max: int | None = None
+    # Fallbacks when the first attempt has no plausible camera with this many inliers
+    # (the gates' minimum): match every view of a site with at most
+    # ``fallback_all_views_up_to`` views, then add ``fallback_tilts``. Measured on the two
+    # synthcutc cameras SIFT lost (11 m up, 33 deg down at a street): retrieval had missed
+    # the views of one (all views: 165 inliers, fx 0.3 %), the other needed the tilts
+    # (278 inliers, fx 0.7 %).
+    retry_below_inliers: int = 40
+    fallback_all_views_up_to: int = 200
+    fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
     # Cameras tried when one is implausible (see localize_frame's ``plausible``).
     max_hypotheses: int = 3
     min_view_correspondences: int = 8  # a view counts as "matched" with this many inliers
@@ -129,6 +138,8 @@ class LocalizationResult:
     param_sigmas: dict[str, float] = field(default_factory=dict)
     prior_latlon: tuple[float, float] | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
+    plausible: bool = True  # the plausibility check passed (or none ran)
+    attempts: list[str] = field(default_factory=list)  # "retrieval", then fallbacks tried
 
     @property
     def center_in_enu(self) -> FloatArray | None:
@@ -612,6 +623,7 @@ def extract_frame_parts(
     fcfg: FeatureConfig,
     scales: tuple[float, ...] = (1.0,),
     tilts: tuple[float, ...] = (1.0,),
+    memo: dict[tuple[float, float], Features] | None = None,
 ) -> list[Features]:
     """The frame (H, W, 3) extracted at each scale (isotropic, factor of the size) and each
     simulated tilt (vertical squash by the factor, at scale 1): one Features per
@@ -625,8 +637,13 @@ def extract_frame_parts(
     shapes = [(s, s) for s in scales] + [(1.0, 1.0 / t) for t in tilts if t != 1.0]
     parts: list[Features] = []
     for sx_f, sy_f in dict.fromkeys(shapes):
+        if memo is not None and (sx_f, sy_f) in memo:
+            parts.append(memo[(sx_f, sy_f)])
+            continue
         if sx_f == 1.0 and sy_f == 1.0:
             parts.append(ext.extract(image))
+            if memo is not None:
+                memo[(sx_f, sy_f)] = parts[-1]
             continue
         size = (max(16, round(w * sx_f)), max(16, round(h * sy_f)))
         small = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
@@ -634,6 +651,8 @@ def extract_frame_parts(
         sx, sy = w / size[0], h / size[1]
         kp = f.keypoints.astype(np.float64) * [sx, sy]  # +0.5 centres scale with the image
         parts.append(Features(kp.astype(np.float32), f.descriptors, f.scores, (w, h)))
+        if memo is not None:
+            memo[(sx_f, sy_f)] = parts[-1]
     return parts
 
 
@@ -681,19 +700,75 @@ def localize_frame(
     ``plausible`` says why a camera cannot be the answer (None: it can), e.g. one below
     the road; an implausible camera's inliers are set aside and RANSAC tries again (up to
     ``cfg.max_hypotheses`` cameras), as a repeated structure can outvote the true one.
-    """
-    from tasks.features import get_matcher
 
-    timings: dict[str, float] = {}
+    When the first attempt finds no plausible camera with ``cfg.retry_below_inliers``
+    inliers, the fallbacks run in turn (every view of a small site, then simulated tilts
+    too) and the plausible result with the most inliers is kept.
+    """
     t0 = time.perf_counter()
     try:
         image = read_frame(Path(frame)) if not isinstance(frame, np.ndarray) else frame
     except ValueError as e:
         return LocalizationResult(ok=False, reason=str(e), prior_latlon=prior_latlon)
+    parts_memo: dict[tuple[float, float], Features] = {}
+    res = _localize_once(image, site, cfg, prior_latlon, plausible, parts_memo)
+    res.timings_s["read"] = time.perf_counter() - t0 - sum(res.timings_s.values())
+    n_views = len(getattr(site, "view_names", []))
+    attempts: list[tuple[str, LocalizationConfig]] = []
+    if 0 < n_views <= cfg.fallback_all_views_up_to:
+        attempts.append(("all views", dataclasses.replace(cfg, match_all_views_up_to=n_views)))
+        if cfg.fallback_tilts and cfg.fallback_tilts != cfg.frame_tilts:
+            attempts.append(
+                (
+                    "all views + tilts",
+                    dataclasses.replace(
+                        cfg, match_all_views_up_to=n_views, frame_tilts=cfg.fallback_tilts
+                    ),
+                )
+            )
+    elif cfg.fallback_tilts and cfg.fallback_tilts != cfg.frame_tilts:
+        attempts.append(("tilts", dataclasses.replace(cfg, frame_tilts=cfg.fallback_tilts)))
+    best, best_ok = res, _good(res, plausible is not None)
+    tried = ["retrieval"]
+    for label, acfg in attempts:
+        if best_ok and best.num_inliers >= cfg.retry_below_inliers:
+            break
+        log.info("localization: %d inliers (%s); retrying with %s",
+                 best.num_inliers, best.reason or "weak", label)  # fmt: skip
+        alt = _localize_once(image, site, acfg, prior_latlon, plausible, parts_memo)
+        tried.append(label)
+        for k, v in alt.timings_s.items():
+            best.timings_s[f"{label}: {k}"] = v
+        alt_ok = _good(alt, plausible is not None)
+        if (alt_ok, alt.num_inliers) > (best_ok, best.num_inliers):
+            alt.timings_s = best.timings_s
+            best, best_ok = alt, alt_ok
+    best.attempts = tried
+    return best
+
+
+def _good(res: LocalizationResult, checked: bool) -> bool:
+    """A camera was found (and, where a plausibility check ran, it passed)."""
+    return res.ok and (not checked or res.plausible)
+
+
+def _localize_once(
+    image: NDArray[np.uint8],
+    site: SiteLike,
+    cfg: LocalizationConfig,
+    prior_latlon: tuple[float, float] | None,
+    plausible: Callable[[PoseSolution], str | None] | None,
+    parts_memo: dict[tuple[float, float], Features],
+) -> LocalizationResult:
+    """One localization attempt of the decoded frame (see :func:`localize_frame`)."""
+    from tasks.features import get_matcher
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
     height, width = image.shape[:2]
     res = LocalizationResult(ok=False, width=width, height=height, prior_latlon=prior_latlon)
     fcfg = frame_feature_config(site.feature_config, cfg)
-    parts = extract_frame_parts(image, fcfg, cfg.frame_scales, cfg.frame_tilts)
+    parts = extract_frame_parts(image, fcfg, cfg.frame_scales, cfg.frame_tilts, parts_memo)
     feats = pooled(parts)
     res.num_keypoints = len(feats)
     timings["extract"] = time.perf_counter() - t0
@@ -726,7 +801,7 @@ def localize_frame(
         # Guided matching: project the retrieved views' 3D points with the current camera
         # and match each only to frame keypoints near its projection. Far more true matches
         # survive than in unguided image-to-image matching across the pole-to-street
-        # change of viewpoint; RANSAC then re-runs on the union.
+        # change of viewpoint.
         guided = guided_correspondences(feats, site, list(views), sol, radius, cfg)
         if len(guided.uv) <= int(sol.inliers.sum()):
             break
@@ -740,9 +815,12 @@ def localize_frame(
             break
         if int(sol2.inliers.sum()) <= int(sol.inliers.sum()):
             break
+        if plausible is not None and plausible(sol2) is not None:
+            break
         sol, corr = sol2, guided
     timings["guided"] = time.perf_counter() - t3
     fill_result(res, sol, corr.views, cfg)
+    res.plausible = plausible is None or plausible(sol) is None
     res.timings_s = timings
     log.info(
         "localized frame: %d/%d inliers, %d views, f=%.1f px, rms %.2f px",
