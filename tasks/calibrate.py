@@ -34,6 +34,7 @@ import numpy as np
 from tasks import __version__
 from tasks.config import config_hash, content_hash
 from tasks.evaluate import ground_homography, quat_wxyz_from_matrix
+from tasks.features.models import feature_models_digest
 from tasks.gates import (
     GateConfig,
     apply_gates,
@@ -348,18 +349,6 @@ def localization_library_versions() -> str:
         except metadata.PackageNotFoundError:
             continue
     return ",".join(out)
-
-
-def feature_models_digest() -> str:
-    """sha256 (16 hex) of the ONNX models' manifest (it lists every model file's sha256),
-    or ``"no-manifest"`` when none is built (SIFT needs none). Read on every call: the
-    models may be rebuilt while a worker runs."""
-    from tasks.features.models import MANIFEST_NAME, models_dir
-
-    try:
-        return content_hash((models_dir() / MANIFEST_NAME).read_bytes())
-    except OSError:
-        return "no-manifest"
 
 
 def calibration_cache_key(

@@ -736,13 +736,20 @@ def georegister_and_fit_plane(
 def site_cache_key(
     images: list[tuple[ImageryRecord, Path]], cfg: ReconstructionConfig, origin: EnuFrame | None
 ) -> str:
-    """Content hash of the imagery ids (provider, id, capture time) + config + origin."""
+    """Content hash of the imagery ids (provider, id, capture time) + config + origin +
+    the features actually used (SIFT stands in when learned models are missing) and, for
+    learned ones, the models' manifest digest, so a rebuilt or newly built model misses."""
+    from tasks.features import resolve_feature_config
+    from tasks.features.models import feature_models_digest
+
+    used = resolve_feature_config(cfg.features).name
+    fv = used if used == "sift" else f"{used}:{feature_models_digest()}"
     ids = sorted(
         f"{r.provider}:{r.image_id}:{r.captured_at.isoformat() if r.captured_at else ''}"
         for r, _ in images
     )
     o = "" if origin is None else f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
-    return content_hash(f"v{SITE_VERSION}", "\n".join(ids), config_hash(cfg), o)
+    return content_hash(f"v{SITE_VERSION}", "\n".join(ids), config_hash(cfg), o, fv)
 
 
 def _write_rejected(
