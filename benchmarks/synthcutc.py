@@ -32,7 +32,12 @@ from tasks.calibrate import (  # noqa: E402
     failed_record,
     write_record,
 )
-from tasks.evaluate import evaluate, markdown_table  # noqa: E402
+from tasks.evaluate import (  # noqa: E402
+    evaluate,
+    evaluate_site,
+    markdown_table,
+    site_offset_ecef,
+)
 from tasks.log import configure, get_logger  # noqa: E402
 from tasks.record import CalibrationRecord  # noqa: E402
 
@@ -97,6 +102,7 @@ def run_variant(
     done_ids = {s["site_id"] for s in sites}
     gt_used = dict(gt, cameras=[c for c in gt["cameras"] if c["site_id"] in done_ids])
     summary: dict[str, Any] = {}
+    offsets: dict[str, Any] = {}
     for s in sites:
         sid = s["site_id"]
         cams = [c for c in gt["cameras"] if c["site_id"] == sid]
@@ -107,7 +113,12 @@ def run_variant(
             chosen = select_imagery(found, lat0, lon0)
             images = [(r, Path(provider.fetch(r, work / "imagery"))) for r in chosen]
             site, site_dir = build_or_load_site(images, work, recon, origin=None)
+            site_eval = evaluate_site(site, s)
+            off = site_offset_ecef(site, s)
+            if off is not None:
+                offsets[sid] = off
             site_info[sid] = {
+                "truth": site_eval,
                 "status": site.status,
                 "reason": site.reason,
                 "images": len(images),
@@ -134,17 +145,17 @@ def run_variant(
             write_record(rec, out / name / "records")
             records.append(rec)
             log.info("%s %s: %s %s", name, cid, rec.status, rec.reason)
-        summary = _write_eval(name, gt_used, records, site_info, world, out, t0)
+        summary = _write_eval(name, gt_used, records, site_info, world, out, t0, offsets)
     return summary
 
 
 def _write_eval(
     name: str, gt: dict[str, Any], records: list[CalibrationRecord], site_info: dict[str, Any],
-    world: Path, out: Path, t0: float,
+    world: Path, out: Path, t0: float, offsets: dict[str, Any] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     done = {r.camera_id for r in records}
     gt_done = dict(gt, cameras=[c for c in gt["cameras"] if c["camera_id"] in done])
-    report = evaluate(gt_done, records)
+    report = evaluate(gt_done, records, site_offsets_ecef=offsets)
     report.write_json(out / name / "eval.json")
     summary = dict(report.summary)
     summary["seconds"] = time.perf_counter() - t0
@@ -154,8 +165,37 @@ def _write_eval(
         {"camera_id": r.camera_id, "status": r.status, "reason": r.reason} for r in records
     ]
     (out / name / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    (out / name / "table.md").write_text(markdown_table({name: summary}))
+    (out / name / "table.md").write_text(
+        markdown_table({name: summary}) + "\n" + site_table(site_info)
+    )
     return summary
+
+
+SITE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("views", ""),
+    ("centre RMSE h m", "centre_rmse_horizontal_m"),
+    ("GPS RMSE h m", "gps_rmse_horizontal_m"),
+    ("centre RMSE v m", "centre_rmse_vertical_m"),
+    ("scale error %", "scale_error_pct"),
+    ("plane normal error °", "plane_normal_error_deg"),
+    ("plane offset error m", "plane_offset_error_m"),
+    ("capture height error m", "capture_height_error_m"),
+)
+
+
+def site_table(site_info: dict[str, Any]) -> str:
+    """One row per site model: its figures against the ground truth (evaluate_site)."""
+    head = "| site | status | " + " | ".join(c for c, _ in SITE_COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (len(SITE_COLUMNS) + 2)]
+    for sid, info in site_info.items():
+        t = info.get("truth") or {}
+        cells = [sid, str(info.get("status"))]
+        cells.append(f"{t.get('views_registered', 0)}/{t.get('views_total', 0)}")
+        for _, key in SITE_COLUMNS[1:]:
+            v = t.get(key)
+            cells.append("–" if v is None else f"{v:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
         recon = recon_config(args.recon_preset, v["recon"])
         work = args.out / "work" / name
         summaries[name] = run_variant(name, world, recon, work, args.out, args.max_sites)
-    md = markdown_table(summaries)
+    md = markdown_table(summaries) + "".join(
+        f"\n`{n}` site models:\n\n" + site_table(s.get("sites", {})) for n, s in summaries.items()
+    )
     (args.out / "results.json").write_text(json.dumps(summaries, indent=2, default=str))
     (args.out / "results.md").write_text(md)
     sys.stdout.write(md)

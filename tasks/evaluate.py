@@ -61,6 +61,9 @@ class CameraEval:
     horizontal_error_m: float | None = None
     vertical_error_m: float | None = None
     height_above_road_error_m: float | None = None
+    # The position error once the site model's own translation error (its GPS bias) is
+    # removed: how well the camera is placed in the model.
+    position_error_in_site_m: float | None = None
     # Per marker pair: (true distance m, estimated distance m).
     distances: list[tuple[float, float]] = field(default_factory=list)
 
@@ -269,7 +272,7 @@ def summarize(
         [c.rotation_error_deg for c in used if c.rotation_error_deg is not None]
     )
     for key in ("position_error_m", "horizontal_error_m", "vertical_error_m",
-                "height_above_road_error_m"):  # fmt: skip
+                "height_above_road_error_m", "position_error_in_site_m"):  # fmt: skip
         s[key] = _stats([v for c in used if (v := getattr(c, key)) is not None])
     return s
 
@@ -289,12 +292,15 @@ def evaluate(
     ground_truth_json: Path | dict[str, Any],
     records: list[CalibrationRecord],
     include_rejected: bool = False,
+    site_offsets_ecef: dict[str, FloatArray] | None = None,
 ) -> EvalReport:
     """Evaluate records against a synthetic world's ground_truth.json (path or dict).
 
     Cameras of the ground truth without a record count as not localized; records of
     unknown cameras are ignored with a warning. The latest record per camera is used
-    (the last one in ``records``).
+    (the last one in ``records``). ``site_offsets_ecef`` (site id -> (3,) metres, from
+    :func:`site_offset_ecef`): each site model's translation error, removed to give the
+    position error within the site (``position_error_in_site_m``).
     """
     gt = (
         ground_truth_json
@@ -311,7 +317,11 @@ def evaluate(
     cams: list[CameraEval] = []
     for cid, g in by_id.items():
         if cid in latest:
-            cams.append(evaluate_camera(latest[cid], g))
+            ev = evaluate_camera(latest[cid], g)
+            off = (site_offsets_ecef or {}).get(str(g.get("site_id")))
+            if off is not None and ev.localized:
+                ev.position_error_in_site_m = _position_error(latest[cid], g, off)
+            cams.append(ev)
         else:
             cams.append(CameraEval(cid, g.get("site_id"), "missing", "no record"))
     return EvalReport(cams, summarize(cams, len(by_id), include_rejected))
@@ -370,9 +380,9 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
     head = (
         "| run | accepted | localized | fx % | fy % | cx % | cy % | k1 % | k2 % | p1 % | p2 % "
         "| dist median % | dist RMSE % | dist max % | rot median ° | pos median m "
-        "| horiz median m | vert median m | height error median m |"
+        "| horiz median m | vert median m | height error median m | pos in site median m |"
     )
-    sep = "|" + "---|" * 19
+    sep = "|" + "---|" * 20
     lines = [head, sep]
     for name, s in summaries.items():
         pct = s.get("intrinsics_mean_pct_error", {})
@@ -386,13 +396,48 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
         cells += [_fmt(rot.get("median"), 3), _fmt(pos.get("median"), 3)]
         cells += [
             _fmt(s.get(k, {}).get("median"), 3)
-            for k in ("horizontal_error_m", "vertical_error_m", "height_above_road_error_m")
+            for k in (
+                "horizontal_error_m",
+                "vertical_error_m",
+                "height_above_road_error_m",
+                "position_error_in_site_m",
+            )  # fmt: skip
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 # --- site models ----------------------------------------------------------------------
+
+
+def _position_error(rec: CalibrationRecord, gt: dict[str, Any], offset: FloatArray) -> float:
+    R_est, t_est = pose_from_record(rec)
+    q = gt["cam_from_ecef"]["qvec_wxyz"]
+    R_true = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    c_true = -R_true.T @ np.asarray(gt["cam_from_ecef"]["t"], dtype=np.float64)
+    return float(np.linalg.norm(-R_est.T @ t_est - np.asarray(offset) - c_true))
+
+
+def site_offset_ecef(site: Any, gt_site: dict[str, Any]) -> FloatArray | None:
+    """The site model's translation error (3,) in ECEF metres: mean registered panorama
+    centre minus mean true centre, over the panoramas it registered (None if none)."""
+    if site.status != "ok":
+        return None
+    truth = {p["name"]: p for p in gt_site["panoramas"]}
+    est: dict[str, list[FloatArray]] = {}
+    for img in site.reconstruction.images.values():
+        if img.has_pose and "/" in img.name and img.name.split("/", 1)[1] in truth:
+            est.setdefault(img.name.split("/", 1)[1], []).append(
+                np.asarray(img.projection_center(), dtype=np.float64).ravel()
+            )
+    if not est:
+        return None
+    o = gt_site["origin"]
+    gt_frame = EnuFrame(float(o["lat"]), float(o["lon"]), float(o["alt"]))
+    names = sorted(est)
+    c_est = site.frame.ecef_from_enu(np.array([np.mean(est[n], axis=0) for n in names]))
+    c_true = gt_frame.ecef_from_enu(np.array([truth[n]["position_enu"] for n in names]))
+    return np.asarray(c_est.mean(axis=0) - c_true.mean(axis=0), dtype=np.float64)
 
 
 def evaluate_site(site: Any, gt_site: dict[str, Any]) -> dict[str, Any]:

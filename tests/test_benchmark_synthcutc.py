@@ -1,0 +1,44 @@
+"""The synthcutc accuracy benchmark end to end on the tiny world (slow): it reconstructs,
+calibrates, scores cameras and site models, and writes its tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+
+@pytest.mark.slow
+def test_synthcutc_benchmark_on_the_tiny_world(tmp_path: Path) -> None:
+    from benchmarks import synthcutc
+    from tests.synth_cache import synth_world
+
+    world = synth_world("tiny", 0)
+    out = tmp_path / "bench"
+    argv = ["--variants", "sift", "--world", str(world), "--recon-preset", "small",
+            "--max-sites", "1", "--out", str(out)]  # fmt: skip
+    assert synthcutc.main(argv) == 0
+    summary = json.loads((out / "sift" / "summary.json").read_text())
+    gt = json.loads((world / "ground_truth.json").read_text())
+    site_id = gt["sites"][0]["site_id"]
+    n_cams = sum(c["site_id"] == site_id for c in gt["cameras"])
+    assert summary["num_cameras"] == n_cams
+    assert len(summary["cameras"]) == n_cams
+    truth = summary["sites"][site_id]["truth"]
+    # The site model against the truth: registered, scale within the issue's 1 % target
+    # with margin for SfM's run-to-run differences, a level road near the right height.
+    assert truth["views_registered"] >= 0.95 * truth["views_total"]
+    assert abs(truth["scale_error_pct"]) < 2.0
+    assert truth["plane_normal_error_deg"] < 0.5
+    assert abs(truth["capture_height_error_m"]) < 0.1
+    # Cameras: every localized one has an in-site position error beside the absolute one.
+    ev = json.loads((out / "sift" / "eval.json").read_text())
+    localized = [c for c in ev["cameras"] if c["localized"]]
+    assert localized, summary["cameras"]
+    for c in localized:
+        assert c["position_error_in_site_m"] is not None
+        assert c["position_error_in_site_m"] <= c["position_error_m"] + 5.0
+    table = (out / "results.md").read_text()
+    assert "pos in site median m" in table and "site models" in table
+    assert site_id in table
