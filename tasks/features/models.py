@@ -212,3 +212,15 @@ def clear_sessions() -> None:
     """Drop cached sessions (tests that rebuild the cache)."""
     with _lock:
         _sessions.clear()
+
+
+def feature_models_digest(root: Path | None = None) -> str:
+    """sha256 (16 hex) of the ONNX models' manifest (it lists every model file's sha256),
+    or ``"no-manifest"`` when none is built (SIFT needs none). Read on every call: the
+    models may be rebuilt while a worker runs."""
+    from tasks.config import content_hash
+
+    try:
+        return content_hash(((root or models_dir()) / MANIFEST_NAME).read_bytes())
+    except OSError:
+        return "no-manifest"
