@@ -1,11 +1,16 @@
 """Renderer speed: one synthetic site, 10 panoramas at 4096 x 2048 and 4 traffic cameras
 (issue 3, item 8: target under 60 s on the 2-core dev box).
 
-Times the site build (geometry + procedural textures) and the rendering separately, in
-wall-clock and process CPU seconds, and notes the machine load (the dev box is shared, so
-wall time alone overstates the renderer's cost when others compete for the cores).
+Times the site build (geometry + procedural textures) once, then renders the same jobs
+(the same moving objects, lighting and noise) once per worker setting, side by side in one
+run: serial in-process (``1``) and the default process pool (``0``), by default. For each
+setting it records wall-clock seconds (worker start-up included), CPU seconds of this
+process and its workers, and the 1-minute load average before and after, since the dev box
+is shared and wall time alone overstates the renderer's cost when others compete for the
+cores. It also checks that every setting gives the same image bytes.
 
     .venv/bin/python -m benchmarks.render_speed [--panoramas 10] [--width 4096] [--cameras 4]
+        [--workers 1,0]
 
 Writes benchmarks/results/render_speed.json and .md.
 """
@@ -13,7 +18,9 @@ Writes benchmarks/results/render_speed.json and .md.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
+import resource
 import sys
 import time
 from typing import Any
@@ -30,14 +37,106 @@ from benchmarks.common import (
 )
 from tasks.geo import world_from_cam_rotation, world_from_pano_rotation
 from tasks.simulate import preset_config
-from tasks.simulate.render import Renderer, render_camera, render_panorama, to_srgb8
-from tasks.simulate.scene import build_site, dynamic_objects
+from tasks.simulate.parallel import RenderJob, RenderPool, resolve_workers
+from tasks.simulate.render import skip_noise
+from tasks.simulate.scene import Site, build_site, dynamic_objects
 from tasks.simulate.textures import sky_texture
 from tasks.simulate.world import sample_intrinsics, sample_lighting
 
+CAMERA_SIZE = (1920, 1080)
+
+
+def _children_cpu_s() -> float:
+    """User + system CPU seconds of this process's finished (waited-for) children."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _jobs(
+    site: Site, n_panoramas: int, width: int, n_cameras: int, rng: np.random.Generator
+) -> list[RenderJob]:
+    """The benchmark's render jobs; the random draws follow the order of the serial loop
+    this benchmark timed before the process pool (same scenes, same images)."""
+    cfg = preset_config("standard", seed=0)
+    light = sample_lighting(rng, cfg.lighting_gap, cfg.shadows)
+    sky = sky_texture(rng, 512, light.cloudiness)
+    jobs = []
+    for k in range(n_panoramas):
+        dyn = dynamic_objects(site, cfg, rng)
+        pos = site.to_enu(np.array([[-20.0 + 5.0 * k, -2.0, 2.5]]))[0]
+        jobs.append(
+            RenderJob(
+                pos,
+                world_from_pano_rotation(30.0 + k),
+                light,
+                width=width,
+                extra_meshes=tuple(dyn.meshes),
+                extra_textures=tuple(dyn.textures),
+                sky=sky,
+                noise_rng=skip_noise(rng, (width // 2, width, 3), 1.0),
+                noise_sigma=1.0,
+            )
+        )
+    for k in range(n_cameras):
+        intr = sample_intrinsics(cfg.with_(camera_sizes=(CAMERA_SIZE,)), rng)
+        dyn = dynamic_objects(site, cfg, rng)
+        ang = np.radians(45.0 + 90.0 * k)
+        c_enu = site.to_enu(np.array([[18.0 * np.cos(ang), 18.0 * np.sin(ang), 8.0]]))[0]
+        heading = float(np.degrees(np.arctan2(-c_enu[0], -c_enu[1])) % 360)
+        jobs.append(
+            RenderJob(
+                c_enu,
+                world_from_cam_rotation(heading, 25.0, 0.0),
+                light,
+                intrinsics=intr,
+                extra_meshes=tuple(dyn.meshes),
+                extra_textures=tuple(dyn.textures),
+                sky=sky,
+                noise_rng=skip_noise(rng, (intr.height, intr.width, 3), 3.0),
+                noise_sigma=3.0,
+            )
+        )
+    return jobs
+
+
+def _render(site: Site, jobs: list[RenderJob], workers: int, n_panoramas: int) -> dict[str, Any]:
+    """Render ``jobs`` with ``workers`` processes (0 = default); times and image digests."""
+    load_before = os.getloadavg()
+    t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu_s()
+    digest = hashlib.sha256()
+    render_s = []
+    first_s = None
+    with RenderPool(workers or None) as pool:
+        n_proc = pool.workers
+        pool.set_scene(site.meshes, site.textures)
+        for res in pool.map(jobs):
+            if first_s is None:
+                first_s = time.perf_counter() - t0
+            digest.update(res.image.tobytes())
+            render_s.append(res.render_s)
+    wall = time.perf_counter() - t0
+    cpu = (time.process_time() - c0) + (_children_cpu_s() - k0)
+    load_after = os.getloadavg()
+    return {
+        "workers_requested": workers,
+        "processes": n_proc,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "first_image_wall_s": first_s,
+        "load_1min_before": load_before[0],
+        "load_1min_after": load_after[0],
+        "pano_render_s_each": render_s[:n_panoramas],
+        "camera_render_s_each": render_s[n_panoramas:],
+        "images_sha256": digest.hexdigest(),
+    }
+
 
 def run(
-    n_panoramas: int = 10, width: int = 4096, n_cameras: int = 4, seed: int = 0
+    n_panoramas: int = 10,
+    width: int = 4096,
+    n_cameras: int = 4,
+    seed: int = 0,
+    workers: tuple[int, ...] = (1, 0),
 ) -> dict[str, Any]:
     cfg = preset_config("standard", seed=seed)
     rng = np.random.default_rng(seed)
@@ -45,49 +144,21 @@ def run(
     t0, c0 = time.perf_counter(), time.process_time()
     site = build_site("bench", "intersection", cfg, rng)
     build_wall, build_cpu = time.perf_counter() - t0, time.process_time() - c0
-    pano_wall, pano_cpu, cam_wall, cam_cpu = [], [], [], []
-    light = sample_lighting(rng, cfg.lighting_gap, cfg.shadows)
-    sky = sky_texture(rng, 512, light.cloudiness)
-    for k in range(n_panoramas):
-        dyn = dynamic_objects(site, cfg, rng)
-        rend = Renderer(site.meshes + dyn.meshes, site.textures + dyn.textures, sky=sky)
-        pos = site.to_enu(np.array([[-20.0 + 5.0 * k, -2.0, 2.5]]))[0]
-        t, c = time.perf_counter(), time.process_time()
-        img = render_panorama(rend, pos, world_from_pano_rotation(30.0 + k), width, light)
-        to_srgb8(img, light, rng, 1.0)
-        pano_wall.append(time.perf_counter() - t)
-        pano_cpu.append(time.process_time() - c)
-    for k in range(n_cameras):
-        intr = sample_intrinsics(cfg.with_(camera_sizes=((1920, 1080),)), rng)
-        dyn = dynamic_objects(site, cfg, rng)
-        rend = Renderer(site.meshes + dyn.meshes, site.textures + dyn.textures, sky=sky)
-        ang = np.radians(45.0 + 90.0 * k)
-        c_enu = site.to_enu(np.array([[18.0 * np.cos(ang), 18.0 * np.sin(ang), 8.0]]))[0]
-        heading = float(np.degrees(np.arctan2(-c_enu[0], -c_enu[1])) % 360)
-        R = world_from_cam_rotation(heading, 25.0, 0.0)
-        t, c = time.perf_counter(), time.process_time()
-        img = render_camera(rend, intr, R, c_enu, light)
-        to_srgb8(img, light, rng, 3.0)
-        cam_wall.append(time.perf_counter() - t)
-        cam_cpu.append(time.process_time() - c)
+    jobs = _jobs(site, n_panoramas, width, n_cameras, rng)
+    settings = [_render(site, jobs, w, n_panoramas) for w in workers]
     load_after = os.getloadavg()
-    render_wall = sum(pano_wall) + sum(cam_wall)
-    render_cpu = sum(pano_cpu) + sum(cam_cpu)
-    info = machine_info()
     return {
-        "machine": info,
+        "machine": machine_info(),
         "load_note": load_note(load_before, load_after, os.cpu_count()),
         "n_panoramas": n_panoramas,
         "pano_width": width,
         "n_cameras": n_cameras,
-        "camera_size": [1920, 1080],
+        "camera_size": list(CAMERA_SIZE),
+        "default_workers": resolve_workers(None),
         "site_build_wall_s": build_wall,
         "site_build_cpu_s": build_cpu,
-        "render_wall_s": render_wall,
-        "render_cpu_s": render_cpu,
-        "total_wall_s": build_wall + render_wall,
-        "pano_wall_s_each": pano_wall,
-        "camera_wall_s_each": cam_wall,
+        "settings": settings,
+        "identical_images": len({s["images_sha256"] for s in settings}) == 1,
         "target_s": 60.0,
     }
 
@@ -98,21 +169,43 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=4096)
     ap.add_argument("--cameras", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--workers",
+        default="1,0",
+        help="comma-separated worker counts to time side by side (0 = the default count)",
+    )
     a = ap.parse_args()
-    res = run(a.panoramas, a.width, a.cameras, a.seed)
+    workers = tuple(int(w) for w in a.workers.split(","))
+    res = run(a.panoramas, a.width, a.cameras, a.seed, workers)
     write_json(RESULTS_DIR / "render_speed.json", res)
-    rows = [
-        ["site build (geometry + textures)", res["site_build_wall_s"], res["site_build_cpu_s"]],
-        [f"{a.panoramas} panoramas {a.width}x{a.width // 2}", sum(res["pano_wall_s_each"]), None],
-        [f"{a.cameras} cameras 1920x1080", sum(res["camera_wall_s_each"]), None],
-        ["rendering total", res["render_wall_s"], res["render_cpu_s"]],
-        ["build + rendering", res["total_wall_s"], None],
+    rows: list[list[Any]] = [
+        ["site build (geometry + textures)", "–", res["site_build_wall_s"], res["site_build_cpu_s"]]
+        + ["–", "–"],
     ]
+    for s in res["settings"]:
+        label = "serial, in-process" if s["processes"] == 1 else f"{s['processes']} processes"
+        rows.append(
+            [
+                f"render {a.panoramas} panoramas {a.width}x{a.width // 2} + {a.cameras} cameras"
+                f" {CAMERA_SIZE[0]}x{CAMERA_SIZE[1]}",
+                label,
+                s["wall_s"],
+                s["cpu_s"],
+                s["load_1min_before"],
+                s["load_1min_after"],
+            ]
+        )
     md = (
         "# Synthetic world render speed\n\n"
-        + markdown_table(["step", "wall s", "CPU s (process)"], rows)
-        + f"\n\nTarget: rendering under {res['target_s']:.0f} s. {res['load_note']}.\n"
-        + f"Machine: {res['machine']['cpu_count']} CPUs, {res['machine']['platform']}.\n"
+        + markdown_table(
+            ["step", "setting", "wall s", "CPU s (all processes)", "load before", "load after"],
+            rows,
+        )
+        + f"\n\nTarget: rendering under {res['target_s']:.0f} s wall. Wall time includes "
+        "starting the worker processes; CPU time adds up this process and its workers. "
+        f"Same image bytes in every setting: {'yes' if res['identical_images'] else 'NO'}. "
+        f"Load is the 1-minute load average; {res['load_note']}.\n"
+        f"Machine: {res['machine']['cpu_count']} CPUs, {res['machine']['platform']}.\n"
     )
     write_markdown(RESULTS_DIR / "render_speed.md", md)
     sys.stdout.write(md)

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from catalog.cameras import read_cameras
 from tasks.camera import CameraIntrinsics
 from tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
+from tasks.simulate.world import MIN_OFF_AXIS_PAIRS, choose_marker_pairs, off_axis_pairs
 from tests.synth_cache import synth_world
 
 PANO_COLUMNS = [
@@ -177,7 +178,9 @@ def test_marker_pixels_sit_on_painted_marking_edges(world: Path, gt: dict) -> No
     """Marker points are corners of white road markings: around each pixel the frame shows
     both paint (bright) and asphalt (dark)."""
     for cam in gt["cameras"]:
-        img = cv2.cvtColor(cv2.imread(str(world / cam["image"])), cv2.COLOR_BGR2GRAY).astype(float)
+        bgr = cv2.imread(str(world / cam["image"]))
+        assert bgr is not None, cam["image"]
+        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(float)
         contrast = []
         for pr in cam["marker_pairs"]:
             for key in ("a_px", "b_px"):
@@ -209,6 +212,40 @@ def test_every_site_kind_gives_cameras_with_marker_pairs(tmp_path: Path, kind: s
     gt = json.loads((tmp_path / kind / "ground_truth.json").read_text())
     assert gt["sites"][0]["kind"] == kind
     assert summary.n_cameras == 2
+    yaw = np.radians(gt["sites"][0]["yaw_deg"])  # the site's x axis (the straight road) in ENU
+    along = np.array([np.cos(yaw), np.sin(yaw)])
     for cam in gt["cameras"]:
         assert len(cam["marker_pairs"]) >= 8
         assert 4.0 <= cam["height_above_road_m"] <= 12.0
+        # Not all along one line: some pairs run across the main direction ...
+        assert off_axis_pairs(cam["marker_pairs"]) >= MIN_OFF_AXIS_PAIRS, cam["camera_id"]
+        if kind == "straight":
+            # ... and on a straight street some run across the road itself (the crossing).
+            d = np.array([np.subtract(p["b_enu"][:2], p["a_enu"][:2]) for p in cam["marker_pairs"]])
+            cos = np.abs(d @ along) / np.linalg.norm(d, axis=1)
+            assert np.sum(cos < np.cos(np.radians(45.0))) >= 2, (cam["camera_id"], cos)
+
+
+def test_marker_pairs_spread_over_directions() -> None:
+    """Points on two parallel lane lines: pairs along the lines and across them, not only
+    along (the lines hold many more along-line candidates than across-line ones)."""
+    xs = np.arange(0.0, 40.0, 3.0)
+    pts = np.concatenate(
+        [
+            np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1),
+            [[10.0, 3.5, 0.0], [25.0, 3.5, 0.0]],
+        ]
+    )
+    uv = pts[:, :2] * 40.0  # any image positions well apart
+    pairs = choose_marker_pairs(pts, uv, np.random.default_rng(0), 12)
+    assert len(pairs) == 12
+    d = np.array([np.subtract(p["b_enu"], p["a_enu"]) for p in pairs])
+    across = np.abs(d[:, 1]) / np.linalg.norm(d, axis=1) > np.sin(np.radians(30.0))
+    assert across.sum() >= 3  # both across-line points used twice, at several angles
+    assert off_axis_pairs(pairs) >= 3
+    # Collinear points give only collinear pairs, and off_axis_pairs says so.
+    line = choose_marker_pairs(pts[:-2], uv[:-2], np.random.default_rng(0), 12)
+    assert len(line) >= 8 and off_axis_pairs(line) == 0
+    # Each point serves in at most two pairs.
+    keys = [tuple(p[k]) for p in pairs for k in ("a_enu", "b_enu")]
+    assert max(keys.count(k) for k in set(keys)) <= 2

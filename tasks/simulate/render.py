@@ -12,6 +12,7 @@ normal discontinuities) are re-rendered with four extra rotated-grid samples.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,12 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
 _CHUNK = 1 << 20
+# Per-pixel camera maths (undistortion) runs on blocks of this many pixels, the conversion
+# to 8 bits on bands of this many rows: the element-wise numpy temporaries then stay in the
+# CPU cache instead of streaming through memory. The operations are element-wise, so the
+# result does not depend on the block size.
+_BLOCK = 1 << 16
+_SRGB_ROWS = 64
 # Edge pixels get extra samples on N-rooks patterns (each row and column of an N x N
 # sub-grid used once), which keep coverage errors small on small objects.
 _ROOKS = {4: np.array([1, 3, 0, 2]), 8: np.array([3, 6, 0, 5, 2, 7, 4, 1])}
@@ -77,8 +84,14 @@ class Renderer:
     """A static scene (meshes + textures) ready for ray casting and shading."""
 
     def __init__(
-        self, meshes: Sequence[Mesh], textures: Sequence[Texture], sky: F32 | None = None
+        self,
+        meshes: Sequence[Mesh],
+        textures: Sequence[Texture],
+        sky: F32 | None = None,
+        nthreads: int = 0,
     ) -> None:
+        """``nthreads``: ray-casting threads of open3d (0 = all cores; worker processes that
+        share the cores pass their share)."""
         if not meshes:
             raise ValueError("a scene needs at least one mesh")
         if len(textures) >= np.iinfo(np.int16).max:
@@ -95,13 +108,20 @@ class Renderer:
         self.vertices = np.concatenate(verts)
         self.triangles = np.concatenate(tris)
         self.tri_uvs = np.concatenate(uvs).astype(np.float32)
+        # Per-triangle uv origin and edge vectors (T, 2), gathered per hit instead of the
+        # (T, 3, 2) corners: the same float32 values shade() would compute per hit.
+        self.tri_uv0 = np.ascontiguousarray(self.tri_uvs[:, 0])
+        self.tri_uv_e1 = np.ascontiguousarray(self.tri_uvs[:, 1] - self.tri_uvs[:, 0])
+        self.tri_uv_e2 = np.ascontiguousarray(self.tri_uvs[:, 2] - self.tri_uvs[:, 0])
         self.tri_texture = np.concatenate(tex)
         self.tri_object = np.concatenate(obj)
         self.tri_kind = np.array([m.kind for m in meshes])[self.tri_object]
         self.textures = list(textures)
         self.texel_m = np.array([t.texel_m for t in self.textures], np.float64)
         self.texel_m32 = self.texel_m.astype(np.float32)
+        self.tri_texel_m32 = self.texel_m32[self.tri_texture]
         self.sky = sky
+        self.nthreads = int(nthreads)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(
             o3d.core.Tensor.from_numpy(np.ascontiguousarray(self.vertices, dtype=np.float32)),
@@ -115,7 +135,7 @@ class Renderer:
         rays = np.empty((len(dirs), 6), np.float32)
         rays[:, :3] = origins
         rays[:, 3:] = dirs
-        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         t = r["t_hit"].numpy()
         hit = np.isfinite(t)
         tri = np.where(hit, r["primitive_ids"].numpy().astype(np.int64), -1)
@@ -131,20 +151,27 @@ class Renderer:
         rays = np.empty((len(origins), 6), np.float32)
         rays[:, :3] = origins
         rays[:, 3:] = dirs
-        return self.scene.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy().astype(bool)
+        occ = self.scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
+        return occ.numpy().astype(bool)
 
     # --- shading ----------------------------------------------------------------
 
     def _sample(self, tex_id: NDArray[np.int64], uv: F32, lod: F32) -> F32:
+        """Trilinear albedo (N, 3) float32, 0..255, of texture ``tex_id`` (N,) at ``uv``
+        (N, 2) and mip level ``lod`` (N,)."""
         out = np.empty((len(uv), 3), np.float32)
-        # Texture ids fit int16: numpy sorts those with a fast radix sort.
+        if len(uv) == 0:
+            return out
+        # Texture ids fit int16: numpy sorts those with a fast radix sort. The sorted ids
+        # split into runs where they change (np.unique would sort them again).
         order = np.argsort(tex_id.astype(np.int16), kind="stable")
         ts = tex_id[order]
-        uniq, starts = np.unique(ts, return_index=True)
-        ends = np.append(starts[1:], len(ts))
-        for k, s, e in zip(uniq, starts, ends, strict=True):
+        cuts = np.flatnonzero(ts[1:] != ts[:-1]) + 1
+        starts = np.concatenate([[0], cuts])
+        ends = np.concatenate([cuts, [len(ts)]])
+        for s, e in zip(starts, ends, strict=True):
             idx = order[s:e]
-            out[idx] = _trilinear(self.textures[int(k)], uv[idx], lod[idx])
+            out[idx] = _trilinear(self.textures[int(ts[s])], uv[idx], lod[idx])
         return out
 
     def shade(
@@ -166,9 +193,8 @@ class Renderer:
         if hit.any():
             tri = h.tri[hit]
             b = h.bary[hit]
-            tuv = self.tri_uvs[tri]
             b1, b2 = b[:, :1], b[:, 1:]
-            uv = tuv[:, 0] + b1 * (tuv[:, 1] - tuv[:, 0]) + b2 * (tuv[:, 2] - tuv[:, 0])
+            uv = self.tri_uv0[tri] + b1 * self.tri_uv_e1[tri] + b2 * self.tri_uv_e2[tri]
             n = h.normal[hit]
             d = dirs[hit].astype(np.float32, copy=False)
             th = h.t[hit]
@@ -177,7 +203,7 @@ class Renderer:
             # the long axis (1/cos), trading a little blur for little aliasing.
             foot = th * np.float32(pixel_angle) / np.sqrt(np.maximum(cos, np.float32(0.12)))
             tex = self.tri_texture[tri]
-            lod = np.log2(np.maximum(foot / self.texel_m32[tex], np.float32(1e-6)))
+            lod = np.log2(np.maximum(foot / self.tri_texel_m32[tri], np.float32(1e-6)))
             albedo = self._sample(tex, uv, lod)
             albedo *= np.float32(1.0 / 255.0)
             albedo *= albedo  # sRGB -> about linear (gamma 2)
@@ -245,16 +271,18 @@ class Renderer:
         normal = np.zeros((n, 3), np.float32)
         grid = getattr(rays_for_pixels, "grid", None)
         for s in range(0, n, _CHUNK):
-            idx = np.arange(s, min(n, s + _CHUNK))
+            e = min(n, s + _CHUNK)
             if grid is not None:
-                d = grid(s, min(n, s + _CHUNK))
+                d = grid(s, e)
             else:
+                idx = np.arange(s, e)
                 d = rays_for_pixels(np.stack([(idx % width) + 0.5, (idx // width) + 0.5], axis=1))
             c, h = self._shade_dirs(d, origin, pixel_angle, lighting)
-            img[idx] = c
-            obj[idx] = np.where(h.tri >= 0, self.tri_object[np.maximum(h.tri, 0)], -1)
-            depth[idx] = h.t
-            normal[idx] = h.normal
+            # Slices, not index arrays: a chunk is a contiguous run of pixels.
+            img[s:e] = c
+            obj[s:e] = np.where(h.tri >= 0, self.tri_object[np.maximum(h.tri, 0)], -1)
+            depth[s:e] = h.t
+            normal[s:e] = h.normal
         if supersample_edges:
             edge = _edges(
                 obj.reshape(height, width),
@@ -318,20 +346,35 @@ def _edges(obj: NDArray[np.int64], depth: F32, normal: F32) -> NDArray[np.bool_]
 
 
 def _trilinear(tex: Texture, uv: F32, lod: F32) -> F32:
+    """Samples (N, 3) float32 of ``tex`` at ``uv`` (N, 2) in [0, 1], blended between the two
+    mip levels around ``lod`` (N,) (clamped to the pyramid)."""
     nl = len(tex.levels)
     lod = np.clip(lod, 0.0, nl - 1.0)
     l0 = np.floor(lod).astype(np.int64)
     frac = (lod - l0).astype(np.float32)[:, None]
     out = np.empty((len(uv), 3), np.float32)
-    for lev in np.unique(l0):
-        m = np.flatnonzero(l0 == lev)
+    if len(uv) == 0:
+        return out
+    # Group the samples by level with one radix sort (levels < 12 fit int8) instead of a
+    # mask pass per level.
+    order = np.argsort(l0.astype(np.int8), kind="stable")
+    ls = l0[order]
+    cuts = np.flatnonzero(ls[1:] != ls[:-1]) + 1
+    for m in np.split(order, cuts):
+        lev = l0[m[0]]
         c0 = _bilinear(tex.levels[int(lev)], uv[m])
+        out[m] = c0
         if lev + 1 < nl:
-            c1 = _bilinear(tex.levels[int(lev) + 1], uv[m])
+            # Only samples with a non-zero weight on the next level look it up: with weight
+            # 0 the blend c0 + (c1 - c0) * 0 is c0 exactly, so skipping changes no bit. Many
+            # samples have it (magnified textures near the camera clamp to level 0).
             f = frac[m]
-            out[m] = c0 + (c1 - c0) * f
-        else:
-            out[m] = c0
+            mix = np.flatnonzero(f[:, 0] > 0)
+            if len(mix):
+                mm = m[mix]
+                c1 = _bilinear(tex.levels[int(lev) + 1], uv[mm])
+                c0m = c0[mix]
+                out[mm] = c0m + (c1 - c0m) * f[mix]
     return out
 
 
@@ -417,6 +460,14 @@ class CameraRays:
         self.R = np.asarray(R_world_from_cam, np.float64)
 
     def __call__(self, uv: F64) -> F64:
+        """World rays (N, 3) of distorted pixels ``uv`` (N, 2), NaN where none."""
+        out = np.empty((len(uv), 3), np.float64)
+        # Blocks small enough for the Newton iterations' temporaries to stay in cache.
+        for s in range(0, len(uv), _BLOCK):
+            out[s : s + _BLOCK] = self._rays(uv[s : s + _BLOCK])
+        return out
+
+    def _rays(self, uv: F64) -> F64:
         xd = self.intr.normalized_from_pixel(uv)
         xy = self.intr.undistort(xd, iterations=6)
         slow = ~np.isfinite(xy).all(axis=1)
@@ -484,18 +535,67 @@ def render_camera(
     )
 
 
+# Roll-off normaliser 1 - exp(-1.6) as a float64 scalar: dividing the float32 image by it
+# promotes the rest of the conversion to float64 (kept so that images stay bit-identical).
+_ROLLOFF = 1.0 - np.exp(-1.6)
+
+
 def to_srgb8(
     img: F32, lighting: Lighting, rng: np.random.Generator | None = None, noise_sigma: float = 0.0
 ) -> NDArray[np.uint8]:
-    """Exposure, white balance, optional sensor noise (in 8-bit units) and gamma -> uint8."""
-    x = img * (lighting.exposure * np.asarray(lighting.white_balance, np.float32))[None, None]
-    x = np.sqrt(np.clip(x, 0.0, None))  # linear -> display (gamma 2, matches the albedo decode)
-    x = 1.0 - np.exp(-1.6 * x)  # soft highlight roll-off
-    x = x / (1.0 - np.exp(-1.6))
-    out = x * 255.0
-    if rng is not None and noise_sigma > 0:
-        # Shot noise grows with signal, read noise is constant.
-        out = out + rng.standard_normal(out.shape).astype(np.float32) * (
-            noise_sigma * (0.5 + 0.5 * np.sqrt(np.clip(out, 0, 255) / 255.0))
-        )
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    """Exposure, white balance, optional sensor noise (in 8-bit units) and gamma: linear RGB
+    (H, W, 3) -> uint8 (H, W, 3).
+
+    Works on bands of rows with in-place operations (the whole-image float64 temporaries
+    cost more in memory traffic than the arithmetic). The noise is drawn band by band in
+    row-major order, which is the same stream as one ``standard_normal((H, W, 3))`` call, so
+    the bytes match the whole-image formula exactly; :func:`skip_noise` mirrors the draws."""
+    gain = (lighting.exposure * np.asarray(lighting.white_balance, np.float32))[None, None]
+    noisy = rng is not None and noise_sigma > 0
+    res = np.empty(img.shape, np.uint8)
+    for r0 in range(0, img.shape[0], _SRGB_ROWS):
+        x = img[r0 : r0 + _SRGB_ROWS] * gain
+        np.clip(x, 0.0, None, out=x)
+        np.sqrt(x, out=x)  # linear -> display (gamma 2, matches the albedo decode)
+        np.multiply(x, -1.6, out=x)  # soft highlight roll-off: 1 - exp(-1.6 x), normalised
+        np.exp(x, out=x)
+        np.subtract(1.0, x, out=x)
+        out = x / _ROLLOFF
+        out *= 255.0
+        if noisy:
+            assert rng is not None
+            # Shot noise grows with signal, read noise is constant.
+            n = rng.standard_normal(out.shape).astype(np.float32)
+            s = np.clip(out, 0, 255)
+            s /= 255.0
+            np.sqrt(s, out=s)
+            s *= 0.5
+            s += 0.5
+            s *= noise_sigma
+            s *= n
+            out += s
+        out += 0.5
+        np.clip(out, 0, 255, out=out)
+        res[r0 : r0 + _SRGB_ROWS] = out
+    return res
+
+
+def skip_noise(
+    rng: np.random.Generator, shape: tuple[int, ...], noise_sigma: float
+) -> np.random.Generator | None:
+    """Split off the sensor-noise draws of ``to_srgb8(img, light, rng, noise_sigma)`` for an
+    image of ``shape`` (H, W, 3), to convert that image elsewhere (a worker process).
+
+    Returns a copy of ``rng`` in its current state (pass it to :func:`to_srgb8` in place of
+    ``rng``) and advances ``rng`` past exactly the draws that call would make, so the
+    caller's later draws, and hence the whole world, stay what they are in serial order.
+    None (and ``rng`` untouched) when ``noise_sigma`` <= 0: to_srgb8 then draws nothing."""
+    if noise_sigma <= 0:
+        return None
+    twin = copy.deepcopy(rng)
+    n = int(np.prod(shape))
+    buf = np.empty(min(n, _BLOCK * 4), np.float64)
+    # Drawing in pieces consumes the same stream as one call of the full size.
+    for s in range(0, n, len(buf)):
+        rng.standard_normal(out=buf[: min(len(buf), n - s)])
+    return twin

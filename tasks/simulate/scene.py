@@ -51,6 +51,9 @@ class Site:
     # Rectangles (site frame) where cars may drive: (road, lane centre offset, direction).
     lanes: list[tuple[Road, float, int]] = field(default_factory=list)
     sidewalk_boxes: list[tuple[float, float, float, float]] = field(default_factory=list)
+    # Straight streets: the mid-block pedestrian crossing, (centre along x, half-length of
+    # its marked zone, stop lines included) in site metres; None elsewhere.
+    crossing: tuple[float, float] | None = None
 
     def to_enu(self, p_in_site: F64) -> F64:
         return np.asarray(p_in_site, float) @ self.enu_from_site.T
@@ -101,12 +104,19 @@ def _rect(cx: float, cy: float, along: float, across: float, axis: str) -> F64:
 
 def _markings(
     roads: list[Road], kind: str, wa: float, wb: float, rng: np.random.Generator
-) -> tuple[list[F64], list[F64], list[tuple[Road, float, int]]]:
-    """Marking polygons (site frame, (K, 2)), their measurable corner points, and lanes."""
+) -> tuple[list[F64], list[F64], list[tuple[Road, float, int]], tuple[float, float] | None]:
+    """Marking polygons (site frame, (K, 2)), their measurable corner points, lanes, and a
+    straight street's mid-block crossing (centre along x, half-length) or None.
+
+    Straight streets get a mid-block zebra crossing with stop lines: without it a narrow
+    two-lane street has one measurable line (the dashed centre line), and every marker
+    pair would lie along it; the crossing's stripe corners and stop-line ends give pairs
+    across the road."""
     polys: list[F64] = []
     corners: list[F64] = []
     lanes: list[tuple[Road, float, int]] = []
     junction = kind != "straight"
+    crossing: tuple[float, float] | None = None
     for road in roads:
         w = road.width
         other = wb if road.axis == "x" else wa
@@ -117,8 +127,20 @@ def _markings(
         gap_to_zebra = 0.5
         stop_gap = 1.0
         clear = (other / 2 + gap_to_zebra + zebra_len + stop_gap + 0.5) if junction else 0.0
+        if not junction:
+            # Near the middle of the site, where the cameras look (world._camera_candidate).
+            mid = float(rng.uniform(-8.0, 8.0))
+            crossing = (mid, zebra_len / 2 + stop_gap + 1.0)
 
-        def seg_ranges(a0: float, a1: float, _clear: float = clear) -> list[tuple[float, float]]:
+        def seg_ranges(
+            a0: float,
+            a1: float,
+            _clear: float = clear,
+            _crossing: tuple[float, float] | None = crossing,
+        ) -> list[tuple[float, float]]:
+            if _crossing is not None:
+                # Lines stop short of the crossing and its stop lines.
+                return [(a0, _crossing[0] - _crossing[1]), (_crossing[0] + _crossing[1], a1)]
             if not junction:
                 return [(a0, a1)]
             out = []
@@ -214,7 +236,21 @@ def _markings(
                     )
                     polys.append(arr)
                     corners.append(arr[0])
-    return polys, corners, lanes
+        if crossing is not None:
+            # Mid-block zebra (stripes along the road) with a stop line before it in each
+            # direction, across the incoming half.
+            za = crossing[0]
+            stripe, sgap = 0.5, rng.uniform(0.45, 0.7)
+            x = -w / 2 + 0.6
+            while x + stripe < w / 2 - 0.6:
+                put(za, x + stripe / 2, zebra_len, stripe, True)
+                x += stripe + sgap
+            for s in (-1, 1):
+                sw = rng.uniform(0.3, 0.5)
+                stop_a = za + s * (zebra_len / 2 + stop_gap)
+                half = -1 if s < 0 else 1  # traffic arriving from -x drives in the y < 0 half
+                put(stop_a, half * w / 4 - half * 0.1, sw, w / 2 - 0.5, True)
+    return polys, corners, lanes, crossing
 
 
 def _road_texture(
@@ -264,7 +300,7 @@ def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generat
     site = Site(site_id, kind, roads, E, rot_z(np.radians(yaw)))
     texel = cfg.texel_m
     tone = float(rng.uniform(55, 85))
-    polys, corners, lanes = _markings(roads, kind, wa, wb, rng)
+    polys, corners, lanes, site.crossing = _markings(roads, kind, wa, wb, rng)
     site.lanes = lanes
     pts = np.array(corners) if corners else np.zeros((0, 2))
     site.marker_points = site.to_enu(np.concatenate([pts, np.zeros((len(pts), 1))], axis=1))
@@ -491,6 +527,9 @@ def _parked_cars(site: Site, cfg: SynthConfig, rng: np.random.Generator) -> None
                 near_junction = (
                     any(abs(a) < r.width / 2 + 9 for r in other) and site.kind != "straight"
                 )
+                # No parking at a crossing (and parked cars would hide its markings).
+                if site.crossing is not None and road.axis == "x":
+                    near_junction |= abs(a - site.crossing[0]) < site.crossing[1] + 6
                 if not near_junction and rng.random() < cfg.parked_car_prob:
                     off = s * (road.width / 2 - 1.25)
                     cx, cy = (a, off) if road.axis == "x" else (off, a)

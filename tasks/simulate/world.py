@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -38,7 +40,8 @@ from tasks.log import get_logger
 from tasks.providers.local import CSV_COLUMNS
 from tasks.simulate.config import SynthConfig
 from tasks.simulate.mesh import Mesh, Texture, box
-from tasks.simulate.render import Lighting, Renderer, render_camera, render_panorama, to_srgb8
+from tasks.simulate.parallel import WORKERS_ENV, RenderJob, RenderPool, RenderResult
+from tasks.simulate.render import Lighting, Renderer, skip_noise
 from tasks.simulate.scene import KERB_M, Site, build_site, dynamic_objects
 from tasks.simulate.textures import painted_metal, sky_texture
 
@@ -65,6 +68,8 @@ CITIES: tuple[tuple[str, float, float, float], ...] = (
 )
 
 IMAGERY_DIR = "imagery"
+# Sensor noise of the panoramas (8-bit units): a little, as from a good camera.
+_PANO_NOISE = 1.0
 CAMERAS_DIR = "cameras"
 # The local-provider folder format (DESIGN.md) is defined once, by the provider that reads it.
 PANO_CSV_COLUMNS = CSV_COLUMNS
@@ -210,6 +215,13 @@ def visible_marker_points(
     return idx[seen], uv[idx[seen]]
 
 
+# Marker pairs more than this far from a camera's main pair direction count as "across".
+OFF_AXIS_DEG = 30.0
+# A camera's final pairs include at least this many across its main direction (placement
+# asks for one more: moving objects may hide some in the final frame).
+MIN_OFF_AXIS_PAIRS = 2
+
+
 def choose_marker_pairs(
     points: F64,
     uv: F64,
@@ -217,8 +229,18 @@ def choose_marker_pairs(
     n_max: int,
     min_dist_m: float = 1.5,
     max_dist_m: float = 45.0,
+    min_px: float = 25.0,
 ) -> list[dict[str, Any]]:
-    """CUTC-style pairs of visible road-marking points with their true distances."""
+    """CUTC-style pairs of visible road-marking points (K, 3) ENU, pixels ``uv`` (K, 2) in
+    the distorted frame, with their true distances (metres), spread over directions.
+
+    Candidates are point pairs ``min_dist_m``..``max_dist_m`` apart on the road and at least
+    ``min_px`` apart in the image; each point serves in at most two pairs. Pairs are picked
+    one by one: each time the candidate whose road-plane direction is farthest (in 15 deg
+    steps, modulo 180 deg) from every pair picked so far, the first such in a random order.
+    So a view with markings across the road (stop lines, crossing stripes, the other
+    lanes' lines) gets pairs across it and diagonally, not only along the lane line that
+    holds the most points."""
     k = len(points)
     cands = [
         (i, j)
@@ -226,18 +248,36 @@ def choose_marker_pairs(
         for j in range(i + 1, k)
         if min_dist_m <= np.linalg.norm(points[i] - points[j]) <= max_dist_m
     ]
+    # The one random draw: a shuffle of the candidate list (the same draws as before the
+    # direction spreading, so the rest of a world's random stream does not move).
     rng.shuffle(cands)
+    if not cands:
+        return []
+    ci = np.array([c[0] for c in cands])
+    cj = np.array([c[1] for c in cands])
+    d = points[cj, :2] - points[ci, :2]
+    theta = np.arctan2(d[:, 1], d[:, 0]) % np.pi  # direction modulo 180 deg
+    ok_px = np.linalg.norm(uv[ci] - uv[cj], axis=1) >= min_px  # else too short to measure
     use = np.zeros(k, int)
-    pairs: list[dict[str, Any]] = []
-    for i, j in cands:
-        if len(pairs) >= n_max:
+    picked: list[int] = []
+    step = np.radians(15.0)
+    while len(picked) < n_max:
+        usable = np.flatnonzero(ok_px & (use[ci] < 2) & (use[cj] < 2))
+        if len(usable) == 0:
             break
-        if use[i] >= 2 or use[j] >= 2:
-            continue
-        if np.linalg.norm(uv[i] - uv[j]) < 25.0:  # too close in the image to measure well
-            continue
-        use[i] += 1
-        use[j] += 1
+        if picked:
+            gap = np.abs(theta[usable, None] - theta[None, picked])
+            gap = np.minimum(gap, np.pi - gap).min(axis=1)  # to the nearest picked direction
+            score = np.floor(gap / step + 1e-9)
+            best = usable[int(np.argmax(score))]  # argmax: the first of the best, in order
+        else:
+            best = int(usable[0])
+        picked.append(int(best))
+        use[ci[best]] += 1
+        use[cj[best]] += 1
+    pairs: list[dict[str, Any]] = []
+    for c in picked:
+        i, j = int(ci[c]), int(cj[c])
         pairs.append(
             {
                 "a_px": [float(uv[i, 0]), float(uv[i, 1])],
@@ -248,6 +288,19 @@ def choose_marker_pairs(
             }
         )
     return pairs
+
+
+def off_axis_pairs(pairs: list[dict[str, Any]], off_axis_deg: float = OFF_AXIS_DEG) -> int:
+    """How many ``pairs`` run more than ``off_axis_deg`` from their main direction (the
+    doubled-angle mean of the pairs' road-plane directions): 0 for collinear pairs."""
+    if not pairs:
+        return 0
+    d = np.array([np.subtract(p["b_enu"][:2], p["a_enu"][:2]) for p in pairs], float)
+    theta = np.arctan2(d[:, 1], d[:, 0])
+    main = 0.5 * np.arctan2(np.sin(2 * theta).sum(), np.cos(2 * theta).sum())
+    gap = np.abs(theta - main) % np.pi
+    gap = np.minimum(gap, np.pi - gap)
+    return int(np.sum(gap > np.radians(off_axis_deg)))
 
 
 # --- camera placement ------------------------------------------------------------------
@@ -291,13 +344,10 @@ def _camera_candidate(
         px = float(val + np.sign(val) * d)
     hgt = float(rng.uniform(*cfg.camera_height_m))
     if site.kind == "straight":
-        target = np.array(
-            [
-                px + float(rng.choice([-1, 1])) * float(rng.uniform(8, 25)),
-                float(rng.normal(0, 2)),
-                0.0,
-            ]
-        )
+        # Toward the mid-block crossing, as cameras at a junction look toward it: its
+        # stripes and stop lines give marker pairs across the road.
+        mid = site.crossing[0] if site.crossing is not None else 0.0
+        target = np.array([mid + float(rng.normal(0, 4)), float(rng.normal(0, 2)), 0.0])
     else:
         target = np.array([float(rng.normal(0, 4)), float(rng.normal(0, 4)), 0.0])
     c_site = np.array([px, py, hgt])  # height above the road surface (z = 0)
@@ -386,6 +436,7 @@ def generate_world(
     out_dir: str | os.PathLike[str],
     overwrite: bool = False,
     preview: bool = False,
+    workers: int | None = None,
 ) -> WorldSummary:
     """Generate and write the whole world for ``cfg`` into ``out_dir``.
 
@@ -393,17 +444,52 @@ def generate_world(
     so a half-written world never looks complete. An existing non-empty ``out_dir`` is an
     error unless ``overwrite`` (and then only if it holds a synthetic world, which is kept
     until the new one is complete).
+
+    ``workers``: processes rendering the images (None: ``$PLANETCAL_RENDER_WORKERS``, else
+    the CPU count, capped, or 1 for a world too small to repay starting workers; always 1
+    inside a daemonic process such as a Dask worker). The world's bytes do not depend on
+    it (:mod:`tasks.simulate.parallel`).
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
-    _prepare_out(out, overwrite)
+    _prepare_out(out, overwrite)  # refuse a folder in use before starting any worker
+    if workers is None and not os.environ.get(WORKERS_ENV) and _pixels(cfg) < _PARALLEL_MIN_PX:
+        workers = 1
+    # Started early: the workers import their libraries while the first site is built.
+    with RenderPool(workers) as pool:
+        return _generate_into(cfg, out, overwrite, preview, pool, t_start)
+
+
+# Below this many rendered pixels (one 4096 x 2048 panorama) starting worker processes
+# (about a CPU-second each for their imports and the scene) costs more than it saves.
+_PARALLEL_MIN_PX = 4096 * 2048
+
+
+def _pixels(cfg: SynthConfig) -> int:
+    """Pixels a world of ``cfg`` renders, roughly (the largest camera size for every camera)."""
+    n_cams = cfg.cameras_total or cfg.n_sites * cfg.n_cameras[1]
+    cam_px = max(w * h for w, h in cfg.camera_sizes)
+    photo_px = cfg.photo_size[0] * cfg.photo_size[1]
+    pano_px = cfg.pano_width * (cfg.pano_width // 2)
+    per_site = cfg.n_panoramas * pano_px + cfg.n_street_photos * photo_px
+    return cfg.n_sites * per_site + n_cams * cam_px
+
+
+def _generate_into(
+    cfg: SynthConfig, out: Path, overwrite: bool, preview: bool, pool: RenderPool, t_start: float
+) -> WorldSummary:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     log.info(
-        "synthetic world %s (seed %d, config %s) -> %s", cfg.preset, cfg.seed, config_hash(cfg), out
+        "synthetic world %s (seed %d, config %s, %d render process(es)) -> %s",
+        cfg.preset,
+        cfg.seed,
+        config_hash(cfg),
+        pool.workers,
+        out,
     )
     try:
-        summary = _generate(cfg, tmp, preview)
+        summary = _generate(cfg, tmp, preview, pool)
         _prepare_out(out, overwrite)  # again: someone may have written there meanwhile
         old = None
         if out.exists():
@@ -428,7 +514,7 @@ def generate_world(
     return dataclasses.replace(summary, out_dir=out, total_s=total)
 
 
-def _generate(cfg: SynthConfig, out: Path, preview: bool) -> WorldSummary:
+def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> WorldSummary:
     rng = np.random.default_rng(cfg.seed)
     (out / IMAGERY_DIR / "images").mkdir(parents=True)
     (out / CAMERAS_DIR).mkdir()
@@ -470,100 +556,34 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool) -> WorldSummary:
             )
             cams.append(cam)
             site.meshes.append(pole)
-        # Panoramas, in capture runs.
-        panos = _panorama_poses(site, cfg, srng)
-        run_light = {
-            r: sample_lighting(srng, cfg.lighting_gap, cfg.shadows)
-            for r in {p["capture_run"] for p in panos}
-        }
-        run_date = {r: _random_date(srng) for r in run_light}
-        run_bias = {r: _gps_bias(cfg, srng) for r in run_light}
-        site_gt_panos = []
-        for k, p in enumerate(panos):
-            r = p["capture_run"]
-            dyn = dynamic_objects(
-                site, cfg, srng, keep_clear=[p["position"]] + [c.centre for c in cams], scale=1.0
-            )
-            rend = _site_renderer(
-                site, dyn.meshes, dyn.textures, sky_texture(srng, 512, run_light[r].cloudiness)
-            )
-            R = world_from_pano_rotation(p["heading_deg"], 0.0, 0.0)
-            t0 = time.perf_counter()
-            lin = render_panorama(
-                rend, p["position"], R, cfg.pano_width, run_light[r], cfg.supersample_edges
-            )
-            render_s += time.perf_counter() - t0
-            img = to_srgb8(lin, run_light[r], srng, 1.0)
-            name = f"{site_id}_r{r}_p{k:03d}.jpg"
-            _write_jpeg(out / IMAGERY_DIR / "images" / name, img, cfg.pano_jpeg_quality)
-            when = run_date[r] + timedelta(seconds=4.0 * k)
-            true_llh = frame.wgs84_from_enu(p["position"])[0]
-            err = run_bias[r] + _gps_jitter(cfg, srng)
-            rep_llh = frame.wgs84_from_enu(p["position"] + err)[0]
-            rep_heading = float((p["heading_deg"] + srng.normal(0, cfg.heading_sigma_deg)) % 360)
-            csv_rows.append(
-                {
-                    "name": name,
-                    "lat": f"{rep_llh[0]:.8f}",
-                    "lon": f"{rep_llh[1]:.8f}",
-                    "alt": f"{rep_llh[2]:.3f}",
-                    "camera_type": "spherical",
-                    "heading_deg": f"{rep_heading:.3f}",
-                    "pitch_deg": "0.0",
-                    "roll_deg": "0.0",
-                    "fx": "",
-                    "fy": "",
-                    "cx": "",
-                    "cy": "",
-                    "captured_at": when.isoformat(),
-                }
-            )
-            site_gt_panos.append(
-                {
-                    "name": name,
-                    "position_enu": [float(v) for v in p["position"]],
-                    "heading_deg": float(p["heading_deg"]),
-                    "pitch_deg": 0.0,
-                    "roll_deg": 0.0,
-                    "captured_at": when.isoformat(),
-                    "capture_run": int(r),
-                    "lat": float(true_llh[0]),
-                    "lon": float(true_llh[1]),
-                    "alt": float(true_llh[2]),
-                    "reported": {
-                        "lat": float(rep_llh[0]),
-                        "lon": float(rep_llh[1]),
-                        "alt": float(rep_llh[2]),
-                        "heading_deg": rep_heading,
-                    },
-                }
-            )
-            if preview and k < 2:
-                previews.append({"kind": "pano", "site": site_id, "image": img})
-        # Optional smartphone-like perspective photos from the sidewalks, EXIF-tagged.
-        site_gt_photos = []
-        for k in range(cfg.n_street_photos):
-            rec, truth, img = _street_photo(
-                site, cfg, srng, frame, sky, f"{site_id}_photo{k:03d}.jpg"
-            )
-            _write_photo(out / IMAGERY_DIR / "images" / rec["name"], img, truth, rec)
-            csv_rows.append(rec)
-            site_gt_photos.append(truth)
+        # Every image of the site renders against this static scene (poles included) plus
+        # its own moving objects. Jobs are prepared here in the serial order of the random
+        # draws and rendered by the pool; finishers[k] writes image k once it is back.
+        pool.set_scene(site.meshes, site.textures)
+        site_gt_panos: list[dict[str, Any]] = []
+        site_gt_photos: list[dict[str, Any]] = []
+        finishers: list[Callable[[RenderResult], None]] = []
+        jobs = _site_jobs(
+            site,
+            cfg,
+            srng,
+            frame,
+            sky,
+            cams,
+            out,
+            csv_rows,
+            site_gt_panos,
+            site_gt_photos,
+            gt_cameras,
+            catalog_rows,
+            previews if preview else None,
+            finishers,
+        )
+        for k, res in enumerate(pool.map(jobs)):
+            render_s += res.render_s
+            finishers[k](res)
         n_photos += len(site_gt_photos)
-        # Camera frames, each with its own moving objects and lighting.
-        for cam in cams:
-            frame_img, pairs = _render_camera_frame(site, cfg, srng, cam, sky)
-            render_s += frame_img[1]
-            cam.marker_pairs = pairs
-            n_pairs += len(pairs)
-            q = int(srng.integers(cfg.camera_jpeg_quality[0], cfg.camera_jpeg_quality[1] + 1))
-            _write_jpeg(out / CAMERAS_DIR / f"{cam.camera_id}.jpg", frame_img[0], q)
-            gt_cameras.append(_camera_truth_json(cam, site_id, frame))
-            catalog_rows.append(_catalog_row(cam, site_id, frame, cfg, srng))
-            if preview:
-                previews.append(
-                    {"kind": "camera", "site": site_id, "image": frame_img[0], "pairs": pairs}
-                )
+        n_pairs += sum(len(c.marker_pairs) for c in cams)
         gt_sites.append(
             {
                 "site_id": site_id,
@@ -727,6 +747,8 @@ def _place_camera(
         # Leave headroom: moving objects will hide some points in the final frame.
         if len(pairs) < cfg.min_marker_pairs + 2:
             continue
+        if off_axis_pairs(pairs) < MIN_OFF_AXIS_PAIRS + 1:
+            continue  # pairs (nearly) along one line: a view without markings across
         # The camera's pole stands just behind it; it must not block another camera's view.
         fwd = R[:, 2].copy()
         fwd[2] = 0.0
@@ -745,38 +767,202 @@ def _place_camera(
     )
 
 
-def _render_camera_frame(
+def _camera_frame_job(
     site: Site,
     cfg: SynthConfig,
     rng: np.random.Generator,
     cam: CameraTruth,
-    sky: NDArray[np.float32],
-) -> tuple[tuple[NDArray[np.uint8], float], list[dict[str, Any]]]:
-    """Render a camera's frame with its own moving objects; marker pairs checked against it."""
+) -> tuple[RenderJob, list[dict[str, Any]]]:
+    """A camera frame's render job with its own moving objects, and its marker pairs
+    (checked against those objects). Draws from ``rng`` in the order of the serial renderer:
+    moving objects, sky, pairs (retried with fewer objects), then the frame's sensor noise."""
     scale = 1.0
     for _attempt in range(6):
         dyn = dynamic_objects(site, cfg, rng, keep_clear=[cam.centre], scale=scale)
-        rend = _site_renderer(
-            site, dyn.meshes, dyn.textures, sky_texture(rng, 512, cam.lighting.cloudiness)
-        )
+        sky = sky_texture(rng, 512, cam.lighting.cloudiness)
+        rend = _site_renderer(site, dyn.meshes, dyn.textures, sky)
         idx, uv = visible_marker_points(
             rend, cam.intrinsics, cam.R_world_from_cam, cam.centre, site.marker_points
         )
         pairs = choose_marker_pairs(site.marker_points[idx], uv, rng, cfg.max_marker_pairs)
-        if len(pairs) >= cfg.min_marker_pairs:
+        if len(pairs) >= cfg.min_marker_pairs and off_axis_pairs(pairs) >= MIN_OFF_AXIS_PAIRS:
             break
         scale *= 0.5
     else:
         raise RuntimeError(
-            f"camera {cam.camera_id}: fewer than {cfg.min_marker_pairs} marker pairs visible"
+            f"camera {cam.camera_id}: fewer than {cfg.min_marker_pairs} marker pairs visible, "
+            f"or fewer than {MIN_OFF_AXIS_PAIRS} across the main pair direction"
         )
-    t0 = time.perf_counter()
-    lin = render_camera(
-        rend, cam.intrinsics, cam.R_world_from_cam, cam.centre, cam.lighting, cfg.supersample_edges
+    intr = cam.intrinsics
+    job = RenderJob(
+        cam.centre,
+        cam.R_world_from_cam,
+        cam.lighting,
+        intrinsics=intr,
+        extra_meshes=tuple(dyn.meshes),
+        extra_textures=tuple(dyn.textures),
+        sky=sky,
+        supersample_edges=cfg.supersample_edges,
+        noise_rng=skip_noise(rng, (intr.height, intr.width, 3), cfg.camera_noise_sigma),
+        noise_sigma=cfg.camera_noise_sigma,
     )
-    dt = time.perf_counter() - t0
-    img = to_srgb8(lin, cam.lighting, rng, cfg.camera_noise_sigma)
-    return (img, dt), pairs
+    return job, pairs
+
+
+def _site_jobs(
+    site: Site,
+    cfg: SynthConfig,
+    rng: np.random.Generator,
+    frame: EnuFrame,
+    sky: NDArray[np.float32],
+    cams: list[CameraTruth],
+    out: Path,
+    csv_rows: list[dict[str, Any]],
+    gt_panos: list[dict[str, Any]],
+    gt_photos: list[dict[str, Any]],
+    gt_cameras: list[dict[str, Any]],
+    catalog_rows: list[dict[str, Any]],
+    previews: list[dict[str, Any]] | None,
+    finishers: list[Callable[[RenderResult], None]],
+) -> Iterator[RenderJob]:
+    """The render jobs of one site in serial order: panoramas, street photos, camera frames.
+
+    Everything random is drawn here, in the order the images would be made one after
+    another, and the records (CSV rows, ground truth, catalog rows) are appended as each
+    job is made; for job k, ``finishers[k]`` writes its image. The pool consumes this lazily
+    a few jobs ahead, so preparing the next job overlaps rendering."""
+    site_id = site.site_id
+    images = out / IMAGERY_DIR / "images"
+    # Panoramas, in capture runs.
+    panos = _panorama_poses(site, cfg, rng)
+    run_light = {
+        r: sample_lighting(rng, cfg.lighting_gap, cfg.shadows)
+        for r in {p["capture_run"] for p in panos}
+    }
+    run_date = {r: _random_date(rng) for r in run_light}
+    run_bias = {r: _gps_bias(cfg, rng) for r in run_light}
+    for k, p in enumerate(panos):
+        r = p["capture_run"]
+        dyn = dynamic_objects(
+            site, cfg, rng, keep_clear=[p["position"]] + [c.centre for c in cams], scale=1.0
+        )
+        job = RenderJob(
+            p["position"],
+            world_from_pano_rotation(p["heading_deg"], 0.0, 0.0),
+            run_light[r],
+            width=cfg.pano_width,
+            extra_meshes=tuple(dyn.meshes),
+            extra_textures=tuple(dyn.textures),
+            sky=sky_texture(rng, 512, run_light[r].cloudiness),
+            supersample_edges=cfg.supersample_edges,
+            # Keyword arguments evaluate in order: the noise draws follow the sky's.
+            noise_rng=skip_noise(rng, (cfg.pano_width // 2, cfg.pano_width, 3), _PANO_NOISE),
+            noise_sigma=_PANO_NOISE,
+        )
+        name = f"{site_id}_r{r}_p{k:03d}.jpg"
+        when = run_date[r] + timedelta(seconds=4.0 * k)
+        true_llh = frame.wgs84_from_enu(p["position"])[0]
+        err = run_bias[r] + _gps_jitter(cfg, rng)
+        rep_llh = frame.wgs84_from_enu(p["position"] + err)[0]
+        rep_heading = float((p["heading_deg"] + rng.normal(0, cfg.heading_sigma_deg)) % 360)
+        csv_rows.append(
+            {
+                "name": name,
+                "lat": f"{rep_llh[0]:.8f}",
+                "lon": f"{rep_llh[1]:.8f}",
+                "alt": f"{rep_llh[2]:.3f}",
+                "camera_type": "spherical",
+                "heading_deg": f"{rep_heading:.3f}",
+                "pitch_deg": "0.0",
+                "roll_deg": "0.0",
+                "fx": "",
+                "fy": "",
+                "cx": "",
+                "cy": "",
+                "captured_at": when.isoformat(),
+            }
+        )
+        gt_panos.append(
+            {
+                "name": name,
+                "position_enu": [float(v) for v in p["position"]],
+                "heading_deg": float(p["heading_deg"]),
+                "pitch_deg": 0.0,
+                "roll_deg": 0.0,
+                "captured_at": when.isoformat(),
+                "capture_run": int(r),
+                "lat": float(true_llh[0]),
+                "lon": float(true_llh[1]),
+                "alt": float(true_llh[2]),
+                "reported": {
+                    "lat": float(rep_llh[0]),
+                    "lon": float(rep_llh[1]),
+                    "alt": float(rep_llh[2]),
+                    "heading_deg": rep_heading,
+                },
+            }
+        )
+        finishers.append(
+            functools.partial(
+                _finish_panorama,
+                images / name,
+                cfg.pano_jpeg_quality,
+                previews if k < 2 else None,
+                site_id,
+            )
+        )
+        yield job
+    # Optional smartphone-like perspective photos from the sidewalks, EXIF-tagged.
+    for k in range(cfg.n_street_photos):
+        rec, truth, job = _street_photo(site, cfg, rng, frame, sky, f"{site_id}_photo{k:03d}.jpg")
+        csv_rows.append(rec)
+        gt_photos.append(truth)
+        finishers.append(functools.partial(_finish_photo, images / rec["name"], truth, rec))
+        yield job
+    # Camera frames, each with its own moving objects and lighting.
+    for cam in cams:
+        job, cam.marker_pairs = _camera_frame_job(site, cfg, rng, cam)
+        q = int(rng.integers(cfg.camera_jpeg_quality[0], cfg.camera_jpeg_quality[1] + 1))
+        gt_cameras.append(_camera_truth_json(cam, site_id, frame))
+        catalog_rows.append(_catalog_row(cam, site_id, frame, cfg, rng))
+        finishers.append(
+            functools.partial(
+                _finish_camera,
+                out / CAMERAS_DIR / f"{cam.camera_id}.jpg",
+                q,
+                previews,
+                site_id,
+                cam.marker_pairs,
+            )
+        )
+        yield job
+
+
+def _finish_panorama(
+    path: Path, quality: int, previews: list[dict[str, Any]] | None, site_id: str, res: RenderResult
+) -> None:
+    _write_jpeg(path, res.image, quality)
+    if previews is not None:
+        previews.append({"kind": "pano", "site": site_id, "image": res.image})
+
+
+def _finish_photo(
+    path: Path, truth: dict[str, Any], rec: dict[str, Any], res: RenderResult
+) -> None:
+    _write_photo(path, res.image, truth, rec)
+
+
+def _finish_camera(
+    path: Path,
+    quality: int,
+    previews: list[dict[str, Any]] | None,
+    site_id: str,
+    pairs: list[dict[str, Any]],
+    res: RenderResult,
+) -> None:
+    _write_jpeg(path, res.image, quality)
+    if previews is not None:
+        previews.append({"kind": "camera", "site": site_id, "image": res.image, "pairs": pairs})
 
 
 def _camera_truth_json(cam: CameraTruth, site_id: str, frame: EnuFrame) -> dict[str, Any]:
@@ -850,9 +1036,9 @@ def _street_photo(
     frame: EnuFrame,
     sky: NDArray[np.float32],
     name: str,
-) -> tuple[dict[str, Any], dict[str, Any], NDArray[np.uint8]]:
+) -> tuple[dict[str, Any], dict[str, Any], RenderJob]:
     """A handheld photo from a sidewalk: its images.csv row (noisy phone GPS and compass),
-    its ground truth and its pixels."""
+    its ground truth and its render job."""
     for _ in range(200):
         cand = _camera_candidate(site, cfg.with_(camera_height_m=(1.45, 1.75)), rng)
         if cand is None:
@@ -879,9 +1065,18 @@ def _street_photo(
         raise RuntimeError(f"could not place street photo {name} at site {site.site_id}")
     light = sample_lighting(rng, cfg.lighting_gap, cfg.shadows)
     dyn = dynamic_objects(site, cfg, rng, keep_clear=[c])
-    rend = _site_renderer(site, dyn.meshes, dyn.textures, sky_texture(rng, 512, light.cloudiness))
-    lin = render_camera(rend, intr, R, c, light, cfg.supersample_edges)
-    img = to_srgb8(lin, light, rng, cfg.camera_noise_sigma)
+    job = RenderJob(
+        c,
+        R,
+        light,
+        intrinsics=intr,
+        extra_meshes=tuple(dyn.meshes),
+        extra_textures=tuple(dyn.textures),
+        sky=sky_texture(rng, 512, light.cloudiness),
+        supersample_edges=cfg.supersample_edges,
+        noise_rng=skip_noise(rng, (intr.height, intr.width, 3), cfg.camera_noise_sigma),
+        noise_sigma=cfg.camera_noise_sigma,
+    )
     when = _random_date(rng)
     true_llh = frame.wgs84_from_enu(c)[0]
     err = np.array([rng.normal(0, 3.0), rng.normal(0, 3.0), rng.normal(0, 6.0)])  # phone GPS
@@ -922,7 +1117,7 @@ def _street_photo(
             "heading_deg": rep_heading,
         },
     }
-    return rec, truth, img
+    return rec, truth, job
 
 
 def _rational(x: float, den: int = 1000) -> tuple[int, int]:
