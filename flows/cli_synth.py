@@ -61,6 +61,12 @@ def synth_command(
     ),
     cameras: str | None = typer.Option(None, "--cameras", help="Cameras per site LOW:HIGH."),
     photos: int | None = typer.Option(None, "--photos", help="Perspective street photos per site."),
+    workers: int | None = typer.Option(
+        None,
+        "--workers",
+        help="Render processes (default: PLANETCAL_RENDER_WORKERS, else min(CPUs, 8); "
+        "the bytes are the same for any number).",
+    ),
 ) -> None:
     """Generate a synthetic world: imagery folder, camera catalog, frames and ground truth."""
     from tasks.simulate import OutputExistsError, generate_world, preset_config
@@ -83,7 +89,7 @@ def synth_command(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_USAGE) from None
     try:
-        summary = generate_world(cfg, out, overwrite=overwrite, preview=preview)
+        summary = generate_world(cfg, out, overwrite=overwrite, preview=preview, workers=workers)
     except OutputExistsError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_USAGE) from None
