@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -28,15 +29,23 @@ ROOT = Path(__file__).resolve().parents[1]
 LUND = "opensfm-lund/images"
 
 
+def _complete(root: Path) -> bool:
+    """Both sets built, with the optional split-layer graphs (their tests need them)."""
+    return all(
+        models_mod.models_available(n, root) and models_mod.split_layers_available(n, root)
+        for n in models_mod.MODEL_SETS
+    )
+
+
 @pytest.fixture(scope="session")
 def models_root() -> Path:
     """A models folder with both sets built; PLANETCAL_MODELS points at it for the session."""
     root = models_mod.models_dir()
-    if not all(models_mod.models_available(n, root) for n in models_mod.MODEL_SETS):
+    if not _complete(root):
         from tasks.features.export import build_models
 
         root = ROOT / "build" / "test-cache" / "models"
-        if not all(models_mod.models_available(n, root) for n in models_mod.MODEL_SETS):
+        if not _complete(root):
             build_models(root)
     old = os.environ.get(models_mod.ENV_MODELS)
     os.environ[models_mod.ENV_MODELS] = str(root)
@@ -178,23 +187,110 @@ def _torch_matches(kind: str, f0: Features, f1: Features, adaptive: bool) -> set
     return set(map(tuple, out["matches"][0].numpy().tolist()))
 
 
-@pytest.mark.parametrize("kind", ["aliked", "xfeat"])
-def test_matcher_onnx_matches_torch(kind: str, models_root: Path, shared_data: Path) -> None:
-    """Same matches as the packages' torch matchers: adaptive (their defaults) and full."""
+def _pair(
+    kind: str, shared_data: Path, **cfg_kw: object
+) -> tuple[FeatureConfig, Any, tuple[Features, Features]]:
     from tasks.features import learned
 
-    cfg = FeatureConfig(name=kind, max_keypoints=512, resize_max=512, match_threshold=0.1)
+    cfg = FeatureConfig(name=kind, max_keypoints=512, resize_max=512, **cfg_kw)  # type: ignore[arg-type]
     if kind == "aliked":
         ex, cls = learned.AlikedExtractor(cfg), learned.LightGlueMatcher
     else:
         ex, cls = learned.XFeatExtractor(cfg), learned.LighterGlueMatcher
     f0 = ex.extract(_rgb(shared_data, "01.jpg"))
     f1 = ex.extract(_rgb(shared_data, "02.jpg"))
-    for adaptive in (True, False):
-        got = cls(cfg, adaptive=adaptive).match(f0, f1)
-        assert got.dtype == np.int64 and got.shape[1] == 2
-        assert len(got) > 80
-        assert set(map(tuple, got.tolist())) == _torch_matches(kind, f0, f1, adaptive)
+    return cfg, cls, (f0, f1)
+
+
+@pytest.mark.parametrize("kind", ["aliked", "xfeat"])
+def test_matcher_onnx_matches_torch(kind: str, models_root: Path, shared_data: Path) -> None:
+    """Same matches as the packages' torch matchers: adaptive (their defaults, through the
+    whole-layer graph and through the split self/cross graphs with per-view reuse) and full."""
+    cfg, cls, (f0, f1) = _pair(kind, shared_data, match_threshold=0.1)
+    want = {a: _torch_matches(kind, f0, f1, a) for a in (True, False)}
+    runs = [
+        (False, cls(cfg, adaptive=False)),
+        (True, cls(cfg, adaptive=True, split_layers=False, view_cache_bytes=0)),
+        (True, cls(cfg, adaptive=True, split_layers=True)),
+    ]
+    for adaptive, matcher in runs:
+        for _ in range(2):  # the second time from the view cache (reuse modes)
+            got = matcher.match(f0, f1)
+            assert got.dtype == np.int64 and got.shape[1] == 2
+            assert len(got) > 80
+            assert set(map(tuple, got.tolist())) == want[adaptive]
+    assert runs[2][1].views.hits == 2  # both views reused by the second match
+
+
+def test_matcher_mode_and_thresholds_come_from_the_config(
+    models_root: Path, shared_data: Path
+) -> None:
+    from tasks.features import get_matcher, learned
+
+    full = learned.LightGlueMatcher(FeatureConfig(name="aliked", matcher_mode="full"))
+    assert not full.adaptive
+    default = learned.LightGlueMatcher(FeatureConfig(name="aliked"))
+    assert default.adaptive and (default.depth_confidence, default.width_confidence) == (
+        0.95,
+        0.99,
+    )
+    assert get_matcher(FeatureConfig(name="xfeat", matcher_mode="full")).adaptive is False  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="depth_confidence"):
+        learned.LightGlueMatcher(FeatureConfig(name="aliked", depth_confidence=1.0))
+    with pytest.raises(ValueError, match="matcher_mode"):
+        learned.LightGlueMatcher(FeatureConfig(name="aliked", matcher_mode="fast"))  # type: ignore[arg-type]
+    # Lower thresholds stop no later and keep no more points; 0 disables both.
+    cfg, cls, (f0, f1) = _pair("xfeat", shared_data)
+    _, base = cls(cfg).match_with_stats(f0, f1)
+    fast_cfg = FeatureConfig(**{**cfg.__dict__, "depth_confidence": 0.8, "width_confidence": 0.8})
+    m_fast, fast = cls(fast_cfg).match_with_stats(f0, f1)
+    assert fast.layers <= base.layers == cls.n_layers and len(m_fast) > 80
+    assert fast.kept0 + fast.kept1 <= base.kept0 + base.kept1
+    off_cfg = FeatureConfig(**{**cfg.__dict__, "depth_confidence": 0, "width_confidence": 0})
+    _, off = cls(off_cfg).match_with_stats(f0, f1)
+    assert (off.layers, off.kept0, off.kept1) == (cls.n_layers, len(f0), len(f1))
+
+
+def test_view_cache_follows_the_features_objects(models_root: Path, shared_data: Path) -> None:
+    import gc
+
+    cfg, cls, (f0, f1) = _pair("xfeat", shared_data)
+    matcher = cls(cfg)
+    first = matcher.match(f0, f1)
+    assert len(matcher.views) == 2 and matcher.views.nbytes > 0
+    # A copy is another object: computed again, same result.
+    copy = Features(f1.keypoints.copy(), f1.descriptors.copy(), f1.scores.copy(), f1.image_size)
+    again, stats = matcher.match_with_stats(f0, copy)
+    assert (stats.cached0, stats.cached1) == (True, False)
+    assert np.array_equal(first, again)
+    # Replacing an array on the object misses (no stale state).
+    f0.descriptors = f0.descriptors.copy()
+    assert not matcher.match_with_stats(f0, f1)[1].cached0
+    # Entries go with their objects and within the byte budget.
+    del copy
+    gc.collect()
+    assert len(matcher.views) == 2
+    small = cls(cfg, view_cache_bytes=1)
+    small.match(f0, f1)
+    assert len(small.views) == 0
+
+
+def test_sessions_are_created_once_per_process(models_root: Path) -> None:
+    from tasks.features import get_extractor, get_matcher, learned
+
+    def build_all() -> None:
+        for name in ("aliked", "xfeat"):
+            for mode in ("adaptive", "full"):
+                cfg = FeatureConfig(name=name, matcher_mode=mode)  # type: ignore[arg-type]
+                get_extractor(cfg), get_matcher(cfg)
+        learned.LightGlueMatcher(FeatureConfig(name="aliked", depth_confidence=0.9))
+        learned.AlikedExtractor(FeatureConfig(name="aliked", max_keypoints=100))
+
+    build_all()
+    before = models_mod.session_count()
+    build_all()  # new matchers and extractors, the same sessions
+    assert models_mod.session_count() == before
+    assert get_matcher(FeatureConfig(name="aliked")) is get_matcher(FeatureConfig(name="aliked"))
 
 
 # ----------------------------------------------------------------------------- real photos

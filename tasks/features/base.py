@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 FeatureName = Literal["aliked", "xfeat", "sift"]
+MatcherMode = Literal["adaptive", "full"]
 
 
 @dataclass(frozen=True)
@@ -22,6 +23,16 @@ class FeatureConfig:
     # Matcher confidence threshold (learned) or Lowe ratio (SIFT).
     match_threshold: float = 0.1
     ratio: float = 0.8
+    # Learned matchers only. "adaptive": LightGlue's adaptive inference, which stops after
+    # the layer where enough points are confident (depth) and drops points that are
+    # confidently unmatchable (width), so easy and non-overlapping pairs cost a fraction of
+    # the full depth; "full": every layer on every point, the reference that the
+    # ONNX-vs-torch agreement test checks.
+    matcher_mode: MatcherMode = "adaptive"
+    # Adaptive thresholds in (0, 1); None keeps the model's own (LightGlue for ALIKED:
+    # depth 0.95, width 0.99; LighterGlue: no early stop, width 0.95); <= 0 disables one.
+    depth_confidence: float | None = None
+    width_confidence: float | None = None
 
 
 @dataclass

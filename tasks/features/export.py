@@ -37,6 +37,12 @@ Graphs (all float32, batch 1):
                       pruning, run by tasks.features.learned between layer calls); the layer
                       and assignment graphs take the layer index as an input and gather that
                       layer's stacked weights, so one graph serves every layer.
+``<matcher>_self.onnx``, ``<matcher>_cross.onnx``  the layer graph cut in two: one view's
+                      self-attention block (desc (1,M,E), enc, layer -> desc_out) and the
+                      pair's cross block (desc0, desc1, layer -> the layer graph's six
+                      outputs), so that a view's first self block is computed once per view
+                      and reused in all its pairs. Optional: the run time falls back to the
+                      layer graph when a cache built before them lacks them.
 
 The export is deterministic: rebuilding with the same packages gives the same sha256s.
 """
@@ -96,7 +102,7 @@ SOURCES: dict[str, ModelSource] = {
 }
 # The adaptive matcher's graphs come from the same weights as the full-depth matcher.
 for _base in ("lightglue_aliked", "lighterglue"):
-    for _part in ("enc", "layer", "assign"):
+    for _part in ("enc", "layer", "assign", "self", "cross"):
         SOURCES[f"{_base}_{_part}"] = SOURCES[_base]
 
 
@@ -772,6 +778,11 @@ def _adaptive_graphs(net: Any) -> tuple[Any, Any, Any]:
         ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
             x0 = self.self_block(desc0, enc0, layer)
             x1 = self.self_block(desc1, enc1, layer)
+            return self.cross_block(x0, x1, layer)
+
+        def cross_block(
+            self, x0: Tensor, x1: Tensor, layer: Tensor
+        ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
             qk0 = heads(linear(self.ca, "to_qk", layer, x0), cross_heads)
             qk1 = heads(linear(self.ca, "to_qk", layer, x1), cross_heads)
             v0 = heads(linear(self.ca, "to_v", layer, x0), cross_heads)
@@ -828,6 +839,39 @@ def _adaptive_graphs(net: Any) -> tuple[Any, Any, Any]:
 
     assert n_layers == len(net.log_assignment)
     return EncGraph(net).eval(), LayerGraph(net).eval(), AssignGraph(net).eval()
+
+
+def _split_layer_graphs(layer_graph: Any) -> tuple[Any, Any]:
+    """The layer graph of :func:`_adaptive_graphs` cut in two: ``self`` (one view's
+    self-attention block) and ``cross`` (the pair's cross-attention block with the token
+    confidence and matchability heads).
+
+    A view's first self block depends on that view alone, so the run time computes it once
+    per view and reuses it in every pair the view is in (tasks.features.learned); later
+    layers run ``self`` on each view's surviving points, then ``cross``.
+    """
+    torch = _torch()
+    nn = torch.nn
+
+    class SelfGraph(nn.Module):  # type: ignore[misc,name-defined]
+        def __init__(self, lg: Any) -> None:
+            super().__init__()
+            self.lg = lg
+
+        def forward(self, desc: Tensor, enc: Tensor, layer: Tensor) -> Tensor:
+            return self.lg.self_block(desc, enc, layer)
+
+    class CrossGraph(nn.Module):  # type: ignore[misc,name-defined]
+        def __init__(self, lg: Any) -> None:
+            super().__init__()
+            self.lg = lg
+
+        def forward(
+            self, desc0: Tensor, desc1: Tensor, layer: Tensor
+        ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+            return self.lg.cross_block(desc0, desc1, layer)
+
+    return SelfGraph(layer_graph).eval(), CrossGraph(layer_graph).eval()
 
 
 # --------------------------------------------------------------------------- export
@@ -888,6 +932,22 @@ LAYER_IO = {
         _spec("match0", [1, "M"], "float32"),
         _spec("match1", [1, "N"], "float32"),
     ],
+}
+SELF_IO = {
+    "inputs": [
+        _spec("desc", [1, "M", "E"], "float32"),
+        _spec("enc", [2, 1, 1, "M", "Dh"], "float32"),
+        _spec("layer", [1], "int64"),
+    ],
+    "outputs": [_spec("desc_out", [1, "M", "E"], "float32")],
+}
+CROSS_IO = {
+    "inputs": [
+        _spec("desc0", [1, "M", "E"], "float32"),
+        _spec("desc1", [1, "N", "E"], "float32"),
+        _spec("layer", [1], "int64"),
+    ],
+    "outputs": LAYER_IO["outputs"],
 }
 ASSIGN_IO = {
     "inputs": [
@@ -980,6 +1040,13 @@ def _export_matchers(net: Any, prefix: str, d: int, out: Path) -> list[tuple[Pat
     assign_path = out / f"{prefix}_assign.onnx"
     _export(assign, (d0, d1, which), assign_path, ASSIGN_IO)
     written.append((assign_path, ASSIGN_IO))
+    self_graph, cross_graph = _split_layer_graphs(layer)
+    self_path = out / f"{prefix}_self.onnx"
+    _export(self_graph, (d0, e0, which), self_path, SELF_IO)
+    written.append((self_path, SELF_IO))
+    cross_path = out / f"{prefix}_cross.onnx"
+    _export(cross_graph, (d0, d1, which), cross_path, CROSS_IO)
+    written.append((cross_path, CROSS_IO))
     return written
 
 

@@ -2,6 +2,9 @@
 
 The ONNX graphs come from ``planetcal models build`` (tasks.features.export); this module
 needs no torch. Sessions are created once per process (tasks.features.models.get_session).
+Matchers run LightGlue's adaptive depth and width by default (``FeatureConfig.matcher_mode``)
+and compute each view's pair-independent part once for all its pairs (:class:`_ViewCache`);
+``python -m benchmarks.features_speed`` measures every mode on a synthetic site's pairs.
 
 Image handling, the same for both extractors: the (H, W, 3) uint8 RGB image is resized so
 that its longest side is at most ``cfg.resize_max`` and both sides are multiples of 32 (the
@@ -14,6 +17,10 @@ up the ``cfg.max_keypoints`` budget.
 
 from __future__ import annotations
 
+import threading
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import cv2
@@ -21,7 +28,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tasks.features.base import FeatureConfig, Features
-from tasks.features.models import MODEL_SETS, get_session, models_available
+from tasks.features.models import (
+    MODEL_SETS,
+    SPLIT_LAYER_MODELS,
+    ModelsNotBuiltError,
+    OrtSettings,
+    get_session,
+    models_available,
+    split_layers_available,
+)
 from tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -32,6 +47,7 @@ __all__ = [
     "AlikedExtractor",
     "LightGlueMatcher",
     "LighterGlueMatcher",
+    "MatchStats",
     "XFeatExtractor",
     "models_available",
     "network_size",
@@ -195,39 +211,217 @@ class XFeatExtractor(_OnnxExtractor):
         return np.asarray(scores > 0)
 
 
+@dataclass(frozen=True)
+class MatchStats:
+    """How one pair was matched: ``layers`` run (1..n_layers), the points of each image
+    left at the assignment (``kept0``/``kept1``; pruning drops the others), and whether the
+    per-view state of each image came from the view cache (``cached0``/``cached1``)."""
+
+    layers: int
+    kept0: int
+    kept1: int
+    cached0: bool = False
+    cached1: bool = False
+
+
+@dataclass(frozen=True)
+class _ViewState:
+    """What a matcher computes from one view alone, reused by every pair it is in.
+
+    desc: (1, N, E) float32, the input projection of the descriptors, or, when
+    ``self_done``, the output of layer 0's self-attention block (which sees only this view);
+    enc: (2, 1, 1, N, Dh) float32 rotary encoding (cos, sin) of the normalised keypoints.
+    """
+
+    desc: NDArray[np.float32]
+    enc: NDArray[np.float32]
+    self_done: bool
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.desc.nbytes + self.enc.nbytes)
+
+
+class _ViewCache:
+    """Per-view matcher states, keyed by the identity of the Features object.
+
+    An entry lives while its Features object does (a weak reference drops it when the
+    object is collected, so a recycled ``id`` never hits a stale entry) and while the
+    cache's byte budget allows (least recently used first out). The keypoint and descriptor
+    arrays' identities are part of the key, so replacing them on the object misses.
+    Thread-safe: Dask workers may run several matches at once on the process's matcher.
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[int, tuple[weakref.ref[Features], tuple[int, ...], _ViewState]]
+        self._items = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        # Weak-reference callbacks run inside garbage collection, possibly while this
+        # thread holds the lock mid-update: they queue the key, purged under the lock.
+        self._dead: list[tuple[int, weakref.ref[Features]]] = []
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def _signature(f: Features) -> tuple[int, ...]:
+        return (id(f.keypoints), id(f.descriptors), *f.image_size, len(f))
+
+    def _died(self, key: int, ref: weakref.ref[Features]) -> None:
+        self._dead.append((key, ref))
+        # Free the state now unless the lock is taken (then the next call purges it).
+        if self._lock.acquire(blocking=False):
+            try:
+                self._purge()
+            finally:
+                self._lock.release()
+
+    def _purge(self) -> None:
+        while self._dead:
+            key, ref = self._dead.pop()
+            item = self._items.get(key)
+            if item is not None and item[0] is ref:
+                self._bytes -= item[2].nbytes
+                del self._items[key]
+
+    def get(self, f: Features) -> _ViewState | None:
+        """The state cached for this very object, or None."""
+        with self._lock:
+            self._purge()
+            item = self._items.get(id(f))
+            if item is None or item[0]() is not f or item[1] != self._signature(f):
+                self.misses += 1
+                return None
+            self._items.move_to_end(id(f))
+            self.hits += 1
+            return item[2]
+
+    def put(self, f: Features, state: _ViewState) -> None:
+        """Keep ``state`` for ``f`` (not at all if it alone exceeds the budget)."""
+        if state.nbytes > self.max_bytes:
+            return
+        key = id(f)
+        ref = weakref.ref(f, lambda r: self._died(key, r))
+        with self._lock:
+            self._purge()
+            old = self._items.pop(key, None)
+            if old is not None:
+                self._bytes -= old[2].nbytes
+            self._items[key] = (ref, self._signature(f), state)
+            self._bytes += state.nbytes
+            while self._bytes > self.max_bytes and self._items:
+                _, (_, _, evicted) = self._items.popitem(last=False)
+                self._bytes -= evicted.nbytes
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self._dead.clear()
+            self._bytes = 0
+
+    def __len__(self) -> int:
+        with self._lock:
+            self._purge()
+            return len(self._items)
+
+
+# A standard site's 96 views at 2048 keypoints take about 290 MB (ALIKED's LightGlue) or
+# 220 MB (LighterGlue); the budget holds them all with room for a second site's pairs.
+VIEW_CACHE_BYTES = 512 * 2**20
+
+
 class _OnnxMatcher:
     """LightGlue-family matcher over ONNX graphs.
 
-    ``adaptive=True`` (default) repeats LightGlue's own adaptive inference: after each layer
-    it stops when enough points are confident (depth) and drops points that are confidently
-    unmatchable (width), with the packages' settings, so easy or non-overlapping pairs cost a
-    fraction of the full depth. ``adaptive=False`` runs every layer on every point, one graph.
+    ``FeatureConfig.matcher_mode == "adaptive"`` (default) repeats LightGlue's own adaptive
+    inference: after each layer it stops when enough points are confident (depth) and drops
+    points that are confidently unmatchable (width), with the packages' settings unless
+    ``FeatureConfig.depth_confidence``/``width_confidence`` say otherwise, so easy or
+    non-overlapping pairs cost a fraction of the full depth. It computes what depends on one
+    view alone (descriptor projection, positional encoding and, where the split-layer
+    graphs are built, layer 0's self-attention) once per view and reuses it in every pair
+    of that view (:class:`_ViewCache`). ``"full"`` runs every layer on every point, one
+    graph: the reference.
     """
 
     name: str = ""
     model_set: ClassVar[str] = ""
     descriptor_dim: ClassVar[int] = 0
     n_layers: ClassVar[int] = 0
-    depth_confidence: ClassVar[float] = -1.0  # early stop; <= 0 disables
-    width_confidence: ClassVar[float] = -1.0  # point pruning; <= 0 disables
+    default_depth_confidence: ClassVar[float] = -1.0  # early stop; <= 0 disables
+    default_width_confidence: ClassVar[float] = -1.0  # point pruning; <= 0 disables
 
-    def __init__(self, cfg: FeatureConfig | None = None, adaptive: bool = True) -> None:
+    def __init__(
+        self,
+        cfg: FeatureConfig | None = None,
+        adaptive: bool | None = None,
+        *,
+        split_layers: bool | None = None,
+        view_cache_bytes: int = VIEW_CACHE_BYTES,
+        settings: OrtSettings | None = None,
+    ) -> None:
+        """``adaptive`` overrides ``cfg.matcher_mode`` (None: the config decides);
+        ``split_layers`` forces (True) or forbids (False) the self/cross graphs (None: use
+        them when built); ``view_cache_bytes`` 0 turns the per-view reuse off;
+        ``settings`` chooses onnxruntime settings (benchmarks; default the run time's)."""
         self.cfg = cfg if cfg is not None else FeatureConfig(name=self.model_set)  # type: ignore[arg-type]
         if not 0.0 <= self.cfg.match_threshold < 1.0:
             raise ValueError(
                 f"FeatureConfig.match_threshold={self.cfg.match_threshold} must be in [0, 1)"
             )
+        self.adaptive = self.cfg.matcher_mode == "adaptive" if adaptive is None else adaptive
+        if self.cfg.matcher_mode not in ("adaptive", "full"):
+            raise ValueError(
+                f"FeatureConfig.matcher_mode={self.cfg.matcher_mode!r}: choose adaptive or full"
+            )
+        self.depth_confidence = self._confidence("depth", self.cfg.depth_confidence)
+        self.width_confidence = self._confidence("width", self.cfg.width_confidence)
         files = MODEL_SETS[self.model_set]
-        self.adaptive = adaptive
-        if adaptive:
-            self.enc, self.layer, self.assign = (get_session(f) for f in files[2:5])
+        self.split = False
+        self.views = _ViewCache(view_cache_bytes)
+        if self.adaptive:
+            self.enc = get_session(files[2], settings=settings)
+            self.assign = get_session(files[4], settings=settings)
+            available = split_layers_available(self.model_set)
+            if split_layers and not available:
+                raise ModelsNotBuiltError(
+                    f"{self.name}: the split-layer graphs {SPLIT_LAYER_MODELS[self.model_set]} "
+                    "are not built: run `planetcal models build`"
+                )
+            self.split = available if split_layers is None else split_layers
+            if self.split:
+                self_file, cross_file = SPLIT_LAYER_MODELS[self.model_set]
+                self.self_block = get_session(self_file, settings=settings)
+                self.cross_block = get_session(cross_file, settings=settings)
+            else:
+                self.layer = get_session(files[3], settings=settings)
+                if split_layers is None:
+                    log.info(
+                        "%s: no split-layer graphs in the models cache (built before they "
+                        "existed): layer 0 runs per pair; `planetcal models build` adds them",
+                        self.name,
+                    )
         else:
-            self.session = get_session(files[1])
+            self.session = get_session(files[1], settings=settings)
         # LightGlue's per-layer confidence thresholds (float32, as its buffer).
         idx = np.arange(self.n_layers, dtype=np.float64)
         self.thresholds = np.clip(0.8 + 0.1 * np.exp(-4.0 * idx / self.n_layers), 0, 1).astype(
             np.float32
         )
+
+    def _confidence(self, which: str, value: float | None) -> float:
+        if value is None:
+            return float(getattr(self, f"default_{which}_confidence"))
+        if value >= 1.0:
+            raise ValueError(
+                f"FeatureConfig.{which}_confidence={value} must be below 1 (<= 0 disables)"
+            )
+        return float(value)
 
     def _check(self, f0: Features, f1: Features) -> None:
         for label, f in (("f0", f0), ("f1", f1)):
@@ -250,14 +444,68 @@ class _OnnxMatcher:
             "size1": np.array([f1.image_size], np.float32),
         }
 
-    def _full(self, f0: Features, f1: Features) -> NDArray[np.int64]:
+    def _full(self, f0: Features, f1: Features) -> tuple[NDArray[np.int64], MatchStats]:
         m0, ms0 = self.session.run(None, self._pair_feeds(f0, f1))
         valid = ms0[0] > self.cfg.match_threshold
-        return np.stack([np.flatnonzero(valid), m0[0][valid]], axis=1).astype(np.int64)
+        matches = np.stack([np.flatnonzero(valid), m0[0][valid]], axis=1).astype(np.int64)
+        return matches, MatchStats(self.n_layers, len(f0), len(f1))
 
-    def _adaptive(self, f0: Features, f1: Features) -> NDArray[np.int64]:
+    def _view_state(self, f: Features) -> tuple[_ViewState, bool]:
+        """The view's pair-independent state, from the cache or computed now; (state, hit)."""
+        state = self.views.get(f)
+        if state is not None:
+            return state, True
+        # The encoder graph takes a pair; its outputs for image 0 depend on image 0 alone,
+        # so a one-point stand-in for image 1 gets this view's projection and encoding.
+        feeds = self._pair_feeds(f, f)
+        feeds["kpts1"], feeds["desc1"] = feeds["kpts1"][:, :1], feeds["desc1"][:, :1]
+        desc, _, enc, _ = self.enc.run(None, feeds)
+        self_done = False
+        if self.split:
+            (desc,) = self.self_block.run(
+                None, {"desc": desc, "enc": enc, "layer": np.array([0], np.int64)}
+            )
+            self_done = True
+        state = _ViewState(desc, enc, self_done)
+        self.views.put(f, state)
+        return state, False
+
+    def prepare_view(self, f: Features) -> bool:
+        """Compute and keep the view's pair-independent state now (True if it was cached).
+
+        ``match`` does this on first use; benchmarks call it to time the per-view part
+        apart from the per-pair part. A no-op (False) in full mode.
+        """
+        if not self.adaptive or len(f) == 0:
+            return False
+        self._check(f, f)
+        return self._view_state(f)[1]
+
+    def _layer(
+        self,
+        d0: NDArray[np.float32],
+        d1: NDArray[np.float32],
+        e0: NDArray[np.float32],
+        e1: NDArray[np.float32],
+        i: int,
+        self_done: tuple[bool, bool],
+    ) -> list[NDArray[Any]]:
+        """Layer ``i`` on the current points: (desc0, desc1, token0, token1, match0, match1)."""
+        layer = np.array([i], np.int64)
+        if not self.split:
+            feeds = {"desc0": d0, "desc1": d1, "enc0": e0, "enc1": e1, "layer": layer}
+            return list(self.layer.run(None, feeds))
+        if not self_done[0]:
+            (d0,) = self.self_block.run(None, {"desc": d0, "enc": e0, "layer": layer})
+        if not self_done[1]:
+            (d1,) = self.self_block.run(None, {"desc": d1, "enc": e1, "layer": layer})
+        return list(self.cross_block.run(None, {"desc0": d0, "desc1": d1, "layer": layer}))
+
+    def _adaptive(self, f0: Features, f1: Features) -> tuple[NDArray[np.int64], MatchStats]:
         m, n = len(f0), len(f1)
-        d0, d1, e0, e1 = self.enc.run(None, self._pair_feeds(f0, f1))
+        s0, hit0 = self._view_state(f0)
+        s1, hit1 = self._view_state(f1)
+        d0, d1, e0, e1 = s0.desc, s1.desc, s0.enc, s1.enc
         ind0 = np.arange(m)
         ind1 = np.arange(n)
         early = self.depth_confidence > 0
@@ -265,49 +513,57 @@ class _OnnxMatcher:
         i = 0
         for i in range(self.n_layers):
             if d0.shape[1] == 0 or d1.shape[1] == 0:
-                return np.zeros((0, 2), np.int64)
-            d0, d1, t0, t1, s0, s1 = self.layer.run(
-                None,
-                {"desc0": d0, "desc1": d1, "enc0": e0, "enc1": e1, "layer": np.array([i])},
-            )
+                return np.zeros((0, 2), np.int64), MatchStats(i, 0, 0, hit0, hit1)
+            # Layer 0's self blocks may come from the view cache; never a pruned view's.
+            done = (s0.self_done, s1.self_done) if i == 0 else (False, False)
+            d0, d1, t0, t1, z0, z1 = self._layer(d0, d1, e0, e1, i, done)
             if i == self.n_layers - 1:
                 break  # no early stop or pruning after the last layer
             thr = self.thresholds[i]
             if early:
+                # Pruned points count as confident (LightGlue divides by the initial m + n).
                 conf = np.concatenate([t0[0], t1[0]])
                 ratio_confident = 1.0 - np.float32((conf < thr).sum()) / np.float32(m + n)
                 if ratio_confident > self.depth_confidence:
                     break
             if prune:
-                keep0 = s0[0] > 1 - self.width_confidence
-                keep1 = s1[0] > 1 - self.width_confidence
+                keep0 = z0[0] > 1 - self.width_confidence
+                keep1 = z1[0] > 1 - self.width_confidence
                 if early:  # low-confidence points are never pruned
                     keep0 |= t0[0] <= thr
                     keep1 |= t1[0] <= thr
-                ind0, d0, e0 = ind0[keep0], d0[:, keep0], e0[:, :, :, keep0]
-                ind1, d1, e1 = ind1[keep1], d1[:, keep1], e1[:, :, :, keep1]
+                if not keep0.all():
+                    ind0, d0, e0 = ind0[keep0], d0[:, keep0], e0[:, :, :, keep0]
+                if not keep1.all():
+                    ind1, d1, e1 = ind1[keep1], d1[:, keep1], e1[:, :, :, keep1]
+        stats = MatchStats(i + 1, int(d0.shape[1]), int(d1.shape[1]), hit0, hit1)
         if d0.shape[1] == 0 or d1.shape[1] == 0:
-            return np.zeros((0, 2), np.int64)
+            return np.zeros((0, 2), np.int64), stats
         m0, ms0 = self.assign.run(
             None,
             {
                 "desc0": np.ascontiguousarray(d0),
                 "desc1": np.ascontiguousarray(d1),
-                "layer": np.array([i]),
+                "layer": np.array([i], np.int64),
             },
         )
         valid = ms0[0] > self.cfg.match_threshold
-        return np.stack([ind0[valid], ind1[m0[0][valid]]], axis=1).astype(np.int64)
+        return np.stack([ind0[valid], ind1[m0[0][valid]]], axis=1).astype(np.int64), stats
+
+    def match_with_stats(self, f0: Features, f1: Features) -> tuple[NDArray[np.int64], MatchStats]:
+        """:meth:`match` and how it went (layers run, points kept, view-cache hits)."""
+        self._check(f0, f1)
+        if len(f0) == 0 or len(f1) == 0:
+            return np.zeros((0, 2), np.int64), MatchStats(0, len(f0), len(f1))
+        return self._adaptive(f0, f1) if self.adaptive else self._full(f0, f1)
 
     def match(self, f0: Features, f1: Features) -> NDArray[np.int64]:
         """Index pairs (M, 2) int64 of mutually matched keypoints with score > threshold.
 
-        Keypoints are normalised by each image's ``image_size`` (width, height).
+        Keypoints are normalised by each image's ``image_size`` (width, height). The same
+        Features objects matched again in other pairs reuse their per-view state.
         """
-        self._check(f0, f1)
-        if len(f0) == 0 or len(f1) == 0:
-            return np.zeros((0, 2), np.int64)
-        return self._adaptive(f0, f1) if self.adaptive else self._full(f0, f1)
+        return self.match_with_stats(f0, f1)[0]
 
 
 class LightGlueMatcher(_OnnxMatcher):
@@ -317,8 +573,8 @@ class LightGlueMatcher(_OnnxMatcher):
     model_set = "aliked"
     descriptor_dim = 128
     n_layers = 9
-    depth_confidence = 0.95
-    width_confidence = 0.99
+    default_depth_confidence = 0.95
+    default_width_confidence = 0.99
 
 
 class LighterGlueMatcher(_OnnxMatcher):
@@ -328,5 +584,5 @@ class LighterGlueMatcher(_OnnxMatcher):
     model_set = "xfeat"
     descriptor_dim = 64
     n_layers = 6
-    depth_confidence = -1.0
-    width_confidence = 0.95
+    default_depth_confidence = -1.0
+    default_width_confidence = 0.95

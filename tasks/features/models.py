@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,36 @@ MODEL_SETS: dict[str, tuple[str, ...]] = {
     ),
 }
 
-_sessions: dict[tuple[str, int], Any] = {}
+# Optional graphs, used when present: the adaptive matcher's layer split into one view's
+# self block and the pair's cross block (a view's first self block is then computed once
+# per view, not once per pair). Caches built before they existed lack them; the matcher
+# falls back to the whole-layer graph there.
+SPLIT_LAYER_MODELS: dict[str, tuple[str, str]] = {
+    "aliked": ("lightglue_aliked_self.onnx", "lightglue_aliked_cross.onnx"),
+    "xfeat": ("lighterglue_self.onnx", "lighterglue_cross.onnx"),
+}
+
+
+@dataclass(frozen=True)
+class OrtSettings:
+    """onnxruntime session settings (one cached session per model file and settings).
+
+    threads: intra-op threads; spin: let idle pool threads busy-wait for work (faster
+    hand-off between the many small ops of a matcher layer, but it burns cores that other
+    workers on the box need); arena: onnxruntime's CPU memory arena; mem_pattern: reuse of
+    a planned allocation pattern (pays off only for repeated identical shapes);
+    denormal_as_zero: flush denormals, which make attention and sigmoid tails many times
+    slower on x86 CPUs.
+    """
+
+    threads: int
+    spin: bool = False
+    arena: bool = True
+    mem_pattern: bool = True
+    denormal_as_zero: bool = True
+
+
+_sessions: dict[tuple[str, OrtSettings], Any] = {}
 _lock = threading.Lock()
 
 
@@ -88,26 +118,39 @@ def model_path(file_name: str, root: Path | None = None) -> Path:
     return path
 
 
-def models_available(name: str, root: Path | None = None) -> bool:
-    """Whether the ONNX files of feature set ``name`` ("aliked", "xfeat") are in the cache.
+def files_available(file_names: tuple[str, ...], root: Path | None = None) -> bool:
+    """Whether the manifest of ``root`` lists every file and each exists with its size.
 
-    Checks that the manifest lists them and that each file exists with the manifest's size
-    (cheap; ``planetcal models verify`` checks the sha256s).
+    Cheap; ``planetcal models verify`` checks the sha256s.
     """
-    if name not in MODEL_SETS:
-        return False
     root = Path(root) if root is not None else models_dir()
     try:
         manifest = read_manifest(root)
     except ModelsNotBuiltError:
         return False
     by_file = {m.get("file"): m for m in manifest["models"].values()}
-    for file_name in MODEL_SETS[name]:
+    for file_name in file_names:
         entry = by_file.get(file_name)
         path = root / file_name
         if entry is None or not path.is_file() or path.stat().st_size != entry.get("bytes"):
             return False
     return True
+
+
+def models_available(name: str, root: Path | None = None) -> bool:
+    """Whether the ONNX files of feature set ``name`` ("aliked", "xfeat") are in the cache.
+
+    Only the required files (:data:`MODEL_SETS`); the optional split-layer graphs
+    (:data:`SPLIT_LAYER_MODELS`) are checked by :func:`split_layers_available`.
+    """
+    if name not in MODEL_SETS:
+        return False
+    return files_available(MODEL_SETS[name], root)
+
+
+def split_layers_available(name: str, root: Path | None = None) -> bool:
+    """Whether the optional self/cross graphs of set ``name`` are built (see export.py)."""
+    return name in SPLIT_LAYER_MODELS and files_available(SPLIT_LAYER_MODELS[name], root)
 
 
 def _sha256(path: Path) -> str:
@@ -148,7 +191,7 @@ def verify_models(root: Path | None = None, load: bool = True) -> list[str]:
             continue
         if load:
             try:
-                sess = _new_session(path, threads=1)
+                sess = _new_session(path, OrtSettings(threads=1))
             except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
                 problems.append(f"{key}: onnxruntime cannot load {path}: {exc}")
                 continue
@@ -176,36 +219,54 @@ def ort_threads() -> int:
     return os.cpu_count() or 1
 
 
-def _new_session(path: Path, threads: int) -> Any:
+def ort_settings() -> OrtSettings:
+    """The run time's settings: threads from ``PLANETCAL_ORT_THREADS``, spinning only with
+    ``PLANETCAL_ORT_SPIN=1`` (idle threads that spin burn cores that other Dask workers, or
+    other users of a shared box, need), the memory arena and denormal flushing on."""
+    return OrtSettings(threads=ort_threads(), spin=os.environ.get(ENV_SPIN, "0") == "1")
+
+
+def _new_session(path: Path, settings: OrtSettings) -> Any:
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
+    opts.intra_op_num_threads = settings.threads
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # Denormals make attention and sigmoid tails many times slower on x86 CPUs.
-    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-    # Idle worker threads spin by default, burning cores that other Dask workers (or
-    # other users of a shared box) need; PLANETCAL_ORT_SPIN=1 turns spinning back on.
-    spin = "1" if os.environ.get(ENV_SPIN, "0") == "1" else "0"
-    opts.add_session_config_entry("session.intra_op.allow_spinning", spin)
+    opts.enable_cpu_mem_arena = settings.arena
+    opts.enable_mem_pattern = settings.mem_pattern
+    if settings.denormal_as_zero:
+        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if settings.spin else "0")
     opts.log_severity_level = 3
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
-def get_session(file_name: str, root: Path | None = None) -> Any:
-    """The process-wide onnxruntime session of one model file (created on first use)."""
+def get_session(
+    file_name: str, root: Path | None = None, settings: OrtSettings | None = None
+) -> Any:
+    """The process-wide onnxruntime session of one model file (created on first use).
+
+    ``settings`` defaults to :func:`ort_settings`; each distinct settings value gets its own
+    session (benchmarks compare them), the run time always asks with the default.
+    """
     path = model_path(file_name, root)
-    threads = ort_threads()
-    key = (str(path.resolve()), threads)
+    settings = settings if settings is not None else ort_settings()
+    key = (str(path.resolve()), settings)
     with _lock:
         sess = _sessions.get(key)
         if sess is None:
-            log.info("loading %s (%d intra-op threads)", path, threads)
-            sess = _new_session(path, threads)
+            log.info("loading %s (%s)", path, settings)
+            sess = _new_session(path, settings)
             _sessions[key] = sess
     return sess
+
+
+def session_count() -> int:
+    """How many sessions this process holds (tests check that they are reused)."""
+    with _lock:
+        return len(_sessions)
 
 
 def clear_sessions() -> None:
