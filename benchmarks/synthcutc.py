@@ -82,9 +82,30 @@ def catalog_positions(world: Path) -> dict[str, tuple[float, float]]:
     return {r["camera_id"]: (float(r["lat"]), float(r["lon"])) for r in t}
 
 
+def existing_site(work: Path, images: list[tuple[Any, Path]]) -> Any | None:
+    """A site model under ``work`` built from exactly these images (any config), or None.
+    For re-localizing in the models of an earlier run after a config or code change that
+    moved the cache key but not the reconstruction."""
+    from tasks.site_model import SiteModel
+
+    want = {r.image_id for r, _ in images}
+    for doc_path in sorted(work.glob("**/site.json")):
+        if any(part.startswith(".") for part in doc_path.relative_to(work).parts):
+            continue  # a model being written
+        try:
+            doc = json.loads(doc_path.read_text())
+        except (OSError, ValueError):
+            continue
+        if {str(i.get("image_id")) for i in doc.get("imagery", [])} == want:
+            log.info("reusing the site model in %s", doc_path.parent)
+            return SiteModel.load(doc_path.parent)
+    return None
+
+
 def run_variant(
-    name: str, world: Path, recon: Any, work: Path, out: Path, max_sites: int | None = None
-) -> dict[str, Any]:
+    name: str, world: Path, recon: Any, work: Path, out: Path, max_sites: int | None = None,
+    reuse_sites: bool = False,
+) -> dict[str, Any]:  # fmt: skip
     """Calibrate every camera of ``world`` (of its first ``max_sites`` sites); returns the
     evaluation summary (+ timings). The evaluation is rewritten after every site, so an
     interrupted run leaves the figures of the sites it finished."""
@@ -112,7 +133,11 @@ def run_variant(
             found = provider.search(lat0, lon0, cfg.search_radius_m)
             chosen = select_imagery(found, lat0, lon0)
             images = [(r, Path(provider.fetch(r, work / "imagery"))) for r in chosen]
-            site, site_dir = build_or_load_site(images, work, recon, origin=None)
+            found_site = existing_site(work, images) if reuse_sites else None
+            if found_site is not None:
+                site = found_site
+            else:
+                site, _ = build_or_load_site(images, work, recon, origin=None)
             site_eval = evaluate_site(site, s)
             off = site_offset_ecef(site, s)
             if off is not None:
@@ -211,6 +236,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
+    ap.add_argument(
+        "--reuse-sites",
+        action="store_true",
+        help="localize in any site model under the variant's work folder built from the "
+        "same images (whatever its config hash), instead of rebuilding on a cache miss",
+    )
     args = ap.parse_args(argv)
     configure(logging.INFO)
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -228,7 +259,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         recon = recon_config(args.recon_preset, v["recon"])
         work = args.out / "work" / name
-        summaries[name] = run_variant(name, world, recon, work, args.out, args.max_sites)
+        summaries[name] = run_variant(
+            name, world, recon, work, args.out, args.max_sites, args.reuse_sites
+        )
     md = markdown_table(summaries) + "".join(
         f"\n`{n}` site models:\n\n" + site_table(s.get("sites", {})) for n, s in summaries.items()
     )
