@@ -234,6 +234,12 @@ def main(argv: list[str] | None = None) -> int:
         "--world", type=Path, default=None, help="use this world for synthcutc variants"
     )
     ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
+    ap.add_argument(
+        "--features",
+        default=None,
+        help="features for every variant that names none (aliked|xfeat|sift); "
+        "default: the reconstruction preset's",
+    )
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
     ap.add_argument(
@@ -257,7 +263,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.world is not None and v["world"] == "synthcutc"
             else world_dir(v["world"], args.cache, args.seed)
         )
-        recon = recon_config(args.recon_preset, v["recon"])
+        changes = dict(v["recon"])
+        if args.features and "features" not in changes:
+            changes["features"] = args.features
+        recon = recon_config(args.recon_preset, changes)
         work = args.out / "work" / name
         summaries[name] = run_variant(
             name, world, recon, work, args.out, args.max_sites, args.reuse_sites
