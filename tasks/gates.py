@@ -8,6 +8,7 @@ problem at once.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -167,10 +168,14 @@ def plausibility_check(
     """For :func:`tasks.localize.localize_frame`: why a candidate camera cannot be the
     answer by :func:`geometry_reasons` (joined), or None."""
 
+    # Distortion is not checked here: a fold-over is the refinement's problem (it refits
+    # with fewer terms), and setting a right pose aside for it let RANSAC find a wrong one.
+    pose_cfg = dataclasses.replace(cfg, require_monotonic_distortion=False)
+
     def check(sol: PoseSolution) -> str | None:
         res = LocalizationResult(ok=True, prior_latlon=prior_latlon)
         fill_result(res, sol, [], LocalizationConfig())
-        why = geometry_reasons(res, site, cfg)
+        why = geometry_reasons(res, site, pose_cfg)
         return "; ".join(why) if why else None
 
     return check

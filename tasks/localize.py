@@ -78,6 +78,7 @@ class LocalizationConfig:
     # the views of one (all views: 165 inliers, fx 0.3 %), the other needed the tilts
     # (278 inliers, fx 0.7 %).
     retry_below_inliers: int = 40
+    retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
     # Cameras tried when one is implausible (see localize_frame's ``plausible``).
@@ -416,7 +417,21 @@ def solve_camera(
         inl = new_inl
     # Final adjustment on the final inlier set.
     free = _free_mask(cfg, min(2, n_rounds - 1), int(inl.sum()))
-    params, cov = _adjust(params, uv[inl], xyz[inl], free, width, height, cfg)
+    start = params.copy()
+    params, cov = _adjust(start, uv[inl], xyz[inl], free, width, height, cfg)
+    for drop in (("k2",), ("k2", "p1", "p2"), ("k1", "k2", "p1", "p2")):
+        # Distortion that folds the frame over is the fit bending to points bunched in one
+        # part of the frame, not a camera: refit with fewer terms (held at zero).
+        if _monotonic(params, width, height):
+            break
+        log.info("distortion folds over (k1=%.3f, k2=%.3f): refitting without %s",
+                 params[_I["k1"]], params[_I["k2"]], "/".join(drop))  # fmt: skip
+        free = free.copy()
+        start = start.copy()
+        for name in drop:
+            free[_I[name]] = False
+            start[_I[name]] = 0.0
+        params, cov = _adjust(start, uv[inl], xyz[inl], free, width, height, cfg)
     err = np.linalg.norm(project_params(params, xyz) - uv, axis=1)
     try:
         intr, R, t = _split(params, width, height)
@@ -431,6 +446,14 @@ def solve_camera(
         covariance=cov,
         free=free,
     )
+
+
+def _monotonic(params: FloatArray, width: int, height: int) -> bool:
+    try:
+        cam, _, _ = _split(params, width, height)
+    except ValueError:
+        return False
+    return bool(cam.is_monotonic_in_frame())
 
 
 def _in_front(params: FloatArray, xyz: FloatArray) -> NDArray[np.bool_]:
@@ -702,7 +725,7 @@ def localize_frame(
     ``cfg.max_hypotheses`` cameras), as a repeated structure can outvote the true one.
 
     When the first attempt finds no plausible camera with ``cfg.retry_below_inliers``
-    inliers, the fallbacks run in turn (every view of a small site, then simulated tilts
+    inliers and an RMS within ``cfg.retry_above_rms_px``, the fallbacks run in turn (every view of a small site, then simulated tilts
     too) and the plausible result with the most inliers is kept.
     """
     t0 = time.perf_counter()
@@ -728,7 +751,7 @@ def localize_frame(
             )
     elif cfg.fallback_tilts and cfg.fallback_tilts != cfg.frame_tilts:
         attempts.append(("tilts", dataclasses.replace(cfg, frame_tilts=cfg.fallback_tilts)))
-    best, best_ok = res, _good(res, plausible is not None)
+    best, best_ok = res, _good(res, plausible is not None, cfg.retry_above_rms_px)
     tried = ["retrieval"]
     for label, acfg in attempts:
         if best_ok and best.num_inliers >= cfg.retry_below_inliers:
@@ -739,7 +762,7 @@ def localize_frame(
         tried.append(label)
         for k, v in alt.timings_s.items():
             best.timings_s[f"{label}: {k}"] = v
-        alt_ok = _good(alt, plausible is not None)
+        alt_ok = _good(alt, plausible is not None, cfg.retry_above_rms_px)
         if (alt_ok, alt.num_inliers) > (best_ok, best.num_inliers):
             alt.timings_s = best.timings_s
             best, best_ok = alt, alt_ok
@@ -747,9 +770,11 @@ def localize_frame(
     return best
 
 
-def _good(res: LocalizationResult, checked: bool) -> bool:
-    """A camera was found (and, where a plausibility check ran, it passed)."""
-    return res.ok and (not checked or res.plausible)
+def _good(res: LocalizationResult, checked: bool, max_rms_px: float) -> bool:
+    """A camera was found, reprojecting its inliers within ``max_rms_px`` (at 1000 px
+    width), and, where a plausibility check ran, it passed."""
+    rms_ok = res.reprojection_error_px <= max_rms_px * max(res.width, 1) / 1000.0
+    return res.ok and rms_ok and (not checked or res.plausible)
 
 
 def _localize_once(
