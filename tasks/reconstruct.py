@@ -671,6 +671,7 @@ def georegister_and_fit_plane(
         extra["road_levels"] = [
             {"height": lv.height, "support": lv.support, "strength": lv.strength} for lv in levels
         ]
+    plane_disagrees = False
     if (plane.ok or road is not None) and is_pano.any() and cfg.use_height_scale:
         # Second scale cue: the capture camera's known height above the road, measured on
         # the road right under the capture track when it has points there (the car drives
@@ -693,6 +694,7 @@ def georegister_and_fit_plane(
                 sig_gps,
             )
             factor = 1.0
+            plane_disagrees = road is None
         pivot = pano_centres.mean(axis=0)
         sim = rescale_about(sim, factor, pivot)
         extra.update(
@@ -720,6 +722,26 @@ def georegister_and_fit_plane(
             # noisy road points (hundredths of a degree against tenths), so the road plane
             # is level, at the road's height under the track.
             plane = _plane_from_track_road(road, pano_centres, plane)
+    if (
+        is_pano.any()
+        and cfg.use_height_scale
+        and road is None
+        and (plane_disagrees or not plane.ok)
+    ):
+        # Neither the track's road nor the fitted plane agrees with the GPS scale (the
+        # fit found car roofs or paving; on synthcutc's s05 it was 0.95 m up): the road is
+        # where the capture camera's nominal height puts it, level. Its error is the GPS
+        # scale's times that height plus the height's own uncertainty -- centimetres,
+        # against the decimetres of a wrong surface.
+        assumed = TrackRoad(cfg.camera_height_m, cfg.camera_height_sigma_m, 0, 0, 0.0)
+        plane = _plane_from_track_road(assumed, pano_centres, plane)
+        extra["plane_source"] = "nominal capture height (no surface agreed with the GPS scale)"
+        log.warning("road plane from the nominal %.2f m capture height: %s",
+                    cfg.camera_height_m, extra["plane_source"])  # fmt: skip
+    elif road is not None:
+        extra["plane_source"] = "road under the capture track"
+    else:
+        extra["plane_source"] = "plane fit"
     rec.transform(_sim3_to_pycolmap(sim))
     extra["centre_error_vs_gps_m"] = {
         g: float(np.linalg.norm(centres[i] - gps[i])) for i, g in enumerate(groups)
