@@ -108,6 +108,12 @@ class LocalizationConfig:
     # Weak Gaussian prior on the principal point around the frame centre, as a fraction of
     # the width (keeps ill-conditioned frames from drifting; negligible with good data).
     principal_point_prior_frac: float | None = 0.25
+    # Weak Gaussian priors where the data can be degenerate: tangential distortion near
+    # zero (real lenses: |p| of a few 1e-3) and square pixels (fy/fx near 1). Measured on
+    # synthcutc (SIFT): two cameras whose inliers bunched in part of the frame were
+    # accepted with p2 = -0.018 and -0.031, cx 110 px off and fx 18 % off; None = off.
+    tangential_prior_sigma: float | None = 0.003
+    aspect_prior_sigma: float | None = 0.01
     max_iterations: int = 200
 
 
@@ -325,6 +331,14 @@ def _adjust(
     def residuals(x: FloatArray) -> FloatArray:
         p = full(x)
         r = (project_params(p, xyz) - uv).ravel()
+        priors: list[float] = []
+        if cfg.tangential_prior_sigma and free[_I["p1"]]:
+            priors += [p[_I["p1"]] / cfg.tangential_prior_sigma,
+                       p[_I["p2"]] / cfg.tangential_prior_sigma]  # fmt: skip
+        if cfg.aspect_prior_sigma and free[_I["fy"]]:
+            priors.append((p[_I["fy"]] / p[_I["fx"]] - 1.0) / cfg.aspect_prior_sigma)
+        if priors:
+            r = np.concatenate([r, priors])
         if prior_sigma and free[_I["cx"]]:
             # Scaled so that one prior residual weighs like one pixel residual at 1 sigma.
             r = np.concatenate(

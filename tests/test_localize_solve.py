@@ -92,11 +92,34 @@ def test_recovers_intrinsics_and_pose_with_noise_and_outliers(seed):
 
 def test_exact_data_gives_exact_camera():
     uv, p, R, t, centre, _, _ = synthetic_scene(3, noise_px=0.0, outlier_frac=0.0)
-    sol = solve_camera(uv, p, 960, 540)
+    # Without the weak priors (tangential distortion, aspect) the solver is exact ...
+    cfg = LocalizationConfig(tangential_prior_sigma=None, aspect_prior_sigma=None)
+    sol = solve_camera(uv, p, 960, 540, cfg)
     got = np.array(sol.intrinsics.colmap_params)
     np.testing.assert_allclose(got, TRUE_CAM.colmap_params, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(-sol.R_cam_from_enu.T @ sol.t_cam_from_enu, centre, atol=1e-5)
     assert sol.rms_px < 1e-3
+    # ... and with them (the default) it moves by a negligible amount on good data.
+    dflt = solve_camera(uv, p, 960, 540)
+    np.testing.assert_allclose(dflt.intrinsics.colmap_params[:4], TRUE_CAM.colmap_params[:4],
+                               rtol=1e-4)  # fmt: skip
+    assert dflt.rms_px < 0.05
+
+
+def test_priors_keep_degenerate_data_from_wild_tangential_distortion():
+    # Points bunched in one corner of the frame: p1, p2, cx and the aspect trade off.
+    uv, p, *_ = synthetic_scene(5, noise_px=0.5, outlier_frac=0.0)
+    corner = (uv[:, 0] < 300) & (uv[:, 1] < 200)
+    assert corner.sum() >= 20
+    free = LocalizationConfig(tangential_prior_sigma=None, aspect_prior_sigma=None,
+                              min_inliers_full_model=10)  # fmt: skip
+    wild = solve_camera(uv[corner], p[corner], 960, 540, free)
+    held = solve_camera(uv[corner], p[corner], 960, 540,
+                        LocalizationConfig(min_inliers_full_model=10))  # fmt: skip
+    tang = lambda s: max(abs(s.intrinsics.p1), abs(s.intrinsics.p2))  # noqa: E731
+    assert tang(held) <= 0.01
+    assert tang(held) <= tang(wild) + 1e-9
+    assert abs(held.intrinsics.fy / held.intrinsics.fx - 1.0) <= 0.03
 
 
 def test_principal_point_needs_its_refinement_step():
