@@ -105,9 +105,10 @@ class LocalizationConfig:
     guided_radii_px: tuple[float, ...] = (40.0, 15.0)
     robust_loss: str = "huber"  # scipy least_squares loss
     loss_scale_px: float = 1.0
-    # Weak Gaussian prior on the principal point around the frame centre, as a fraction of
-    # the width (keeps ill-conditioned frames from drifting; negligible with good data).
-    principal_point_prior_frac: float | None = 0.25
+    # Gaussian prior on the principal point around the frame centre, sigma as a fraction of
+    # the width. Real and synthetic cameras are off-centre by up to ~3 %; at 25 % the Lund
+    # photos' principal points drifted 76-90 px and their rotations 2-8 deg with them.
+    principal_point_prior_frac: float | None = 0.03
     # Weak Gaussian priors where the data can be degenerate: tangential distortion near
     # zero (real lenses: |p| of a few 1e-3) and square pixels (fy/fx near 1). Measured on
     # synthcutc (SIFT): two cameras whose inliers bunched in part of the frame were

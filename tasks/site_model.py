@@ -171,6 +171,7 @@ class SiteModel:
     def __init__(self, site_dir: Path, doc: dict[str, Any]) -> None:
         self.site_dir = Path(site_dir)
         self.doc = doc
+        self._posed: frozenset[str] | None = None
 
     @classmethod
     def load(cls, site_dir: str | os.PathLike[str]) -> SiteModel:
@@ -248,8 +249,21 @@ class SiteModel:
         return load_features(p)
 
     def retrieve(self, features: Features, k: int) -> list[str]:
-        """Names of the ``k`` registered-or-not views most similar to ``features``, best first."""
-        return self.index.query(features.descriptors, k)
+        """Names of the ``k`` registered views most similar to ``features``, best first.
+
+        Unregistered views are skipped: they have no 3D points to lift matches through (on
+        the Lund street 4 of the top 5 for one photo were unregistered)."""
+        posed = self._posed_views()
+        n = len(self.view_names)
+        ranked = self.index.query(features.descriptors, min(n, k + (n - len(posed))))
+        return [v for v in ranked if v in posed][:k]
+
+    def _posed_views(self) -> frozenset[str]:
+        if self._posed is None:
+            self._posed = frozenset(
+                str(img.name) for img in self.reconstruction.images.values() if img.has_pose
+            )
+        return self._posed
 
     def view_intrinsics(self, image_name: str) -> CameraIntrinsics:
         """The view's camera (from the reconstruction when registered, else as cut)."""

@@ -92,8 +92,10 @@ def test_recovers_intrinsics_and_pose_with_noise_and_outliers(seed):
 
 def test_exact_data_gives_exact_camera():
     uv, p, R, t, centre, _, _ = synthetic_scene(3, noise_px=0.0, outlier_frac=0.0)
-    # Without the weak priors (tangential distortion, aspect) the solver is exact ...
-    cfg = LocalizationConfig(tangential_prior_sigma=None, aspect_prior_sigma=None)
+    # Without the priors (principal point, tangential distortion, aspect) it is exact ...
+    cfg = LocalizationConfig(
+        tangential_prior_sigma=None, aspect_prior_sigma=None, principal_point_prior_frac=None
+    )
     sol = solve_camera(uv, p, 960, 540, cfg)
     got = np.array(sol.intrinsics.colmap_params)
     np.testing.assert_allclose(got, TRUE_CAM.colmap_params, rtol=1e-5, atol=1e-6)
