@@ -108,3 +108,48 @@ def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
     md = (out / "site_speed.md").read_text()
     assert "## Seconds per stage" in md and "| **total** |" in md and "COLMAP peer" in md
     assert "## Pair selection" in md and "## Re-run" in md
+
+
+def test_lund_holdout_choice_exif_focal_and_pose_errors(shared_data: Path) -> None:
+    from benchmarks.lund_holdout import (
+        choose_holdouts,
+        exif_focal,
+        model_agreement,
+        rotation_angle_deg,
+    )
+
+    names = [f"{i:02d}.jpg" for i in range(1, 30)]
+    spread = ["03.jpg", "09.jpg", "15.jpg", "21.jpg", "27.jpg"]
+    assert choose_holdouts(names, set(names), 5) == spread
+    # Unregistered photos are passed over; the choice stays in capture order.
+    picked = choose_holdouts(names, set(names) - {"03.jpg", "15.jpg"}, 5)
+    assert len(picked) == 5 and "03.jpg" not in picked and picked == sorted(picked)
+    f = exif_focal(shared_data / "opensfm-lund" / "images" / "01.jpg", 1024, 768)
+    assert f["focal_px"] == pytest.approx(35 / 36 * 1024)
+    assert f["focal_px_diagonal"] == pytest.approx(35 * 1280 / math.hypot(36, 24))
+    R = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()
+    assert rotation_angle_deg(R, np.eye(3)) == pytest.approx(3.0)
+    a = {"x": {"C": np.array([3.0, 4.0, 1.0])}, "y": {"C": np.zeros(3)}}
+    b = {"x": {"C": np.zeros(3)}, "y": {"C": np.zeros(3)}, "z": {"C": np.ones(3)}}
+    agree = model_agreement(a, b)
+    assert agree["photos"] == 2 and agree["max_horizontal_m"] == pytest.approx(5.0)
+
+
+def test_lund_holdout_alignment_is_fixed_by_orientations_on_a_straight_street() -> None:
+    from benchmarks.lund_holdout import align_models, rotation_angle_deg
+
+    rng = np.random.default_rng(1)
+    R_true = Rotation.from_euler("zyx", [4.0, 1.0, -2.0], degrees=True).as_matrix()
+    s_true, t_true = 1.05, np.array([2.0, -1.0, 0.5])
+    ref, hold = {}, {}
+    for i in range(6):  # centres on one line: a centre-only fit is free about it
+        R_cam = Rotation.from_rotvec(rng.normal(size=3) * 0.3).as_matrix()
+        c = np.array([10.0 * i, 0.0, 1.5])
+        hold[str(i)] = {"R": R_cam, "C": c}
+        ref[str(i)] = {"R": R_cam @ R_true.T, "C": s_true * R_true @ c + t_true}
+    fit, info = align_models(hold, ref)
+    assert fit is not None
+    s, R, t = fit
+    assert s == pytest.approx(s_true) and rotation_angle_deg(R, R_true) < 1e-4
+    np.testing.assert_allclose(t, t_true, atol=1e-9)
+    assert info["residual_max_m"] < 1e-9 and info["rotation_residual_max_deg"] < 1e-4
