@@ -25,7 +25,16 @@ EXIT_OK = 0
 EXIT_FAILURE = 1  # the command ran and found problems (bad rows, failed cameras)
 EXIT_USAGE = 2  # bad arguments or input that cannot be read
 
-COMMAND_MODULES: tuple[str, ...] = ("flows.cli_catalog", "flows.cli_catalog_lists", "flows.cli_run", "flows.cli_synth", "flows.cli_calibrate", "flows.cli_providers", "flows.cli_reconstruct", "flows.cli_models")
+COMMAND_MODULES: tuple[str, ...] = (
+    "flows.cli_catalog",
+    "flows.cli_catalog_lists",
+    "flows.cli_run",
+    "flows.cli_synth",
+    "flows.cli_calibrate",
+    "flows.cli_providers",
+    "flows.cli_reconstruct",
+    "flows.cli_models",
+)
 
 
 def _version(value: bool) -> None:
