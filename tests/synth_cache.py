@@ -28,27 +28,31 @@ def source_hash() -> str:
     return h.hexdigest()[:16]
 
 
-def synth_world(preset: str = "tiny", seed: int = 0) -> Path:
-    """The folder of a generated world for ``preset`` and ``seed`` (generated on first use)."""
+def synth_world(preset: str = "tiny", seed: int = 0, photos: int = 0) -> Path:
+    """The folder of a generated world for ``preset`` and ``seed`` (generated on first use),
+    with ``photos`` perspective street photos per site when > 0 (a name of its own, so
+    that the clean-up of one variant's old worlds leaves the others alone)."""
     from tasks.simulate import generate_world, preset_config
 
-    key = f"{preset}-{seed}-{source_hash()}"
+    name = f"{preset}photos{photos}" if photos else preset
+    key = f"{name}-{seed}-{source_hash()}"
     dest = CACHE_DIR / key
     if (dest / "manifest.json").is_file():
         return dest
     CACHE_DIR.mkdir(parents=True, exist_ok=True)
-    with open(CACHE_DIR / f"{preset}-{seed}.lock", "w") as lock:
+    with open(CACHE_DIR / f"{name}-{seed}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if (dest / "manifest.json").is_file():  # another process made it meanwhile
                 return dest
             # Worlds of older simulator versions are dead weight: drop them.
-            for old in CACHE_DIR.glob(f"{preset}-{seed}-*"):
+            for old in CACHE_DIR.glob(f"{name}-{seed}-*"):
                 if old.is_dir() and old != dest:
                     shutil.rmtree(old, ignore_errors=True)
             if dest.exists():  # a folder without a manifest is not a finished world
                 shutil.rmtree(dest)
-            generate_world(preset_config(preset, seed=seed), dest)
+            overrides = {"n_street_photos": photos} if photos else {}
+            generate_world(preset_config(preset, seed=seed, **overrides), dest)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return dest

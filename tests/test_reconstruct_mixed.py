@@ -6,10 +6,8 @@ panoramas' model without spoiling its scale or road plane."""
 from __future__ import annotations
 
 import csv
-import fcntl
 import json
 import logging
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -83,28 +81,10 @@ def cubemap_folder(world: Path, dest: Path) -> Path:
 
 def world_with_photos(n_photos: int, seed: int = 0) -> Path:
     """The ``tiny`` world with ``n_photos`` perspective street photos (EXIF GPS, compass,
-    focal), cached like :func:`tests.synth_cache.synth_world` (its folder and source hash;
-    a name of its own, so that synth_world's clean-up of old worlds leaves it alone)."""
-    from tasks.simulate import generate_world, preset_config
-    from tests.synth_cache import CACHE_DIR, source_hash
+    focal), cached by :func:`tests.synth_cache.synth_world`."""
+    from tests.synth_cache import synth_world
 
-    dest = CACHE_DIR / f"tinyphotos{n_photos}-{seed}-{source_hash()}"
-    if (dest / "manifest.json").is_file():
-        return dest
-    CACHE_DIR.mkdir(parents=True, exist_ok=True)
-    with open(CACHE_DIR / f"tinyphotos{n_photos}-{seed}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if not (dest / "manifest.json").is_file():
-                for old in CACHE_DIR.glob(f"tinyphotos{n_photos}-{seed}-*"):
-                    if old.is_dir() and old != dest:
-                        shutil.rmtree(old, ignore_errors=True)
-                if dest.exists():
-                    shutil.rmtree(dest)
-                generate_world(preset_config("tiny", seed=seed, n_street_photos=n_photos), dest)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-    return dest
+    return synth_world("tiny", seed, photos=n_photos)
 
 
 def site_figures(site_dir: Path, world: Path) -> dict[str, Any]:
