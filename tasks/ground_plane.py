@@ -1,6 +1,6 @@
 """The road plane: RANSAC (open3d) on 3D points about one camera height below the
 panorama centres, normal near up, refined by least squares on the inliers; and the road
-level right under the capture track (:func:`road_height_under_track`), the metric scale cue
+level right under the capture track (:func:`road_levels_under_track`, :func:`road_level`), the metric scale cue
 (the capture camera's known height above the road it drives on).
 
 Everything is in ENU metres; the plane is ``n . p + d = 0`` with ``n`` unit and up.
@@ -207,7 +207,7 @@ def road_levels_under_track(
     it are road surface, kerbs, pavement or noise. A kernel density of their depths below
     the track has a peak per surface; each peak with ``cfg.road_min_support`` points within
     ``cfg.road_window_m`` is a level. Which level is the road is for the caller to decide
-    (:func:`road_height_under_track`: the deepest of the strong ones): asphalt has less
+    (:func:`road_level`: the deepest that agrees with the GPS scale): asphalt has less
     texture than paving, so the road's peak can be the weaker one.
     """
     points = np.asarray(points, float)
@@ -243,20 +243,22 @@ def road_levels_under_track(
     return levels
 
 
-def road_height_under_track(
-    points: FloatArray,
-    centres: FloatArray,
-    segments: list[tuple[int, int]],
-    cfg: GroundPlaneConfig,
-) -> TrackRoad | None:
-    """Height of the capture track above the road (see :func:`road_levels_under_track`):
-    the deepest level whose density is at least ``cfg.road_peak_fraction`` of the
-    strongest (nothing lies below the road; kerbs and pavements lie above it). None when
-    there is no such level."""
-    levels = road_levels_under_track(points, centres, segments, cfg)
-    strong = [lv for lv in levels if lv.strength >= cfg.road_peak_fraction]
-    if not strong:
-        return None
-    road = strong[0]
-    log.info("road under the capture track: %s", road)
-    return road
+def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) -> TrackRoad | None:
+    """Which of the levels under the track (:func:`road_levels_under_track`, deepest first)
+    is the road: the deepest whose implied scale (camera height over the level's height)
+    agrees with the GPS scale (relative sigma ``sig_gps``) within 3 sigma. Asphalt carries
+    less texture than paving, so the road's level can be the weaker peak and the strongest
+    one a pavement or kerb 10-20 cm higher -- about 6 % of scale, far outside the GPS
+    scale's 1-2 %. None when no level agrees (the caller falls back to the plane fit)."""
+    for lv in levels:
+        rel = abs(camera_height_m / lv.height - 1.0)
+        if rel <= 3.0 * float(np.hypot(sig_gps, lv.sigma / lv.height)):
+            log.info("road under the capture track: %s", lv)
+            return lv
+    if levels:
+        log.warning(
+            "no surface level under the capture track agrees with the GPS scale "
+            "(levels %s m, GPS scale sigma %.3f)",
+            [round(lv.height, 3) for lv in levels], sig_gps,
+        )  # fmt: skip
+    return None

@@ -707,13 +707,6 @@ def pooled(parts: list[Features]) -> Features:
     )
 
 
-def extract_frame_features(
-    image: NDArray[np.uint8], fcfg: FeatureConfig, scales: tuple[float, ...] = (1.0,)
-) -> Features:
-    """Features of the frame (H, W, 3) pooled over image scales (see extract_frame_parts)."""
-    return pooled(extract_frame_parts(image, fcfg, scales))
-
-
 def read_frame(frame: Path) -> NDArray[np.uint8]:
     """The frame as (H, W, 3) uint8 RGB; raises ValueError naming the file if unreadable."""
     import cv2

@@ -48,6 +48,7 @@ from tasks.ground_plane import (
     PlaneFit,
     TrackRoad,
     fit_ground_plane,
+    road_level,
     road_levels_under_track,
 )
 from tasks.log import get_logger
@@ -556,28 +557,6 @@ def _sim3_to_pycolmap(sim: Sim3) -> Any:
     return pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t)
 
 
-def _road_level(
-    levels: list[TrackRoad], camera_height_m: float, sig_gps: float
-) -> TrackRoad | None:
-    """Which surface level under the track is the road: the deepest whose implied scale
-    (camera height over the level's height) agrees with the GPS scale within 3 sigma.
-    Asphalt carries less texture than paving, so the road's level can be the weaker peak
-    and the strongest one a pavement or kerb 10-20 cm higher -- about 6 % of scale, far
-    outside the GPS scale's 1-2 %. None when no level agrees (the plane fit decides)."""
-    for lv in levels:  # deepest first
-        rel = abs(camera_height_m / lv.height - 1.0)
-        if rel <= 3.0 * float(np.hypot(sig_gps, lv.sigma / lv.height)):
-            log.info("road under the capture track: %s", lv)
-            return lv
-    if levels:
-        log.warning(
-            "no surface level under the capture track agrees with the GPS scale "
-            "(levels %s m, GPS scale sigma %.3f): the road plane comes from the plane fit",
-            [round(lv.height, 3) for lv in levels], sig_gps,
-        )  # fmt: skip
-    return None
-
-
 def _plane_from_track_road(road: TrackRoad, pano_centres: FloatArray, fit: PlaneFit) -> PlaneFit:
     """The level road plane (ENU up) ``road.height`` below the panorama centres (M, 3)."""
     z_road = float(np.median(pano_centres[:, 2])) - road.height
@@ -666,7 +645,7 @@ def georegister_and_fit_plane(
         if is_pano.any() and cfg.use_height_scale
         else []
     )
-    road = _road_level(levels, cfg.camera_height_m, sig_gps)
+    road = road_level(levels, cfg.camera_height_m, sig_gps)
     if levels:
         extra["road_levels"] = [
             {"height": lv.height, "support": lv.support, "strength": lv.strength} for lv in levels

@@ -17,7 +17,12 @@ from tasks.features import get_extractor, get_matcher, resolve_feature_config
 from tasks.features.base import FeatureConfig
 from tasks.geo import rot_z, world_from_cam_rotation
 from tasks.georegister import GeoRegistrationConfig, Sim3, register_to_enu, rotation_between
-from tasks.ground_plane import GroundPlaneConfig, fit_ground_plane, road_height_under_track
+from tasks.ground_plane import (
+    GroundPlaneConfig,
+    fit_ground_plane,
+    road_level,
+    road_levels_under_track,
+)
 from tasks.masks import MaskConfig, geometric_mask
 from tasks.providers.base import ImageryRecord
 from tasks.reconstruct import PRESETS, reconstruct_site
@@ -170,13 +175,15 @@ def test_road_under_the_track_is_the_lowest_supported_level_not_the_pavement():
     strays = np.c_[rng.uniform(0, 12, 5), rng.uniform(-2, 2, 5), rng.uniform(-0.45, -0.25, 5)]
     far_road = np.c_[rng.uniform(30, 40, 50), rng.uniform(30, 40, 50), np.full(50, -0.5)]
     pts = np.concatenate([road, pav, clutter, strays, far_road])
-    road_fit = road_height_under_track(pts, centres, [(0, 1), (1, 2)], GroundPlaneConfig())
+    road_fit = road_level(
+        road_levels_under_track(pts, centres, [(0, 1), (1, 2)], GroundPlaneConfig()), 2.5, 0.02
+    )
     assert road_fit is not None
     assert road_fit.height == pytest.approx(2.52, abs=0.02)
     assert road_fit.support >= 8
     assert 0.005 < road_fit.sigma < 0.05
     # Nothing under the track: no cue (the caller falls back to the plane fit).
-    assert road_height_under_track(far_road, centres, [(0, 1)], GroundPlaneConfig()) is None
+    assert road_levels_under_track(far_road, centres, [(0, 1)], GroundPlaneConfig()) == []
 
 
 def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
@@ -184,18 +191,17 @@ def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
     # at 2.50-2.52 m, the paving's a strong one at 2.34-2.37 m. The strongest-peak rule
     # took the paving (plane 15 cm high, distances 1.5-2.7 % short).
     from tasks.ground_plane import TrackRoad
-    from tasks.reconstruct import _road_level
 
     road = TrackRoad(2.524, 0.02, 4, 200, 0.01, strength=0.10)
     paving = TrackRoad(2.369, 0.02, 31, 200, 0.01, strength=1.0)
     kerb_top = TrackRoad(2.206, 0.02, 9, 200, 0.01, strength=0.33)
     strays = TrackRoad(2.95, 0.03, 4, 200, 0.02, strength=0.05)  # below the road
-    assert _road_level([road, paving, kerb_top], 2.5, 0.011) is road
+    assert road_level([road, paving, kerb_top], 2.5, 0.011) is road
     # A deeper level that the GPS scale rules out is skipped, not taken for the road.
-    assert _road_level([strays, road, paving], 2.5, 0.011) is road
+    assert road_level([strays, road, paving], 2.5, 0.011) is road
     # No level agrees (the road is not seen): none, the plane fit decides.
-    assert _road_level([paving, kerb_top], 2.5, 0.011) is None
-    assert _road_level([], 2.5, 0.011) is None
+    assert road_level([paving, kerb_top], 2.5, 0.011) is None
+    assert road_level([], 2.5, 0.011) is None
 
 
 # --- masks ----------------------------------------------------------------------------
