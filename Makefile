@@ -38,6 +38,7 @@ typecheck: $(STAMP)
 
 test: $(STAMP) $(MODELS_STAMP)
 	$(BIN)/ruff check flows tasks catalog infra tests benchmarks notebooks
+	$(BIN)/ruff format --check flows tasks catalog infra tests benchmarks notebooks
 	$(BIN)/mypy
 	$(BIN)/python -m pytest
 

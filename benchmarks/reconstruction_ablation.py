@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import tempfile
 import time
@@ -23,14 +24,18 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
 from benchmarks.common import RESULTS_DIR, machine_info, markdown_table, write_json, write_markdown  # noqa: E402
 from tasks.evaluate import evaluate_site  # noqa: E402
 from tasks.features.base import FeatureConfig  # noqa: E402
+from tasks.log import configure, get_logger  # noqa: E402
 from tasks.providers.synthetic import SyntheticProvider  # noqa: E402
 from tasks.reconstruct import PRESETS, reconstruct_site  # noqa: E402
 from tasks.site_model import SiteModel  # noqa: E402
+
+log = get_logger("benchmarks.reconstruction_ablation")
 
 
 def evaluate(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
@@ -38,9 +43,24 @@ def evaluate(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
     return evaluate_site(SiteModel.load(site_dir), gt_site)
 
 
+def _default_world() -> Path:
+    from tasks.simulate import generate_world, preset_config
+
+    dest = REPO / "build" / "bench" / "worlds" / "ablation-tiny12"
+    if not (dest / "manifest.json").is_file():
+        generate_world(preset_config("tiny", n_panoramas=12), dest)
+    return dest
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--world", type=Path, required=True)
+    ap.add_argument(
+        "--world",
+        type=Path,
+        default=None,
+        help="world folder (default: the tiny preset with 12 panoramas, generated once under "
+        "build/bench/worlds/ablation-tiny12)",
+    )
     ap.add_argument("--site", default=None)
     ap.add_argument("--n", default="2,4,8,12")
     ap.add_argument("--preset", default="small")
@@ -50,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         "--keep", type=Path, default=None, help="keep the site models under this folder"
     )
     args = ap.parse_args(argv)
+    configure(logging.INFO)
+    if args.world is None:
+        args.world = _default_world()
     gt = json.loads((args.world / "ground_truth.json").read_text())
     sites = {s["site_id"]: s for s in gt["sites"]}
     site = sites[args.site] if args.site else gt["sites"][0]
@@ -63,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for n in [int(x) for x in args.n.split(",")]:
         if n > len(records):
-            print(f"skipping N={n}: site {site['site_id']} has {len(records)} panoramas")
+            log.warning("skipping N=%d: site %s has %d panoramas", n, site["site_id"], len(records))
             continue
         for rig in (True, False):
             cfg = base.with_(use_rig=rig)
@@ -75,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                 wall = time.perf_counter() - t
                 row = {"n": n, "rig": rig, "wall_s": wall, **evaluate(sdir, site)}
             rows.append(row)
-            print(json.dumps(row))
+            log.info("%s", json.dumps(row))
     doc = {
         "world": str(args.world),
         "site": site["site_id"],
@@ -122,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        print("matplotlib not installed: no plot")
+        log.warning("matplotlib not installed: no plot")
         return 0
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
     for rig, style in ((True, "o-"), (False, "s--")):

@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         "fraction_after": off_kept / max(1, len(kept)),
         "machine": machine_info(),
     }
-    print(json.dumps({k: v for k, v in res.items() if k != "machine"}))
+    sys.stdout.write(json.dumps({k: v for k, v in res.items() if k != "machine"}) + "\n")
     write_json(args.out / "reconstruction_dynamic.json", res)
     return 0
 

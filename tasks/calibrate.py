@@ -483,28 +483,18 @@ def reuse_calibration(
     )
 
 
-def site_cache_key(images: list[tuple[Any, Path]], recon_cfg: Any) -> str:
-    """Content hash of the imagery (ids and file bytes' sha256) and the reconstruction config."""
-    parts: list[str] = [config_hash(recon_cfg) if recon_cfg is not None else "default"]
-    for rec, path in sorted(images, key=lambda x: (x[0].provider, x[0].image_id)):
-        parts.append(f"{rec.provider}:{rec.image_id}")
-        parts.append(hashlib.sha256(Path(path).read_bytes()).hexdigest())
-    return content_hash(*parts)
-
-
 def build_or_load_site(
     images: list[tuple[Any, Path]], work_dir: Path, recon_cfg: Any, origin: EnuFrame | None
 ) -> tuple[Any, Path]:
     """Reconstruct (or reuse) the site model for ``images``; returns (SiteModel, site_dir)."""
-    from tasks.reconstruct import ReconstructionConfig, reconstruct_site
+    from tasks.reconstruct import ReconstructionConfig, reconstruct_site, site_cache_key
     from tasks.site_model import SiteModel
 
     cfg = recon_cfg if recon_cfg is not None else ReconstructionConfig()
-    key = site_cache_key(images, cfg)
-    site_dir = Path(work_dir) / "sites" / key
-    if (site_dir / "site.json").is_file():
-        log.info("reusing site model %s", site_dir)
-        return SiteModel.load(site_dir), site_dir
+    # The directory is named by the same key reconstruct_site checks (imagery bytes,
+    # config, origin, features actually used, code version); it returns a model whose key
+    # matches without rebuilding.
+    site_dir = Path(work_dir) / "sites" / site_cache_key(images, cfg, origin)
     res = reconstruct_site(images, site_dir, cfg, origin=origin)
     sdir = Path(getattr(res, "site_dir", site_dir) or site_dir)
     return SiteModel.load(sdir), sdir

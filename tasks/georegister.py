@@ -40,6 +40,16 @@ class GeoRegistrationConfig:
     per_run_bias: bool = True
     run_bias_sigma_m: float = 1.5
     jitter_sigma_m: float = 0.3
+    # Natural-log likelihood ratio the residuals must give the run-bias model over
+    # independent per-position errors before it is used (4.6: odds of 100 to 1).
+    run_model_evidence: float = 4.6
+    # A model that bent or broke in two still fits the GPS of the part that holds, but
+    # puts the rest tens of metres off: reject it when at least max(gross_min_count,
+    # gross_max_fraction x positions) lie farther than gross_error_m horizontally (phone
+    # GPS is seldom 25 m off; a wild fix or two among many is not a bent model).
+    gross_error_m: float = 25.0
+    gross_max_fraction: float = 0.15
+    gross_min_count: int = 3
 
 
 @dataclass
@@ -140,13 +150,17 @@ def _fit_gls(
     runs: NDArray[np.int64],
     sigma_bias: float,
     sigma_jitter: float,
-) -> tuple[complex, complex, float]:
+) -> tuple[complex, complex, float, float]:
     """Generalised least squares ``z ≈ a w + b`` with GPS errors correlated within a run.
 
     Error covariance: ``sigma_jitter^2 I + sigma_bias^2 S`` (S: 1 where two positions share
     a run), so positions of one run count as one biased group: long within-run baselines
     fix the scale, across-run geometry helps only as much as the biases allow. Returns
-    (a, b, relative standard deviation of |a|).
+    (a, b, relative standard deviation of |a|, Gaussian log-likelihood of the residuals).
+
+    The sigma is scaled by the a-posteriori variance factor when the residuals are larger
+    than the assumed noise (never smaller: a handful of positions would make it
+    over-confident).
     """
     same = (runs[:, None] == runs[None, :]).astype(float)
     C = sigma_jitter**2 * np.eye(len(w)) + sigma_bias**2 * same
@@ -158,7 +172,19 @@ def _fit_gls(
     a, b = complex(theta[0]), complex(theta[1])
     # Per real component variance of a is cov[0, 0] / 2 for complex isotropic noise.
     rel = float(np.sqrt(max(cov[0, 0].real, 0.0) / 2.0) / max(abs(a), 1e-12))
-    return a, b, rel
+    r = z - X @ theta
+    chi2 = float((r.conj() @ Ci @ r).real)
+    dof = 2 * len(w) - 4  # two real components per position; a and b are complex
+    if dof > 0:
+        rel *= float(np.sqrt(max(1.0, chi2 / dof)))
+    # Two real components per position share C: log det counts twice.
+    loglik = -0.5 * chi2 - float(np.linalg.slogdet(C)[1])
+    return a, b, rel, loglik
+
+
+def _independent_sigma(cfg: GeoRegistrationConfig) -> float:
+    """Per-position horizontal GPS sigma (m) when errors are not shared within a run."""
+    return float(np.hypot(cfg.run_bias_sigma_m, cfg.jitter_sigma_m))
 
 
 def register_to_enu(
@@ -215,17 +241,24 @@ def register_to_enu(
     if cfg.per_run_bias and runs is not None and inl.sum() >= 3:
         r_inl = np.asarray(runs)[inl]
         if len(np.unique(r_inl)) >= 2:
-            a, b, rel_sigma = _fit_gls(
+            a_r, b_r, rel_r, ll_run = _fit_gls(
                 w[inl], z[inl], r_inl, cfg.run_bias_sigma_m, cfg.jitter_sigma_m
             )
-            run_model = True
+            # Keep the run-bias model only when the residuals favour it clearly over
+            # independent errors (a likelihood ratio of cfg.run_model_evidence, natural log;
+            # with a handful of positions either fits by chance, and the independent
+            # model's sigma is the safe one): a capture whose panoramas each carry their own GPS error (the hard
+            # preset) claimed a 2.5 % scale sigma for an 11 % error under it, and shut out
+            # the camera-height cue that was right.
+            ll_ind = _fit_gls(
+                w[inl], z[inl], np.arange(int(inl.sum())), 0.0, _independent_sigma(cfg)
+            )[3]
+            if ll_run - ll_ind >= cfg.run_model_evidence:
+                a, b, rel_sigma = a_r, b_r, rel_r
+                run_model = True
     if not run_model and inl.sum() >= 3:
-        _, _, rel_sigma = _fit_gls(
-            w[inl],
-            z[inl],
-            np.arange(int(inl.sum())),
-            0.0,
-            max(cfg.run_bias_sigma_m, cfg.jitter_sigma_m),
+        _, _, rel_sigma, _ = _fit_gls(
+            w[inl], z[inl], np.arange(int(inl.sum())), 0.0, _independent_sigma(cfg)
         )
     scale = abs(a)
     if inl.sum() < max(2, cfg.min_inliers) or scale <= 0:
@@ -269,6 +302,14 @@ def register_to_enu(
         res.reason = (
             f"GPS residual {res.rmse_horizontal_m:.2f} m exceeds {cfg.max_rmse_m} m: the model "
             "does not agree with the imagery's positions"
+        )
+    gross = int((dh > cfg.gross_error_m).sum())
+    if res.ok and gross >= max(cfg.gross_min_count, cfg.gross_max_fraction * n):
+        res.ok = False
+        res.reason = (
+            f"{gross} of {n} registered positions lie more than {cfg.gross_error_m:g} m from "
+            "their GPS: the model is bent or in pieces (too little overlap between images); "
+            "add imagery between them or use learned features"
         )
     log.info("geo-registration: %s", res.summary())
     return res

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import shutil
 import tempfile
 import time
@@ -68,7 +69,8 @@ from tasks.retrieval import PairReport, RetrievalConfig, RetrievalIndex, ViewGeo
 log = get_logger(__name__)
 
 SITE_JSON = "site.json"
-SITE_VERSION = 1
+# 2: file bytes in the cache key; GPS scale sigma from the error model the residuals favour.
+SITE_VERSION = 2
 Status = Literal["ok", "rejected"]
 
 
@@ -734,12 +736,25 @@ def georegister_and_fit_plane(
 # --- the stage ----------------------------------------------------------------------
 
 
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return "missing"
+    return h.hexdigest()
+
+
 def site_cache_key(
     images: list[tuple[ImageryRecord, Path]], cfg: ReconstructionConfig, origin: EnuFrame | None
 ) -> str:
-    """Content hash of the imagery ids (provider, id, capture time) + config + origin +
-    the features actually used (SIFT stands in when learned models are missing) and, for
-    learned ones, the models' manifest digest, so a rebuilt or newly built model misses."""
+    """Content hash of the imagery (provider, id, capture time and the file's bytes) +
+    config + origin + the features actually used (SIFT stands in when learned models are
+    missing) and, for learned ones, the models' manifest digest, so a rebuilt or newly
+    built model misses. ``SITE_VERSION`` moves when the algorithm changes what it builds.
+    An unreadable file hashes as missing; the build then skips it with its reason."""
     from tasks.features import resolve_feature_config
     from tasks.features.models import feature_models_digest
 
@@ -747,7 +762,8 @@ def site_cache_key(
     fv = used if used == "sift" else f"{used}:{feature_models_digest()}"
     ids = sorted(
         f"{r.provider}:{r.image_id}:{r.captured_at.isoformat() if r.captured_at else ''}"
-        for r, _ in images
+        f":{_file_digest(p)}"
+        for r, p in images
     )
     o = "" if origin is None else f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
     return content_hash(f"v{SITE_VERSION}", "\n".join(ids), config_hash(cfg), o, fv)

@@ -153,3 +153,18 @@ def test_lund_holdout_alignment_is_fixed_by_orientations_on_a_straight_street() 
     assert s == pytest.approx(s_true) and rotation_angle_deg(R, R_true) < 1e-4
     np.testing.assert_allclose(t, t_true, atol=1e-9)
     assert info["residual_max_m"] < 1e-9 and info["rotation_residual_max_deg"] < 1e-4
+
+
+def test_make_bench_runs_benchmarks_that_exist():
+    """`make bench` runs benchmarks.run_all; every benchmark it names must be a module
+    with a main()."""
+    import importlib
+
+    from benchmarks import run_all
+
+    names = {n for suite in run_all.SUITES.values() for n, _ in suite}
+    for name in sorted(names):
+        mod = importlib.import_module(f"benchmarks.{name}")
+        assert callable(getattr(mod, "main", None)), name
+    with pytest.raises(SystemExit):
+        run_all.main(["--suite", "quick", "--only", "no-such-benchmark"])

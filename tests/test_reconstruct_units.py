@@ -130,6 +130,35 @@ def test_registration_rejects_an_outlier_and_ignores_altitude_noise():
     np.testing.assert_allclose(res.enu_from_model.R, sim.R, atol=1e-9)
 
 
+@pytest.mark.parametrize("independent", [True, False])
+def test_scale_sigma_covers_the_actual_scale_error(independent):
+    """Two GPS error structures: independent 1.5 m errors per panorama (the hard preset),
+    and a 1.5 m bias shared by each capture run with 0.2 m jitter (the default). The
+    reported scale sigma must cover the actual error: over many draws the error lies
+    within 3 sigma at least 90 % of the time. Under the run-bias covariance alone the
+    independent case was covered 34 % of the time."""
+    sim = _true_sim()
+    cfg = GeoRegistrationConfig()
+    rng = np.random.default_rng(11)
+    z_scores, run_model = [], []
+    for _ in range(200):
+        n = 5 if independent else 8
+        runs = np.array([0, 0, 1, 1, 2]) if independent else np.repeat([0, 1], 4)
+        p_model = np.c_[rng.uniform(-12, 12, (n, 2)), np.zeros(n)]
+        p_enu = sim.apply(p_model)
+        if independent:
+            p_enu[:, :2] += rng.normal(0, 1.5, (n, 2))
+        else:
+            p_enu[:, :2] += rng.normal(0, 1.5, (2, 2))[runs] + rng.normal(0, 0.2, (n, 2))
+        res = register_to_enu(p_model, p_enu, sim.R.T @ [0, 0, 1.0], cfg, runs=runs)
+        assert res.ok
+        z_scores.append((res.enu_from_model.scale / sim.scale - 1.0) / res.scale_rel_sigma)
+        run_model.append(res.per_run_bias)
+    assert np.mean(np.abs(np.asarray(z_scores)) <= 3.0) >= 0.9
+    # The run-bias model is used where it holds (its scale is 10x better there).
+    assert np.mean(run_model) <= 0.1 if independent else np.mean(run_model) >= 0.95
+
+
 def test_registration_fails_cleanly_with_too_few_positions():
     res = register_to_enu(
         np.zeros((1, 3)), np.zeros((1, 3)), np.array([0, 0, 1.0]), GeoRegistrationConfig()
@@ -375,3 +404,38 @@ def test_cli_help_and_bad_usage(tmp_path):
         ],
     )
     assert r.exit_code == 2 and "cannot read imagery folder" in r.output
+
+
+def test_site_cache_key_follows_the_image_bytes(tmp_path):
+    """A provider that republishes a corrected image under the same id must not get the
+    model built from the old one."""
+    from tasks.reconstruct import site_cache_key
+
+    path = tmp_path / "p.jpg"
+    Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(path)
+    images = [_rec("p", path)]
+    key = site_cache_key(images, PRESETS["default"], None)
+    assert site_cache_key(images, PRESETS["default"], None) == key
+    Image.fromarray(np.full((64, 128, 3), 9, np.uint8)).save(path)
+    assert site_cache_key(images, PRESETS["default"], None) != key
+    path.unlink()
+    assert site_cache_key(images, PRESETS["default"], None) != key
+
+
+def test_registration_rejects_a_bent_model_but_not_a_few_wild_fixes():
+    sim = _true_sim()
+    rng = np.random.default_rng(5)
+    p_model = np.c_[np.linspace(-20, 20, 28), rng.uniform(-1, 1, 28), np.zeros(28)]
+    p_enu = sim.apply(p_model)
+    p_enu[:, :2] += rng.normal(0, 3.0, (28, 2))  # phone GPS
+    up = sim.R.T @ [0, 0, 1.0]
+    wild = p_enu.copy()
+    wild[[3, 17], :2] += [[60.0, 0.0], [0.0, -45.0]]  # two wild fixes
+    res = register_to_enu(p_model, wild, up, GeoRegistrationConfig())
+    assert res.ok, res.reason
+    # The last third of the street folded back on itself: its images are placed 30-100 m
+    # from where their GPS says they are, while the first two thirds still agree.
+    bent = p_model.copy()
+    bent[19:, 0] = bent[18, 0] - 1.5 * (bent[19:, 0] - bent[18, 0])
+    res = register_to_enu(bent, p_enu, up, GeoRegistrationConfig())
+    assert not res.ok and "bent or in pieces" in res.reason
