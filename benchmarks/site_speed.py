@@ -359,7 +359,9 @@ def _stage_table(prof_dict: dict[str, Any]) -> dict[str, dict[str, float]]:
 
 def recon_config(recon_preset: str, feature: str, tuning: dict[str, Any] | None = None) -> Any:
     """D's reconstruction preset with ``feature`` and optional smaller cuts/keypoints
-    (``views``, ``view_px``, ``max_keypoints``: for smoke runs; None keeps the preset's)."""
+    (``views``, ``view_px``, ``max_keypoints``: for smoke runs) or pair budgets (``top_k``
+    retrieval neighbours, ``gps_pairs`` frustum neighbours per view); None keeps the
+    preset's."""
     from tasks.reconstruct import PRESETS
 
     base = PRESETS[recon_preset]
@@ -372,7 +374,12 @@ def recon_config(recon_preset: str, feature: str, tuning: dict[str, Any] | None 
         cut = dataclasses.replace(cut, num_views=int(t["views"]))
     if "view_px" in t:
         cut = dataclasses.replace(cut, width=int(t["view_px"]), height=int(t["view_px"]))
-    return base.with_(features=fc, cut=cut)
+    retrieval = base.retrieval
+    if "top_k" in t:
+        retrieval = dataclasses.replace(retrieval, top_k=int(t["top_k"]))
+    if "gps_pairs" in t:
+        retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(t["gps_pairs"]))
+    return base.with_(features=fc, cut=cut, retrieval=retrieval)
 
 
 def run_ours(
@@ -894,7 +901,13 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
     gt_site = site_of(world, args.site)
     sid = gt_site["site_id"]
     cams = site_cameras(world, sid)
-    tuning = {"views": args.views, "view_px": args.view_px, "max_keypoints": args.max_keypoints}
+    tuning = {
+        "views": args.views,
+        "view_px": args.view_px,
+        "max_keypoints": args.max_keypoints,
+        "top_k": args.top_k,
+        "gps_pairs": args.gps_pairs,
+    }
     npano = args.max_panoramas
     features = [f.strip() for f in args.features.split(",") if f.strip()]
     doc: dict[str, Any] = {
@@ -1020,6 +1033,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--views", type=int, default=None, help="views per panorama (ours)")
     ap.add_argument("--view-px", type=int, default=None, help="view size in pixels (ours)")
     ap.add_argument("--max-keypoints", type=int, default=None, help="keypoints per view (ours)")
+    ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
+    ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
     ap.add_argument("--peer-yaws", type=int, default=12, help="peer's yaw views per panorama")
     ap.add_argument("--deadline", default=None, help="UTC HH:MM: start no part after it")
     ap.add_argument("--no-peer", action="store_true")
