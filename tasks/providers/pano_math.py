@@ -26,25 +26,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tasks.geo import equirect_from_ray, ray_from_equirect
+from tasks.panorama import CUBE_FACES, pano_from_cube_face
 
 Image = NDArray[np.uint8]
 
-FACES: tuple[str, ...] = ("front", "right", "back", "left", "up", "down")
-# (looks along d, image right r, image down u) per face, in the panorama frame.
-_FACE_AXES: dict[str, tuple[tuple[float, float, float], ...]] = {
-    "front": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
-    "right": ((1, 0, 0), (0, 0, -1), (0, 1, 0)),
-    "back": ((0, 0, -1), (-1, 0, 0), (0, 1, 0)),
-    "left": ((-1, 0, 0), (0, 0, 1), (0, 1, 0)),
-    "up": ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
-    "down": ((0, 1, 0), (1, 0, 0), (0, 0, -1)),
-}
+# One definition of the faces' orientation for the adapters and for cutting views.
+FACES: tuple[str, ...] = CUBE_FACES
 
 
 def face_axes(face: str) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """(d, r, u) unit vectors (3,) of a cube face in the panorama frame."""
-    d, r, u = _FACE_AXES[face]
-    return np.array(d, float), np.array(r, float), np.array(u, float)
+    """(d, r, u) unit vectors (3,) of a cube face in the panorama frame: where it looks, its
+    image right and its image down (the columns of :func:`tasks.panorama.pano_from_cube_face`)."""
+    R = pano_from_cube_face(face)
+    return R[:, 2].copy(), R[:, 0].copy(), R[:, 1].copy()
 
 
 def ray_from_cube_face(face: str, uv: NDArray[np.float64], size: int) -> NDArray[np.float64]:
