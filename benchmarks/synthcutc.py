@@ -71,8 +71,17 @@ def recon_config(base_preset: str, changes: dict[str, Any]) -> Any:
     cfg = PRESETS[base_preset]
     if "features" in changes:
         cfg = cfg.with_(features=dataclasses.replace(cfg.features, name=changes["features"]))
-    rest = {k: v for k, v in changes.items() if k != "features"}
-    return cfg.with_(**rest) if rest else cfg
+    if changes.get("max_keypoints"):
+        kp = int(changes["max_keypoints"])
+        cfg = cfg.with_(features=dataclasses.replace(cfg.features, max_keypoints=kp))
+    retrieval = cfg.retrieval
+    if changes.get("top_k"):
+        retrieval = dataclasses.replace(retrieval, top_k=int(changes["top_k"]))
+    if changes.get("gps_pairs"):
+        retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(changes["gps_pairs"]))
+    tuned = ("features", "max_keypoints", "top_k", "gps_pairs")
+    rest = {k: v for k, v in changes.items() if k not in tuned}
+    return cfg.with_(retrieval=retrieval, **rest)
 
 
 def catalog_positions(world: Path) -> dict[str, tuple[float, float]]:
@@ -240,6 +249,9 @@ def main(argv: list[str] | None = None) -> int:
         help="features for every variant that names none (aliked|xfeat|sift); "
         "default: the reconstruction preset's",
     )
+    ap.add_argument("--max-keypoints", type=int, default=None, help="per view (site model)")
+    ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
+    ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
     ap.add_argument(
@@ -266,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
         changes = dict(v["recon"])
         if args.features and "features" not in changes:
             changes["features"] = args.features
+        for key in ("max_keypoints", "top_k", "gps_pairs"):
+            if getattr(args, key) is not None:
+                changes[key] = getattr(args, key)
         recon = recon_config(args.recon_preset, changes)
         work = args.out / "work" / name
         summaries[name] = run_variant(
