@@ -113,7 +113,7 @@ def existing_site(work: Path, images: list[tuple[Any, Path]]) -> Any | None:
 
 def run_variant(
     name: str, world: Path, recon: Any, work: Path, out: Path, max_sites: int | None = None,
-    reuse_sites: bool = False,
+    reuse_sites: bool = False, cameras: set[str] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Calibrate every camera of ``world`` (of its first ``max_sites`` sites); returns the
     evaluation summary (+ timings). The evaluation is rewritten after every site, so an
@@ -129,6 +129,9 @@ def run_variant(
     site_info: dict[str, Any] = {}
     t0 = time.perf_counter()
     sites = gt["sites"][:max_sites] if max_sites else gt["sites"]
+    if cameras:
+        gt = dict(gt, cameras=[c for c in gt["cameras"] if c["camera_id"] in cameras])
+        sites = [s for s in sites if any(c["site_id"] == s["site_id"] for c in gt["cameras"])]
     done_ids = {s["site_id"] for s in sites}
     gt_used = dict(gt, cameras=[c for c in gt["cameras"] if c["site_id"] in done_ids])
     summary: dict[str, Any] = {}
@@ -252,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-keypoints", type=int, default=None, help="per view (site model)")
     ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
+    ap.add_argument("--cameras", default="", help="comma list of camera ids (default: all)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
     ap.add_argument(
@@ -284,8 +288,9 @@ def main(argv: list[str] | None = None) -> int:
         recon = recon_config(args.recon_preset, changes)
         work = args.out / "work" / name
         summaries[name] = run_variant(
-            name, world, recon, work, args.out, args.max_sites, args.reuse_sites
-        )
+            name, world, recon, work, args.out, args.max_sites, args.reuse_sites,
+            {c.strip() for c in args.cameras.split(",") if c.strip()} or None,
+        )  # fmt: skip
     md = markdown_table(summaries) + "".join(
         f"\n`{n}` site models:\n\n" + site_table(s.get("sites", {})) for n, s in summaries.items()
     )

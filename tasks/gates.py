@@ -42,6 +42,8 @@ class GateConfig:
     search_radius_m: float = 40.0
     max_position_sigma_m: float = 2.0
     max_focal_sigma_frac: float = 0.05  # sigma(f) / f
+    # Principal point within this fraction of the width / height of the frame centre.
+    max_principal_offset_frac: float = 0.10
 
 
 def site_plane(site: Any) -> tuple[np.ndarray, float] | None:
@@ -133,7 +135,7 @@ def apply_gates(
 
 def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> list[str]:
     """The gates on what the camera is, not on how well it was measured: field of view,
-    distortion that keeps the frame monotonic, height above the road, distance from the
+    principal point near the centre, distortion that keeps the frame monotonic, height above the road, distance from the
     catalog location. One reason per failed gate."""
     reasons: list[str] = []
     cam = result.intrinsics
@@ -143,6 +145,14 @@ def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> 
             reasons.append(
                 f"focal: horizontal FoV {fov:.1f} deg outside "
                 f"[{cfg.min_hfov_deg}, {cfg.max_hfov_deg}] (fx={cam.fx:.1f} px)"
+            )
+        off = max(
+            abs(cam.cx - cam.width / 2.0) / cam.width, abs(cam.cy - cam.height / 2.0) / cam.height
+        )
+        if off > cfg.max_principal_offset_frac:
+            reasons.append(
+                f"principal_point: ({cam.cx:.0f}, {cam.cy:.0f}) px is {100 * off:.1f} % of the "
+                f"frame from its centre > {100 * cfg.max_principal_offset_frac:.0f} %"
             )
         if cfg.require_monotonic_distortion and not cam.is_monotonic_in_frame():
             reasons.append(

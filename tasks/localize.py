@@ -115,6 +115,13 @@ class LocalizationConfig:
     # accepted with p2 = -0.018 and -0.031, cx 110 px off and fx 18 % off; None = off.
     tangential_prior_sigma: float | None = 0.003
     aspect_prior_sigma: float | None = 0.01
+    # A principal point this far from the centre (fraction of the width / height) or
+    # tangential terms this large are the fit bending to a wrong or one-sided inlier set,
+    # not a lens: refit with the principal point centred and p1 = p2 = 0. On synthcutc
+    # (SIFT) one camera was accepted with cx 215 px (17 %) off, p1 = -0.011, k2 = 0.90
+    # and a 10 deg tilt error.
+    max_principal_offset_frac: float = 0.10
+    max_tangential: float = 0.008
     max_iterations: int = 200
 
 
@@ -413,6 +420,7 @@ def solve_camera(
         raise LocalizationError(
             f"RANSAC kept only {int(inl.sum())} inliers (need {cfg.min_correspondences})"
         )
+    inl0 = inl.copy()
     params = _params_from(cam, R, t)
     cov = np.zeros((14, 14))
     free = _free_mask(cfg, 0)
@@ -447,6 +455,16 @@ def solve_camera(
             free[_I[name]] = False
             start[_I[name]] = 0.0
         params, cov = _adjust(start, uv[inl], xyz[inl], free, width, height, cfg)
+    if free[_I["cx"]] and not _lens_plausible(params, width, height, cfg):
+        log.info("principal point (%.0f, %.0f) px or tangential (%.4f, %.4f) implausible: "
+                 "refining again from the first camera with the principal point centred "
+                 "and p1 = p2 = 0", params[_I["cx"]], params[_I["cy"]], params[_I["p1"]],
+                 params[_I["p2"]])  # fmt: skip
+        # From the first camera, through the staged rounds again: started from the bent
+        # solution, the fit with the principal point held stayed in its basin (19 px RMS).
+        first = PoseSolution(cam, R, t, inl0, float("nan"), np.zeros((14, 14)), free)
+        centred = dataclasses.replace(cfg, refine_principal_point=False, refine_tangential=False)
+        return solve_camera(uv, xyz, width, height, centred, init=first)
     err = np.linalg.norm(project_params(params, xyz) - uv, axis=1)
     try:
         intr, R, t = _split(params, width, height)
@@ -460,6 +478,15 @@ def solve_camera(
         rms_px=float(np.sqrt(np.mean(err[inl] ** 2))),
         covariance=cov,
         free=free,
+    )
+
+
+def _lens_plausible(params: FloatArray, width: int, height: int, cfg: LocalizationConfig) -> bool:
+    off_x = abs(params[_I["cx"]] - width / 2.0) / width
+    off_y = abs(params[_I["cy"]] - height / 2.0) / height
+    tangential = max(abs(params[_I["p1"]]), abs(params[_I["p2"]]))
+    return bool(
+        max(off_x, off_y) <= cfg.max_principal_offset_frac and tangential <= cfg.max_tangential
     )
 
 

@@ -78,6 +78,16 @@ def test_distortion_that_folds_over_inside_the_frame():
     ]
 
 
+def test_principal_point_far_from_the_centre():
+    cam = CameraIntrinsics(1000, 600, 700.0, 700.0, 500.0, 380.0)  # cy 13 % off
+    status, reasons = apply_gates(good_result(intrinsics=cam), PlaneSite())
+    assert status == "rejected" and reasons == [
+        "principal_point: (500, 380) px is 13.3 % of the frame from its centre > 10 %"
+    ]
+    near = CameraIntrinsics(1000, 600, 700.0, 700.0, 560.0, 330.0)  # 6 % and 5 % off
+    assert apply_gates(good_result(intrinsics=near), PlaneSite()) == ("accepted", [])
+
+
 def test_camera_below_the_road_plane():
     status, reasons = apply_gates(good_result(), PlaneSite(plane=(np.array([0, 0, 1.0]), -8.0)))
     assert status == "rejected" and reasons[0].startswith("height_above_road: -2.00 m")

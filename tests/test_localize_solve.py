@@ -8,6 +8,7 @@ import pytest
 from tasks.camera import CameraIntrinsics
 from tasks.geo import world_from_cam_rotation
 from tasks.localize import (
+    PARAM_NAMES,
     LocalizationConfig,
     LocalizationError,
     position_covariance,
@@ -152,3 +153,19 @@ def test_too_few_or_random_correspondences_raise():
     xyz = rng.uniform(-20, 20, (300, 3)) + [0, 40, 0]
     with pytest.raises(LocalizationError):
         solve_camera(uv, xyz, 960, 540)
+
+
+def test_an_implausible_lens_is_refit_with_the_principal_point_centred():
+    """A principal point beyond the bound (here 0.5 % of the frame, so the truth's 1-1.5 %
+    offset trips it) is the fit bending, not a lens: the refinement runs again from the
+    first camera with the principal point centred and p1 = p2 = 0."""
+    uv, p, *_ = synthetic_scene(4, outlier_frac=0.1)
+    sol = solve_camera(uv, p, 960, 540, LocalizationConfig(max_principal_offset_frac=0.005))
+    cam = sol.intrinsics
+    assert (cam.cx, cam.cy, cam.p1, cam.p2) == (480.0, 270.0, 0.0, 0.0)
+    assert not sol.free[[PARAM_NAMES.index("cx"), PARAM_NAMES.index("cy")]].any()
+    assert sol.rms_px < 1.5
+    assert abs(cam.fx - TRUE_CAM.fx) / TRUE_CAM.fx < 0.02
+    # The default bound keeps the true, slightly off-centre principal point.
+    full = solve_camera(uv, p, 960, 540)
+    assert abs(full.intrinsics.cx - TRUE_CAM.cx) < 2.0
