@@ -32,7 +32,10 @@ class GateConfig:
     min_inliers: int = 40
     min_inlier_ratio: float = 0.10
     max_reprojection_error_px: float = 2.5  # RMS over inliers
-    min_matched_views: int = 2
+    # Views with >= 8 inliers each. On synthcutc (SIFT: with and without the rig, and with
+    # a third fewer pairs) every wrong camera that reached 37-53 inliers drew them from at
+    # most 2 views (one accepted with a rotation 8 deg off); every right one from 4 or more.
+    min_matched_views: int = 3
     min_hfov_deg: float = 20.0
     max_hfov_deg: float = 150.0
     require_monotonic_distortion: bool = True

@@ -48,7 +48,7 @@ def test_good_result_accepted():
         ({"num_inliers": 12}, "inliers: 12 < 40"),
         ({"inlier_ratio": 0.05}, "inlier_ratio: "),
         ({"reprojection_error_px": 4.0}, "reprojection_error: "),
-        ({"matched_views": 1}, "matched_views: 1 < 2"),
+        ({"matched_views": 2}, "matched_views: 2 < 3"),
         ({"num_keypoints": 30}, "keypoints: 30 < 100"),
         ({"focal_sigma_px": 70.0}, "focal_sigma: "),
         ({"position_sigma_m": 5.0}, "position_sigma: "),
@@ -118,5 +118,5 @@ def test_site_model_status_and_failed_localization():
     assert reasons == [
         "inliers: 0 < 40",
         "localization: only 3 2D-3D correspondences (need 12)",
-        "matched_views: 0 < 2",
+        "matched_views: 0 < 3",
     ]
