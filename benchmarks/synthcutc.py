@@ -79,7 +79,9 @@ def recon_config(base_preset: str, changes: dict[str, Any]) -> Any:
         retrieval = dataclasses.replace(retrieval, top_k=int(changes["top_k"]))
     if changes.get("gps_pairs"):
         retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(changes["gps_pairs"]))
-    tuned = ("features", "max_keypoints", "top_k", "gps_pairs")
+    if changes.get("view_pitch") is not None:
+        cfg = cfg.with_(cut=dataclasses.replace(cfg.cut, pitch_deg=float(changes["view_pitch"])))
+    tuned = ("features", "max_keypoints", "top_k", "gps_pairs", "view_pitch")
     rest = {k: v for k, v in changes.items() if k not in tuned}
     return cfg.with_(retrieval=retrieval, **rest)
 
@@ -255,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-keypoints", type=int, default=None, help="per view (site model)")
     ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
+    ap.add_argument(
+        "--view-pitch", type=float, default=None, help="pitch of the cut views, degrees up +"
+    )
     ap.add_argument("--cameras", default="", help="comma list of camera ids (default: all)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
@@ -282,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         changes = dict(v["recon"])
         if args.features and "features" not in changes:
             changes["features"] = args.features
-        for key in ("max_keypoints", "top_k", "gps_pairs"):
+        for key in ("max_keypoints", "top_k", "gps_pairs", "view_pitch"):
             if getattr(args, key) is not None:
                 changes[key] = getattr(args, key)
         recon = recon_config(args.recon_preset, changes)
