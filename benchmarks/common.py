@@ -121,3 +121,34 @@ def load_note(
         f"1-min load average {before[0]:.1f} before and {after[0]:.1f} after the run on "
         f"{cpus} cores (above {cpus} means other work was competing for the CPU)"
     )
+
+
+def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -> Any:
+    """``tasks.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
+    that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
+    (per view), ``views`` (per panorama), ``view_px`` (square view size), ``view_pitch``
+    (degrees, up +), ``top_k`` (retrieval neighbours per view), ``gps_pairs`` (frustum
+    neighbours per view); any other key is a ReconstructionConfig field (e.g. use_rig)."""
+    import dataclasses
+
+    from tasks.reconstruct import PRESETS
+
+    cfg = PRESETS[base_preset]
+    t = {k: v for k, v in (tuning or {}).items() if v is not None}
+    fc, cut, retrieval = cfg.features, cfg.cut, cfg.retrieval
+    if "features" in t:
+        fc = dataclasses.replace(fc, name=t.pop("features"))
+    if "max_keypoints" in t:
+        fc = dataclasses.replace(fc, max_keypoints=int(t.pop("max_keypoints")))
+    if "views" in t:
+        cut = dataclasses.replace(cut, num_views=int(t.pop("views")))
+    if "view_px" in t:
+        px = int(t.pop("view_px"))
+        cut = dataclasses.replace(cut, width=px, height=px)
+    if "view_pitch" in t:
+        cut = dataclasses.replace(cut, pitch_deg=float(t.pop("view_pitch")))
+    if "top_k" in t:
+        retrieval = dataclasses.replace(retrieval, top_k=int(t.pop("top_k")))
+    if "gps_pairs" in t:
+        retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(t.pop("gps_pairs")))
+    return cfg.with_(features=fc, cut=cut, retrieval=retrieval, **t)

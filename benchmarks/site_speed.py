@@ -359,27 +359,11 @@ def _stage_table(prof_dict: dict[str, Any]) -> dict[str, dict[str, float]]:
 
 def recon_config(recon_preset: str, feature: str, tuning: dict[str, Any] | None = None) -> Any:
     """D's reconstruction preset with ``feature`` and optional smaller cuts/keypoints
-    (``views``, ``view_px``, ``max_keypoints``: for smoke runs) or pair budgets (``top_k``
-    retrieval neighbours, ``gps_pairs`` frustum neighbours per view); None keeps the
-    preset's."""
-    from tasks.reconstruct import PRESETS
+    (``views``, ``view_px``, ``max_keypoints``: for smoke runs) or pair budgets (``top_k``,
+    ``gps_pairs``); see :func:`benchmarks.common.tuned_recon_config`."""
+    from benchmarks.common import tuned_recon_config
 
-    base = PRESETS[recon_preset]
-    t = {k: v for k, v in (tuning or {}).items() if v is not None}
-    fc = dataclasses.replace(base.features, name=feature)  # type: ignore[arg-type]
-    if "max_keypoints" in t:
-        fc = dataclasses.replace(fc, max_keypoints=int(t["max_keypoints"]))
-    cut = base.cut
-    if "views" in t:
-        cut = dataclasses.replace(cut, num_views=int(t["views"]))
-    if "view_px" in t:
-        cut = dataclasses.replace(cut, width=int(t["view_px"]), height=int(t["view_px"]))
-    retrieval = base.retrieval
-    if "top_k" in t:
-        retrieval = dataclasses.replace(retrieval, top_k=int(t["top_k"]))
-    if "gps_pairs" in t:
-        retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(t["gps_pairs"]))
-    return base.with_(features=fc, cut=cut, retrieval=retrieval)
+    return tuned_recon_config(recon_preset, {**(tuning or {}), "features": feature})
 
 
 def run_ours(

@@ -64,26 +64,10 @@ def world_dir(preset: str, cache: Path, seed: int | None) -> Path:
 
 
 def recon_config(base_preset: str, changes: dict[str, Any]) -> Any:
-    import dataclasses
+    """The variant's reconstruction config (see :func:`benchmarks.common.tuned_recon_config`)."""
+    from benchmarks.common import tuned_recon_config
 
-    from tasks.reconstruct import PRESETS
-
-    cfg = PRESETS[base_preset]
-    if "features" in changes:
-        cfg = cfg.with_(features=dataclasses.replace(cfg.features, name=changes["features"]))
-    if changes.get("max_keypoints"):
-        kp = int(changes["max_keypoints"])
-        cfg = cfg.with_(features=dataclasses.replace(cfg.features, max_keypoints=kp))
-    retrieval = cfg.retrieval
-    if changes.get("top_k"):
-        retrieval = dataclasses.replace(retrieval, top_k=int(changes["top_k"]))
-    if changes.get("gps_pairs"):
-        retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(changes["gps_pairs"]))
-    if changes.get("view_pitch") is not None:
-        cfg = cfg.with_(cut=dataclasses.replace(cfg.cut, pitch_deg=float(changes["view_pitch"])))
-    tuned = ("features", "max_keypoints", "top_k", "gps_pairs", "view_pitch")
-    rest = {k: v for k, v in changes.items() if k not in tuned}
-    return cfg.with_(retrieval=retrieval, **rest)
+    return tuned_recon_config(base_preset, changes)
 
 
 def catalog_positions(world: Path) -> dict[str, tuple[float, float]]:
