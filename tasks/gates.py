@@ -138,8 +138,8 @@ def apply_gates(
 
 def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> list[str]:
     """The gates on what the camera is, not on how well it was measured: field of view,
-    principal point near the centre, distortion that keeps the frame monotonic, height above the road, distance from the
-    catalog location. One reason per failed gate."""
+    principal point near the centre, distortion that keeps the frame monotonic, height
+    above the road, distance from the catalog location. One reason per failed gate."""
     reasons: list[str] = []
     cam = result.intrinsics
     if cam is not None:

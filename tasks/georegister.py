@@ -247,9 +247,9 @@ def register_to_enu(
             # Keep the run-bias model only when the residuals favour it clearly over
             # independent errors (a likelihood ratio of cfg.run_model_evidence, natural log;
             # with a handful of positions either fits by chance, and the independent
-            # model's sigma is the safe one): a capture whose panoramas each carry their own GPS error (the hard
-            # preset) claimed a 2.5 % scale sigma for an 11 % error under it, and shut out
-            # the camera-height cue that was right.
+            # model's sigma is the safe one): a capture whose panoramas each carry their own
+            # GPS error (the hard preset) claimed a 2.5 % scale sigma for an 11 % error under
+            # it, and shut out the camera-height cue that was right.
             ll_ind = _fit_gls(
                 w[inl], z[inl], np.arange(int(inl.sum())), 0.0, _independent_sigma(cfg)
             )[3]

@@ -760,8 +760,9 @@ def localize_frame(
     ``cfg.max_hypotheses`` cameras), as a repeated structure can outvote the true one.
 
     When the first attempt finds no plausible camera with ``cfg.retry_below_inliers``
-    inliers and an RMS within ``cfg.retry_above_rms_px``, the fallbacks run in turn (every view of a small site, then simulated tilts
-    too) and the plausible result with the most inliers is kept.
+    inliers and an RMS within ``cfg.retry_above_rms_px``, the fallbacks run in turn (every
+    view of a small site, then simulated tilts too) and the plausible result with the most
+    inliers is kept.
     """
     t0 = time.perf_counter()
     try:

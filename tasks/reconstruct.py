@@ -20,6 +20,7 @@ import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
@@ -737,6 +738,18 @@ def georegister_and_fit_plane(
 
 
 def _file_digest(path: Path) -> str:
+    """sha256 of a file's bytes, "missing" when it cannot be read. The key is computed by
+    the caller and again by :func:`reconstruct_site`, for every camera of a site: the
+    digest is remembered per (path, size, mtime) so each image is read once."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return "missing"
+    return _digest_of(str(path), st.st_size, st.st_mtime_ns)
+
+
+@lru_cache(maxsize=4096)
+def _digest_of(path: str, size: int, mtime_ns: int) -> str:
     h = hashlib.sha256()
     try:
         with open(path, "rb") as f:
