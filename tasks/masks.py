@@ -100,9 +100,12 @@ class ConsistencyReport:
     removed_single_image: int
     removed_single_date: int
     removed_xyz: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    # The removed points seen from two or more panoramas, all of one capture date (a
+    # subset of removed_xyz), in the model frame.
+    single_date_xyz: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k != "removed_xyz"}
+        return {k: v for k, v in self.__dict__.items() if not k.endswith("_xyz")}
 
 
 def filter_inconsistent_points(
@@ -135,7 +138,12 @@ def filter_inconsistent_points(
     for pid in drop_img + drop_date:
         reconstruction.delete_point3D(pid)
     rep = ConsistencyReport(
-        before, reconstruction.num_points3D(), len(drop_img), len(drop_date), removed
+        before,
+        reconstruction.num_points3D(),
+        len(drop_img),
+        len(drop_date),
+        removed,
+        removed[len(drop_img) :],
     )
     log.info("consistency filter: %s", rep.to_dict())
     return rep

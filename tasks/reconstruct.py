@@ -71,7 +71,7 @@ log = get_logger(__name__)
 
 SITE_JSON = "site.json"
 # 2: file bytes in the cache key; GPS scale sigma from the error model the residuals favour.
-SITE_VERSION = 2
+SITE_VERSION = 3
 Status = Literal["ok", "rejected"]
 
 
@@ -583,11 +583,18 @@ def georegister_and_fit_plane(
     group_of: dict[str, str],
     frame: EnuFrame,
     cfg: ReconstructionConfig,
+    single_run_model: FloatArray | None = None,
 ) -> tuple[RegistrationResult, PlaneFit, dict[str, Any]]:
     """Register ``rec`` to ENU in place (transform applied), then fit the road plane and use
     the capture height as a second scale cue (panorama sites): measured on the road under
     the capture track when it has points there; the road plane is then level (the levelled
-    panoramas' up) at that road height, else the RANSAC plane."""
+    panoramas' up) at that road height, else the RANSAC plane.
+
+    ``single_run_model`` (K, 3), model frame: points the consistency filter removed because
+    one capture run alone saw them. They count for the road level under the track only:
+    where the runs cross a junction on different arms, the road right under each run's
+    track is seen by that run alone, and a moving object stands above the road, never in
+    it, so it cannot pass for the deepest level."""
     groups, c_model, down_model = _group_centres(rec, group_of)
     gps = np.array(
         [
@@ -643,8 +650,12 @@ def georegister_and_fit_plane(
     ]
     sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
     sig_gps = max(sig_gps, 1e-3)
+    extra_model = (
+        np.zeros((0, 3)) if single_run_model is None else np.asarray(single_run_model, float)
+    )
+    road_pts_model = np.concatenate([pts_model, extra_model.reshape(-1, 3)])
     levels = (
-        road_levels_under_track(pts, pano_centres, segments, gcfg)
+        road_levels_under_track(sim.apply(road_pts_model), pano_centres, segments, gcfg)
         if is_pano.any() and cfg.use_height_scale
         else []
     )
@@ -695,7 +706,7 @@ def georegister_and_fit_plane(
         plane = fit_ground_plane(pts, pano_centres, gcfg)
         if road is not None:
             # The same level, measured again in the rescaled frame.
-            again = road_levels_under_track(pts, pano_centres, segments, gcfg)
+            again = road_levels_under_track(sim.apply(road_pts_model), pano_centres, segments, gcfg)
             want = road.height * factor
             near = [lv for lv in again if abs(lv.height - want) <= gcfg.road_window_m]
             road = min(near, key=lambda lv: abs(lv.height - want)) if near else None
@@ -940,7 +951,14 @@ def reconstruct_site(
             stats["consistency"] = cons.to_dict()
         # Geo-registration and plane.
         t = time.perf_counter()
-        reg, plane, extra = georegister_and_fit_plane(rec, by_group, group_of, frame, cfg)
+        reg, plane, extra = georegister_and_fit_plane(
+            rec,
+            by_group,
+            group_of,
+            frame,
+            cfg,
+            cons.single_date_xyz if cons is not None else None,
+        )
         timings["georegistration_plane_s"] = time.perf_counter() - t
         stats["registration"] = reg.summary()
         stats["registration"].update(

@@ -9,6 +9,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 from PIL import Image
 
@@ -23,7 +24,7 @@ from tasks.ground_plane import (
     road_level,
     road_levels_under_track,
 )
-from tasks.masks import MaskConfig, geometric_mask
+from tasks.masks import MaskConfig, filter_inconsistent_points, geometric_mask
 from tasks.providers.base import ImageryRecord
 from tasks.reconstruct import PRESETS, reconstruct_site
 from tasks.retrieval import (
@@ -249,6 +250,41 @@ def test_geometric_mask_removes_borders_nadir_and_flat_bright_sky():
     # Below -40 degrees (rows past cy + f tan 40 = 183.9): the capture vehicle.
     assert not m[186:192, 100].any()
     assert m[150:182, 100].all()
+
+
+def _three_view_model() -> pycolmap.Reconstruction:
+    """Views 1 and 2 (panoramas a, b: run 1) and 3 (panorama c: run 2); point 0 seen by
+    a and c, point 1 by a and b, point 2 by a alone."""
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="PINHOLE", width=64, height=64, params=[32, 32, 32, 32],
+                          camera_id=1)  # fmt: skip
+    rec.add_camera_with_trivial_rig(cam)
+    kps = np.array([[10.0, 10.0], [20.0, 20.0], [30.0, 30.0]])
+    for i, name in enumerate(["a/v0", "b/v0", "c/v0"], start=1):
+        image = pycolmap.Image(name=name, keypoints=kps, camera_id=1, image_id=i)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+    for k, viewers in enumerate([(1, 3), (1, 2), (1,)]):
+        track = pycolmap.Track()
+        for i in viewers:
+            track.add_element(i, k)
+        pid = rec.add_point3D(np.array([0.0, float(k), 5.0]), track)
+        for i in viewers:
+            rec.image(i).set_point3D_for_point2D(k, pid)
+    return rec
+
+
+def test_consistency_filter_keeps_the_single_run_points_apart_for_the_road_level():
+    rec = _three_view_model()
+    groups = {"a/v0": "a", "b/v0": "b", "c/v0": "c"}
+    dates = {"a": "run1", "b": "run1", "c": "run2"}
+    rep = filter_inconsistent_points(rec, groups, dates, MaskConfig())
+    assert (rep.points_before, rep.points_after) == (3, 1)
+    assert (rep.removed_single_image, rep.removed_single_date) == (1, 1)
+    assert [p.xyz[1] for p in rec.points3D.values()] == [0.0]
+    # Seen by two panoramas of one run: not multi-date, but a candidate for the road
+    # under that run's own track; the single-image point is no candidate at all.
+    np.testing.assert_allclose(rep.single_date_xyz, [[0.0, 1.0, 5.0]])
+    assert len(rep.removed_xyz) == 2 and "single_date_xyz" not in rep.to_dict()
 
 
 # --- features -------------------------------------------------------------------------
