@@ -52,6 +52,7 @@ from tasks.ground_plane import (
     fit_ground_plane,
     road_level,
     road_levels_under_track,
+    road_plane_under_track,
 )
 from tasks.log import get_logger
 from tasks.masks import ConsistencyReport, MaskConfig, filter_inconsistent_points, geometric_mask
@@ -660,6 +661,11 @@ def georegister_and_fit_plane(
         else []
     )
     road = road_level(levels, cfg.camera_height_m, sig_gps)
+    sloped = (
+        road_plane_under_track(sim.apply(road_pts_model), pano_centres, segments, road, gcfg)
+        if road is not None
+        else None
+    )
     if levels:
         extra["road_levels"] = [
             {"height": lv.height, "support": lv.support, "strength": lv.strength} for lv in levels
@@ -671,7 +677,9 @@ def georegister_and_fit_plane(
         # on it: no pavement), else on the fitted plane. Combine with the GPS scale by
         # inverse variance (relative sigmas).
         if road is not None:
-            h, sig_h = road.height, road.sigma / road.height
+            # The level's depth is vertical; the capture height stands along the normal.
+            tilt_cos = float(sloped.normal[2]) if sloped is not None else 1.0
+            h, sig_h = road.height * tilt_cos, road.sigma / road.height
         else:
             h = plane.camera_height_m
             sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
@@ -710,11 +718,16 @@ def georegister_and_fit_plane(
             want = road.height * factor
             near = [lv for lv in again if abs(lv.height - want) <= gcfg.road_window_m]
             road = min(near, key=lambda lv: abs(lv.height - want)) if near else None
+            sloped = None
         if road is not None:
-            # The levelled panoramas' up is far better than a plane through a few dozen
-            # noisy road points (hundredths of a degree against tenths), so the road plane
-            # is level, at the road's height under the track.
-            plane = _plane_from_track_road(road, pano_centres, plane)
+            sloped = road_plane_under_track(
+                sim.apply(road_pts_model), pano_centres, segments, road, gcfg
+            )
+            # Unless the road's points show a significant slope, the levelled panoramas'
+            # up is far better than a plane through a few dozen noisy road points
+            # (hundredths of a degree against tenths): the road plane is level, at the
+            # road's height under the track.
+            plane = sloped or _plane_from_track_road(road, pano_centres, plane)
     if (
         is_pano.any()
         and cfg.use_height_scale
@@ -732,7 +745,9 @@ def georegister_and_fit_plane(
         log.warning("road plane from the nominal %.2f m capture height: %s",
                     cfg.camera_height_m, extra["plane_source"])  # fmt: skip
     elif road is not None:
-        extra["plane_source"] = "road under the capture track"
+        extra["plane_source"] = "road under the capture track" + (
+            " (sloped)" if sloped is not None else ""
+        )
     else:
         extra["plane_source"] = "plane fit"
     rec.transform(_sim3_to_pycolmap(sim))

@@ -23,6 +23,7 @@ from tasks.ground_plane import (
     fit_ground_plane,
     road_level,
     road_levels_under_track,
+    road_plane_under_track,
 )
 from tasks.masks import MaskConfig, filter_inconsistent_points, geometric_mask
 from tasks.providers.base import ImageryRecord
@@ -214,6 +215,39 @@ def test_road_under_the_track_is_the_lowest_supported_level_not_the_pavement():
     assert 0.005 < road_fit.sigma < 0.05
     # Nothing under the track: no cue (the caller falls back to the plane fit).
     assert road_levels_under_track(far_road, centres, [(0, 1)], GroundPlaneConfig()) == []
+
+
+@pytest.mark.parametrize("grade", [0.0, 0.06])
+def test_road_under_the_track_follows_a_slope_and_stays_level_without_one(grade):
+    # A road falling 6 % toward the north-east (along and across the track), 30 noisy road
+    # points near the track, pavement 15 cm up beside it; the capture camera 2.5 m above.
+    rng = np.random.default_rng(4)
+    g = np.array([grade, grade / 2])  # dz/dx, dz/dy
+
+    def ground(xy):
+        return -(xy @ g)
+
+    cxy = np.array([[0.0, 0.0], [6.0, 0.5], [12.0, 1.0], [18.0, 1.5]])
+    n_true = np.array([g[0], g[1], 1.0]) / np.linalg.norm([g[0], g[1], 1.0])
+    centres = np.c_[cxy, ground(cxy)] + 2.5 * n_true
+    rxy = np.c_[rng.uniform(-2, 20, 30), rng.uniform(-4, 5, 30)]
+    road = np.c_[rxy, ground(rxy) + rng.normal(0, 0.015, 30)]
+    pxy = np.c_[rng.uniform(-2, 20, 30), rng.choice([-1, 1], 30) * rng.uniform(6, 8, 30)]
+    pav = np.c_[pxy, ground(pxy) + 0.15]
+    pts = np.concatenate([road, pav])
+    cfg = GroundPlaneConfig()
+    segs = [(0, 1), (1, 2), (2, 3)]
+    level = road_level(road_levels_under_track(pts, centres, segs, cfg), 2.5, 0.02)
+    assert level is not None
+    fit = road_plane_under_track(pts, centres, segs, level, cfg)
+    if grade == 0.0:
+        assert fit is None  # no significant tilt: the level road stands
+        return
+    assert fit is not None
+    tilt_err = np.degrees(np.arccos(min(1.0, float(fit.normal @ n_true))))
+    assert tilt_err < 0.5, tilt_err
+    assert fit.camera_height_m == pytest.approx(2.5, abs=0.03)
+    assert fit.inliers >= 20
 
 
 def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():

@@ -226,6 +226,39 @@ def test_every_site_kind_gives_cameras_with_marker_pairs(tmp_path: Path, kind: s
             assert np.sum(cos < np.cos(np.radians(45.0))) >= 2, (cam["camera_id"], cos)
 
 
+def test_a_sloped_site_tilts_the_road_plane_and_everything_on_it(tmp_path: Path) -> None:
+    """site_slope_deg tilts the road plane (ground truth normal and all the geometry with
+    it); pano_tilt_sigma_deg leaves panoramas off level while images.csv reports them level."""
+    from tasks.simulate import generate_world, preset_config
+
+    cfg = preset_config(
+        "tiny", seed=3, n_panoramas=3, pano_width=128, n_cameras=(2, 2),
+        camera_sizes=((320, 180),), texel_m=0.08, site_slope_deg=(4.0, 6.0),
+        pano_tilt_sigma_deg=0.5,
+    )  # fmt: skip
+    generate_world(cfg, tmp_path / "w")
+    gt = json.loads((tmp_path / "w" / "ground_truth.json").read_text())
+    site = gt["sites"][0]
+    n = np.asarray(site["road_plane_enu"]["normal"])
+    assert np.linalg.norm(n) == pytest.approx(1.0)
+    assert 4.0 - 1e-6 <= np.degrees(np.arccos(n[2])) <= 6.0 + 1e-6
+    for pano in site["panoramas"]:
+        # The capture camera stands 2.5 m above the road, along its normal.
+        assert n @ np.asarray(pano["position_enu"]) == pytest.approx(2.5, abs=1e-9)
+    tilts = [abs(p[k]) for p in site["panoramas"] for k in ("pitch_deg", "roll_deg")]
+    assert 0.0 < max(tilts) < 3.0
+    with open(tmp_path / "w" / "imagery" / "images.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["pitch_deg"], r["roll_deg"]) for r in rows} == {("0.0", "0.0")}
+    for cam in gt["cameras"]:
+        R, t = np.asarray(cam["cam_from_enu"]["R"]), np.asarray(cam["cam_from_enu"]["t"])
+        assert cam["height_above_road_m"] == pytest.approx(float(n @ (-R.T @ t)))
+        assert 4.0 <= cam["height_above_road_m"] <= 12.0
+        for pair in cam["marker_pairs"]:
+            for key in ("a_enu", "b_enu"):
+                assert abs(n @ np.asarray(pair[key])) < 1e-9  # markings lie on the road
+
+
 def test_marker_pairs_spread_over_directions() -> None:
     """Points on two parallel lane lines: pairs along the lines and across them, not only
     along (the lines hold many more along-line candidates than across-line ones)."""

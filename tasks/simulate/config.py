@@ -23,6 +23,10 @@ class SynthConfig:
     sidewalk_width_m: tuple[float, float] = (2.5, 5.0)
     building_height_m: tuple[float, float] = (7.0, 24.0)
     site_half_extent_m: float = 48.0
+    # The road plane's slope from level (degrees, sampled per site, downhill toward a random
+    # azimuth). The whole site tilts with it, buildings included: a test of the road-plane
+    # fit, which must not assume the road is level; gravity (ENU up) stays the panoramas'.
+    site_slope_deg: tuple[float, float] = (0.0, 0.0)
     # Street-level captures.
     n_panoramas: int = 8
     pano_width: int = 4096
@@ -34,6 +38,9 @@ class SynthConfig:
     gps_jitter_fraction: float = 0.15  # share of the sigma that is per-panorama jitter
     gps_independent: bool = False  # True: every panorama has its own full error
     heading_sigma_deg: float = 2.0
+    # Each panorama's true orientation is off level by this (degrees, pitch and roll each,
+    # Gaussian) while it is reported level: what is left after a provider's IMU levelling.
+    pano_tilt_sigma_deg: float = 0.0
     n_street_photos: int = 0  # optional smartphone-like perspective photos per site
     photo_size: tuple[int, int] = (2016, 1512)
     # Traffic cameras.
@@ -113,6 +120,13 @@ class SynthConfig:
         for w, h in self.camera_sizes:
             if w < 32 or h < 32:
                 raise bad("camera_sizes", f"must be at least 32x32, got {w}x{h}")
+        lo, hi = self.site_slope_deg
+        if not (0.0 <= lo <= hi <= 15.0):
+            raise bad("site_slope_deg", f"must lie in [0, 15] degrees, low <= high, got {(lo, hi)}")
+        if not 0.0 <= self.pano_tilt_sigma_deg <= 5.0:
+            raise bad(
+                "pano_tilt_sigma_deg", f"must lie in [0, 5] degrees, got {self.pano_tilt_sigma_deg}"
+            )
         if self.pano_spacing_m[0] <= 0 or self.pano_spacing_m[0] > self.pano_spacing_m[1]:
             raise bad("pano_spacing_m", f"must be positive, low <= high, got {self.pano_spacing_m}")
 
@@ -172,6 +186,9 @@ PRESETS: dict[str, SynthConfig] = {
         camera_noise_sigma=5.0,
         camera_jpeg_quality=(60, 80),
         heading_sigma_deg=3.0,
+        # Streets are rarely level: 3-7 % grades, and panoramas levelled to within ~0.5 deg.
+        site_slope_deg=(1.5, 4.0),
+        pano_tilt_sigma_deg=0.5,
     ),
     # The CUTC-like benchmark: 6 sites, 20 cameras, fixed seed.
     "synthcutc": SynthConfig(

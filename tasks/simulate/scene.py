@@ -37,7 +37,9 @@ class Road:
 
 @dataclass
 class Site:
-    """A site's static content. ``enu_from_site`` is a rotation about z (3, 3)."""
+    """A site's static content. ``enu_from_site`` (3, 3) is a rotation about z, times the
+    site's slope (a rotation about a horizontal axis) where the config asks for one: the
+    site frame's z is the road plane's normal, its origin on the road."""
 
     site_id: str
     kind: str
@@ -290,14 +292,31 @@ def _road_texture(
     return np.clip(out, 0, 255).astype(np.uint8), (x0, x1, y0, y1)
 
 
+def slope_rotation(slope_rad: float, downhill_azimuth_rad: float) -> F64:
+    """Rotation (3, 3) that tilts the level plane by ``slope_rad`` so that it falls toward
+    compass azimuth ``downhill_azimuth_rad`` (ENU: x east, y north); the up axis goes to
+    the tilted plane's normal, which leans toward the downhill side."""
+    axis = np.array([-np.cos(downhill_azimuth_rad), np.sin(downhill_azimuth_rad), 0.0])
+    # Rodrigues about the horizontal axis perpendicular to the downhill direction.
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(slope_rad) * K + (1 - np.cos(slope_rad)) * (K @ K)
+
+
 def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generator) -> Site:
-    """Generate a site's static geometry and textures (ENU, road plane z = 0)."""
+    """Generate a site's static geometry and textures (ENU; road plane z = 0 in the site
+    frame, which is ENU turned about the vertical and, with a slope, tilted)."""
     E = cfg.site_half_extent_m
     wa = float(rng.uniform(*cfg.road_width_m))
     wb = float(rng.uniform(*cfg.road_width_m))
     yaw = float(rng.uniform(0, 360))
     roads = _roads_for(kind, wa, wb, E)
-    site = Site(site_id, kind, roads, E, rot_z(np.radians(yaw)))
+    enu_from_site = rot_z(np.radians(yaw))
+    if cfg.site_slope_deg[1] > 0.0:
+        # Drawn only when asked for, so that level worlds keep their random stream.
+        slope = np.radians(float(rng.uniform(*cfg.site_slope_deg)))
+        downhill = float(rng.uniform(0.0, 2.0 * np.pi))
+        enu_from_site = slope_rotation(slope, downhill) @ enu_from_site
+    site = Site(site_id, kind, roads, E, enu_from_site)
     texel = cfg.texel_m
     tone = float(rng.uniform(55, 85))
     polys, corners, lanes, site.crossing = _markings(roads, kind, wa, wb, rng)

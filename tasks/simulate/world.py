@@ -589,7 +589,11 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> W
                 "site_id": site_id,
                 "kind": kind,
                 "origin": {"lat": lat0, "lon": lon0, "alt": alt0},
-                "road_plane_enu": {"normal": [0.0, 0.0, 1.0], "d": 0.0},
+                # The site frame's z is the road's normal; its origin (ENU 0) on the road.
+                "road_plane_enu": {
+                    "normal": [float(v) for v in site.enu_from_site[:, 2]],
+                    "d": 0.0,
+                },
                 "road_widths_m": [float(r.width) for r in site.roads],
                 "yaw_deg": float(
                     np.degrees(np.arctan2(site.enu_from_site[1, 0], site.enu_from_site[0, 0]))
@@ -750,13 +754,22 @@ def _place_camera(
         if off_axis_pairs(pairs) < MIN_OFF_AXIS_PAIRS + 1:
             continue  # pairs (nearly) along one line: a view without markings across
         # The camera's pole stands just behind it; it must not block another camera's view.
-        fwd = R[:, 2].copy()
+        # Built in the site frame (z up from the road), which a sloped site tilts.
+        fwd = site.enu_from_site.T @ R[:, 2]
         fwd[2] = 0.0
         fwd /= max(float(np.linalg.norm(fwd)), 1e-9)
-        pc = c - 0.35 * fwd
+        c_site = site.enu_from_site.T @ c
+        pc = c_site - 0.35 * fwd
         pole = box(
-            pc[0] - 0.1, pc[1] - 0.1, KERB_M, pc[0] + 0.1, pc[1] + 0.1, c[2] + 0.1, pole_t, "pole"
-        )
+            pc[0] - 0.1,
+            pc[1] - 0.1,
+            KERB_M,
+            pc[0] + 0.1,
+            pc[1] + 0.1,
+            c_site[2] + 0.1,
+            pole_t,
+            "pole",
+        ).transformed(site.enu_from_site, np.zeros(3))
         if others and any(_sees(Renderer([pole], static.textures), o) > 0.0 for o in others):
             continue
         light = sample_lighting(rng, cfg.lighting_gap, cfg.shadows)
@@ -846,9 +859,13 @@ def _site_jobs(
         dyn = dynamic_objects(
             site, cfg, rng, keep_clear=[p["position"]] + [c.centre for c in cams], scale=1.0
         )
+        pitch = roll = 0.0
+        if cfg.pano_tilt_sigma_deg > 0.0:
+            # Drawn only when asked for, so that level worlds keep their random stream.
+            pitch, roll = (float(v) for v in rng.normal(0.0, cfg.pano_tilt_sigma_deg, 2))
         job = RenderJob(
             p["position"],
-            world_from_pano_rotation(p["heading_deg"], 0.0, 0.0),
+            world_from_pano_rotation(p["heading_deg"], pitch, roll),
             run_light[r],
             width=cfg.pano_width,
             extra_meshes=tuple(dyn.meshes),
@@ -887,8 +904,9 @@ def _site_jobs(
                 "name": name,
                 "position_enu": [float(v) for v in p["position"]],
                 "heading_deg": float(p["heading_deg"]),
-                "pitch_deg": 0.0,
-                "roll_deg": 0.0,
+                # True orientation; images.csv reports the panorama level.
+                "pitch_deg": pitch,
+                "roll_deg": roll,
                 "captured_at": when.isoformat(),
                 "capture_run": int(r),
                 "lat": float(true_llh[0]),
@@ -923,7 +941,7 @@ def _site_jobs(
     for cam in cams:
         job, cam.marker_pairs = _camera_frame_job(site, cfg, rng, cam)
         q = int(rng.integers(cfg.camera_jpeg_quality[0], cfg.camera_jpeg_quality[1] + 1))
-        gt_cameras.append(_camera_truth_json(cam, site_id, frame))
+        gt_cameras.append(_camera_truth_json(cam, site_id, frame, site.enu_from_site[:, 2]))
         catalog_rows.append(_catalog_row(cam, site_id, frame, cfg, rng))
         finishers.append(
             functools.partial(
@@ -965,7 +983,11 @@ def _finish_camera(
         previews.append({"kind": "camera", "site": site_id, "image": res.image, "pairs": pairs})
 
 
-def _camera_truth_json(cam: CameraTruth, site_id: str, frame: EnuFrame) -> dict[str, Any]:
+def _camera_truth_json(
+    cam: CameraTruth, site_id: str, frame: EnuFrame, road_normal: F64
+) -> dict[str, Any]:
+    """``road_normal`` (3,): the site's road plane normal in ENU (the plane passes through
+    the ENU origin)."""
     R_cam_from_enu = cam.R_world_from_cam.T
     t_cam_from_enu = -R_cam_from_enu @ cam.centre
     R_ecef, t_ecef = frame.cam_from_ecef(R_cam_from_enu, t_cam_from_enu)
@@ -991,7 +1013,7 @@ def _camera_truth_json(cam: CameraTruth, site_id: str, frame: EnuFrame) -> dict[
         "heading_deg": heading,
         "tilt_deg": tilt,
         "roll_deg": roll,
-        "height_above_road_m": float(cam.centre[2]),
+        "height_above_road_m": float(np.dot(road_normal, cam.centre)),
         "captured_at": cam.captured_at.isoformat(),
         "marker_pairs": cam.marker_pairs,
     }
