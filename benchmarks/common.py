@@ -123,6 +123,33 @@ def load_note(
     )
 
 
+def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
+    """The synthetic world of ``cfg`` (a ``tasks.simulate.SynthConfig``) in ``dest``, and the
+    seconds generating it took now (0 when it was there). A folder without a manifest, or
+    whose manifest names another config hash (an older preset, a changed generator
+    parameter), is generated again: a benchmark must not score a stale world."""
+    import shutil
+    import time
+
+    from tasks.config import config_hash
+    from tasks.log import get_logger
+    from tasks.simulate import generate_world
+
+    manifest = dest / "manifest.json"
+    if manifest.is_file():
+        try:
+            if json.loads(manifest.read_text()).get("config_hash") == config_hash(cfg):
+                return dest, 0.0
+        except (OSError, ValueError):
+            pass
+    get_logger("benchmarks").info("generating the %s world into %s", cfg.preset, dest)
+    t0 = time.perf_counter()
+    if dest.exists():
+        shutil.rmtree(dest)
+    generate_world(cfg, dest)
+    return dest, time.perf_counter() - t0
+
+
 def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -> Any:
     """``tasks.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``

@@ -113,18 +113,11 @@ def world(args: argparse.Namespace) -> Path:
     """The synthetic world: ``--world``, or a ``standard`` one generated once in --cache."""
     if args.world is not None:
         return Path(args.world)
-    from tasks.simulate import generate_world, preset_config
+    from benchmarks.common import cached_world
+    from tasks.simulate import preset_config
 
     cfg = preset_config("standard", n_panoramas=args.panoramas, n_cameras=(1, 1))
-    dest = Path(args.cache) / f"standard-{cfg.seed}-p{args.panoramas}"
-    if not (dest / "manifest.json").is_file():
-        log.info("generating a standard world with %d panoramas into %s", args.panoramas, dest)
-        if dest.exists():
-            import shutil
-
-            shutil.rmtree(dest)
-        generate_world(cfg, dest)
-    return dest
+    return cached_world(cfg, Path(args.cache) / f"standard-{cfg.seed}-p{args.panoramas}")[0]
 
 
 def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str, Any]]:

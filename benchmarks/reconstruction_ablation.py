@@ -44,12 +44,11 @@ def evaluate(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
 
 
 def _default_world() -> Path:
-    from tasks.simulate import generate_world, preset_config
+    from benchmarks.common import cached_world
+    from tasks.simulate import preset_config
 
     dest = REPO / "build" / "bench" / "worlds" / "ablation-tiny12"
-    if not (dest / "manifest.json").is_file():
-        generate_world(preset_config("tiny", n_panoramas=12), dest)
-    return dest
+    return cached_world(preset_config("tiny", n_panoramas=12), dest)[0]
 
 
 def main(argv: list[str] | None = None) -> int:

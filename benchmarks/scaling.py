@@ -47,14 +47,11 @@ STAGE_METRICS = {
 
 def world_for(preset: str, sites: int, seed: int) -> Path:
     """The benchmark's synthetic world (generated once under build/bench/)."""
-    from tasks.simulate import generate_world, preset_config
+    from benchmarks.common import cached_world
+    from tasks.simulate import preset_config
 
     dest = REPO / "build" / "bench" / f"scaling-{preset}-{sites}-{seed}"
-    if not (dest / "manifest.json").is_file():
-        if dest.exists():
-            shutil.rmtree(dest)
-        generate_world(preset_config(preset, seed=seed, n_sites=sites), dest)
-    return dest
+    return cached_world(preset_config(preset, seed=seed, n_sites=sites), dest)[0]
 
 
 def run_once(

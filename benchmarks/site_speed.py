@@ -99,18 +99,11 @@ STAGE_ROWS: list[tuple[str, tuple[str, ...]]] = [
 
 def world_dir(preset: str, seed: int | None, cache: Path) -> tuple[Path, float]:
     """The world of ``preset`` (generated once under ``cache``) and the seconds it took now."""
-    from tasks.simulate import generate_world, preset_config
+    from benchmarks.common import cached_world
+    from tasks.simulate import preset_config
 
     cfg = preset_config(preset, seed=seed)
-    dest = cache / f"{preset}-{cfg.seed}"
-    if (dest / "manifest.json").is_file():
-        return dest, 0.0
-    log.info("generating the %s world into %s", preset, dest)
-    t0 = time.perf_counter()
-    if dest.exists():
-        shutil.rmtree(dest)
-    generate_world(cfg, dest)
-    return dest, time.perf_counter() - t0
+    return cached_world(cfg, cache / f"{preset}-{cfg.seed}")
 
 
 def ground_truth(world: Path) -> dict[str, Any]:

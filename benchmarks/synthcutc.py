@@ -53,14 +53,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def world_dir(preset: str, cache: Path, seed: int | None) -> Path:
-    from tasks.simulate import generate_world, preset_config
+    from benchmarks.common import cached_world
+    from tasks.simulate import preset_config
 
     cfg = preset_config(preset, seed=seed)
-    dest = cache / f"{preset}-{cfg.seed}"
-    if not (dest / "manifest.json").is_file():
-        log.info("generating world %s into %s", preset, dest)
-        generate_world(cfg, dest)
-    return dest
+    return cached_world(cfg, cache / f"{preset}-{cfg.seed}")[0]
 
 
 def recon_config(base_preset: str, changes: dict[str, Any]) -> Any:

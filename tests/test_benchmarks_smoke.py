@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.colmap_peer import _umeyama
 from benchmarks.common import (
+    cached_world,
     fmt,
     load_note,
     machine_info,
@@ -30,6 +31,22 @@ def test_write_json_is_strict_and_atomic(tmp_path: Path) -> None:
     assert not list((tmp_path / "r").glob("*.tmp"))
     m = write_markdown(tmp_path / "r" / "x.md", "# t")
     assert m.read_text() == "# t\n"
+
+
+def test_a_cached_world_is_regenerated_when_its_config_changed(tmp_path: Path) -> None:
+    from tasks.simulate import preset_config
+
+    small = {"n_panoramas": 2, "pano_width": 128, "n_cameras": (1, 1),
+             "camera_sizes": ((320, 180),), "texel_m": 0.08}  # fmt: skip
+    cfg = preset_config("tiny", **small)
+    dest, took = cached_world(cfg, tmp_path / "w")
+    assert took > 0 and (dest / "manifest.json").is_file()
+    assert cached_world(cfg, dest) == (dest, 0.0)
+    # Another config (here: a sloped site) must not reuse the level world.
+    sloped = cfg.with_(site_slope_deg=(2.0, 3.0))
+    _, took = cached_world(sloped, dest)
+    gt = json.loads((dest / "ground_truth.json").read_text())
+    assert took > 0 and gt["sites"][0]["road_plane_enu"]["normal"][2] < 0.9995
 
 
 def test_markdown_table_and_cells() -> None:
