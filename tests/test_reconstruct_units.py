@@ -339,6 +339,19 @@ def test_sift_matches_a_shifted_image_consistently():
     assert len(m) > 50
     d = f0.keypoints[m[:, 0]] - f1.keypoints[m[:, 1]]
     assert np.mean(np.abs(d - [40.0, 0.0]).max(axis=1) < 1.0) > 0.9
+    # RootSIFT descriptors are unit vectors and take the in-place path; the general path
+    # (any descriptor norms) finds the same matches.
+    assert np.allclose(np.linalg.norm(f0.descriptors, axis=1), 1.0, atol=1e-4)
+    general = mt._match_general(f0.descriptors, f1.descriptors,
+                                np.sum(f0.descriptors**2, 1), np.sum(f1.descriptors**2, 1))  # fmt: skip
+    np.testing.assert_array_equal(m, general)
+
+    # Descriptors that are not unit vectors take the general path: scaled alike, every
+    # distance ratio stands, and so do the matches.
+    def tripled(f):
+        return type(f)(f.keypoints, f.descriptors * 3.0, f.scores, f.image_size)
+
+    np.testing.assert_array_equal(mt.match(tripled(f0), tripled(f1)), m)
 
 
 def test_dispatch_falls_back_to_sift_with_a_log_line(monkeypatch, caplog):

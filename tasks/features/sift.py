@@ -84,14 +84,53 @@ class MutualNNMatcher:
     def match(self, f0: Features, f1: Features) -> NDArray[np.int64]:
         if len(f0) < 2 or len(f1) < 2:
             return np.zeros((0, 2), np.int64)
-        d0 = f0.descriptors.astype(np.float32)
-        d1 = f1.descriptors.astype(np.float32)
-        # Squared Euclidean distance = |a|^2 + |b|^2 - 2 a.b: one matrix product.
+        d0 = f0.descriptors.astype(np.float32, copy=False)
+        d1 = f1.descriptors.astype(np.float32, copy=False)
         n0 = np.sum(d0 * d0, axis=1)
         n1 = np.sum(d1 * d1, axis=1)
+        if np.all(np.abs(n0 - 1.0) < 1e-3) and np.all(np.abs(n1 - 1.0) < 1e-3):
+            return self._match_unit(d0, d1)
+        return self._match_general(d0, d1, n0, n1)
+
+    def _match_unit(self, d0: NDArray[np.float32], d1: NDArray[np.float32]) -> NDArray[np.int64]:
+        """Unit descriptors (RootSIFT's are): the squared distance is 2 - 2 a.b, so each
+        direction ranks by a similarity matrix alone, searched in place along its rows.
+        Both products are computed: numpy's argmax down the columns of a C-ordered
+        matrix takes 4-5 times the product itself, and the copies the general path makes
+        cost more than the product too."""
+        sim = d0 @ d1.T  # (N0, N1)
+        sim_t = d1 @ d0.T  # (N1, N0)
+        idx0 = np.arange(len(d0))
+        idx1 = np.arange(len(d1))
+        nn01 = np.argmax(sim, axis=1)
+        nn10 = np.argmax(sim_t, axis=1)
+        best01 = sim[idx0, nn01]
+        best10 = sim_t[idx1, nn10]
+        sim[idx0, nn01] = -np.inf
+        second01 = np.max(sim, axis=1)
+        sim_t[idx1, nn10] = -np.inf
+        second10 = np.max(sim_t, axis=1)
+
+        def dist(s: NDArray[np.float32]) -> NDArray[np.float32]:
+            return np.maximum(2.0 - 2.0 * s, 0.0)
+
+        r2 = self.cfg.ratio**2
+        ok = nn10[nn01] == idx0
+        ok &= dist(best01) < r2 * dist(second01)
+        ok &= dist(best10[nn01]) < r2 * dist(second10[nn01])
+        return np.stack([idx0[ok], nn01[ok]], axis=1).astype(np.int64)
+
+    def _match_general(
+        self,
+        d0: NDArray[np.float32],
+        d1: NDArray[np.float32],
+        n0: NDArray[np.float32],
+        n1: NDArray[np.float32],
+    ) -> NDArray[np.int64]:
+        # Squared Euclidean distance = |a|^2 + |b|^2 - 2 a.b: one matrix product.
         sim = d0 @ d1.T
-        idx0 = np.arange(len(f0))
-        idx1 = np.arange(len(f1))
+        idx0 = np.arange(len(d0))
+        idx1 = np.arange(len(d1))
         nn01 = np.argmax(sim - 0.5 * n1[None, :], axis=1)
         nn10 = np.argmax(sim - 0.5 * n0[:, None], axis=0)
 
