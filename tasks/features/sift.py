@@ -35,9 +35,6 @@ class SiftExtractor:
     def __init__(self, cfg: FeatureConfig) -> None:
         self.cfg = cfg
         self._sift = cv2.SIFT.create(nfeatures=cfg.max_keypoints)
-        self._half = cv2.SIFT.create(
-            nfeatures=max(1, cfg.max_keypoints // 2), contrastThreshold=0.02
-        )
 
     def extract(self, image: NDArray[np.uint8], mask: NDArray[np.bool_] | None = None) -> Features:
         gray = _gray(np.asarray(image))
