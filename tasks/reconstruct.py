@@ -19,10 +19,12 @@ import shutil
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,6 +71,9 @@ from tasks.providers.base import ImageryRecord
 from tasks.retrieval import PairReport, RetrievalConfig, RetrievalIndex, ViewGeometry, select_pairs
 
 log = get_logger(__name__)
+
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
 SITE_JSON = "site.json"
 # 2: file bytes in the cache key; GPS scale sigma from the error model the residuals favour.
@@ -153,6 +158,14 @@ class _View:
 
 
 # --- inputs -------------------------------------------------------------------------
+
+
+def _in_threads(fn: Callable[[_T], _R], items: list[_T], workers: int) -> list[_R]:
+    """``[fn(x) for x in items]``, on up to ``workers`` threads (in order)."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recon") as pool:
+        return list(pool.map(fn, items))
 
 
 def _iso(rec: ImageryRecord) -> str | None:
@@ -889,14 +902,24 @@ def reconstruct_site(
         views_dir = work / "views" if cfg.write_views else None
         views: list[_View] = []
         t = time.perf_counter()
-        for img in list(usable):
+
+        def views_of(img: _Image) -> list[_View] | ValueError:
             try:
-                views.extend(make_views(img, cfg, views_dir))
+                return make_views(img, cfg, views_dir)
             except ValueError as exc:
-                log.warning("skipping %s: %s", img.record.image_id, exc)
-                skipped.append({"image_id": img.record.image_id, "reason": str(exc)})
+                return exc
+
+        # Images in parallel threads (decoding, remapping, SIFT and onnxruntime release
+        # the GIL); results in input order, so the site is the same for any thread count.
+        todo = list(usable)
+        for img, got in zip(todo, _in_threads(views_of, todo, cfg.num_threads), strict=True):
+            if isinstance(got, ValueError):
+                log.warning("skipping %s: %s", img.record.image_id, got)
+                skipped.append({"image_id": img.record.image_id, "reason": str(got)})
                 usable.remove(img)
                 del by_group[img.group]
+            else:
+                views.extend(got)
         stats["images_skipped"] = len(skipped)
         timings["cut_mask_features_s"] = time.perf_counter() - t
         n_pano = sum(i.kind == "panorama" for i in usable)
@@ -925,10 +948,12 @@ def reconstruct_site(
         t = time.perf_counter()
         matcher = get_matcher(cfg.features)
         by_name = {v.name: v for v in views}
-        matches = {
-            (a, b): matcher.match(by_name[a].features, by_name[b].features)
-            for a, b in pair_report.pairs
-        }
+        found = _in_threads(
+            lambda ab: matcher.match(by_name[ab[0]].features, by_name[ab[1]].features),
+            list(pair_report.pairs),
+            cfg.num_threads,
+        )
+        matches = dict(zip(pair_report.pairs, found, strict=True))
         timings["matching_s"] = time.perf_counter() - t
         stats["pairs"] = pair_report.summary()
         stats["raw_matches_mean"] = (

@@ -522,3 +522,17 @@ def test_registration_rejects_a_bent_model_but_not_a_few_wild_fixes():
     bent[19:, 0] = bent[18, 0] - 1.5 * (bent[19:, 0] - bent[18, 0])
     res = register_to_enu(bent, p_enu, up, GeoRegistrationConfig())
     assert not res.ok and "bent or in pieces" in res.reason
+
+
+def test_work_in_threads_keeps_the_input_order():
+    import time
+
+    from tasks.reconstruct import _in_threads
+
+    def slow_square(x: int) -> int:
+        time.sleep(0.02 * (5 - x))  # the first items finish last
+        return x * x
+
+    assert _in_threads(slow_square, list(range(6)), 3) == [0, 1, 4, 9, 16, 25]
+    assert _in_threads(slow_square, [3], 4) == [9]
+    assert _in_threads(slow_square, [], 2) == []
