@@ -605,7 +605,8 @@ def georegister_and_fit_plane(
     panoramas' up) at that road height, else the RANSAC plane.
 
     ``single_run_model`` (K, 3), model frame: points the consistency filter removed because
-    one capture run alone saw them. They count for the road level under the track only:
+    one capture run alone saw them. Where the consistent points hold no road level, they
+    count for the road level under the track (only for it):
     where the runs cross a junction on different arms, the road right under each run's
     track is seen by that run alone, and a moving object stands above the road, never in
     it, so it cannot pass for the deepest level."""
@@ -664,16 +665,27 @@ def georegister_and_fit_plane(
     ]
     sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
     sig_gps = max(sig_gps, 1e-3)
-    extra_model = (
-        np.zeros((0, 3)) if single_run_model is None else np.asarray(single_run_model, float)
-    )
-    road_pts_model = np.concatenate([pts_model, extra_model.reshape(-1, 3)])
+    road_pts_model = pts_model
     levels = (
-        road_levels_under_track(sim.apply(road_pts_model), pano_centres, segments, gcfg)
+        road_levels_under_track(pts, pano_centres, segments, gcfg)
         if is_pano.any() and cfg.use_height_scale
         else []
     )
     road = road_level(levels, cfg.camera_height_m, sig_gps)
+    if (
+        road is None
+        and is_pano.any()
+        and cfg.use_height_scale
+        and single_run_model is not None
+        and len(single_run_model)
+    ):
+        # Only then: on synthcutc s04 the single-run points smeared the road's level (a
+        # weak peak) into spurious ones 10 cm deeper, and the pavement plane won.
+        road_pts_model = np.concatenate([pts_model, np.asarray(single_run_model, float)])
+        levels = road_levels_under_track(sim.apply(road_pts_model), pano_centres, segments, gcfg)
+        road = road_level(levels, cfg.camera_height_m, sig_gps)
+        if road is not None:
+            extra["road_level_points"] = "with single-run points"
     sloped = (
         road_plane_under_track(sim.apply(road_pts_model), pano_centres, segments, road, gcfg)
         if road is not None
