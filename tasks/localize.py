@@ -80,11 +80,6 @@ class LocalizationConfig:
     retry_below_inliers: int = 40
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
-    # A learned matcher costs 0.1-0.5 CPU-s a pair, and the fallbacks match every view
-    # (three times, with the tilts): there, only the views with the most mutual nearest
-    # descriptor neighbours among their 3D points (a numpy matmul a view) are matched, up
-    # to this many. SIFT's matcher is cheap and matches every view. None = every view.
-    fallback_max_views_learned: int | None = 24
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
     # Cameras tried when one is implausible (see localize_frame's ``plausible``).
     max_hypotheses: int = 3
@@ -598,37 +593,6 @@ def collect_correspondences(
     return Correspondences(np.array(uv), np.array(xyz), np.array(ids, dtype=np.int64), views)
 
 
-def views_by_mutual_neighbours(frame: Features, site: SiteLike, view_names: list[str]) -> list[str]:
-    """``view_names`` ordered by how many of each view's keypoints with a 3D point are
-    mutual nearest neighbours of the frame's keypoints in descriptor space (most first;
-    ties keep the given order). A cheap stand-in for the matcher's verdict: one
-    (N_frame, N_view) matmul a view, against a learned matcher's 0.1-0.5 CPU-s a pair."""
-    q = np.asarray(frame.descriptors, np.float32)
-    if len(q) == 0:
-        return list(view_names)
-    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
-    rec = site.reconstruction
-    counts = []
-    for name in view_names:
-        image = rec.find_image_with_name(name)
-        vf = site.features(name)
-        if image is None or len(vf) != len(image.points2D):
-            counts.append(0)
-            continue
-        has3d = np.fromiter((p.has_point3D() for p in image.points2D), bool, len(vf))
-        d = np.asarray(vf.descriptors[has3d], np.float32)
-        if len(d) == 0:
-            counts.append(0)
-            continue
-        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        sim = q @ d.T  # (N_frame, N_3d)
-        best_view = np.argmax(sim, axis=1)
-        best_frame = np.argmax(sim, axis=0)
-        counts.append(int(np.sum(best_frame[best_view] == np.arange(len(q)))))
-    order = sorted(range(len(view_names)), key=lambda i: -counts[i])
-    return [view_names[i] for i in order]
-
-
 def guided_correspondences(
     feats: Features,
     site: SiteLike,
@@ -878,11 +842,7 @@ def _localize_once(
     if all_views and len(all_views) <= cfg.match_all_views_up_to:
         # Retrieval order first (for the record), then the rest.
         ranked = site.retrieve(feats, cfg.top_k)
-        rest = [v for v in all_views if v not in set(ranked)]
-        budget = cfg.fallback_max_views_learned
-        if fcfg.name != "sift" and budget is not None and len(ranked) + len(rest) > budget:
-            rest = views_by_mutual_neighbours(feats, site, rest)[: max(0, budget - len(ranked))]
-        views = ranked + rest
+        views = ranked + [v for v in all_views if v not in set(ranked)]
     else:
         views = site.retrieve(feats, cfg.top_k)
     res.retrieved_views = list(views)

@@ -369,31 +369,3 @@ def test_guided_matching_keeps_the_camera(site, frame_image):
     assert res.num_inliers > plain.num_inliers  # more of the model's points found
     assert abs(res.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.005
     assert np.linalg.norm(res.center_in_enu - CAM_CENTRE) < 0.1
-
-
-def test_views_ranked_by_mutual_neighbours_put_the_matched_views_first(site, frame_image):
-    """The learned-matcher fallback's cheap ranking agrees with the matcher: the views with
-    the most matches to 3D points come first; views facing away come last."""
-    from tasks.features import get_matcher
-    from tasks.localize import extract_frame_parts, frame_feature_config, views_by_mutual_neighbours
-
-    fcfg = frame_feature_config(site.feature_config, LocalizationConfig())
-    feats = extract_frame_parts(frame_image, fcfg, (1.0,), (1.0,), {})[0]
-    names = sorted(site._features)
-    ranked = views_by_mutual_neighbours(feats, site, names)
-    assert sorted(ranked) == names
-    matcher = get_matcher(fcfg)
-
-    def with_3d(name: str) -> int:
-        image = site.reconstruction.find_image_with_name(name)
-        m = matcher.match(feats, site.features(name))
-        return sum(image.points2D[int(j)].has_point3D() for _, j in m)
-
-    counts = {n: with_3d(n) for n in names}
-    best = sorted(names, key=lambda n: -counts[n])[:3]
-    assert set(best) <= set(ranked[:8]), (best, ranked[:8])
-    # And the last third holds the views the matcher finds little in (measured: the top
-    # four 263-325 matches, the last eight 15-42).
-    third = len(ranked) // 3
-    top = np.mean([counts[n] for n in ranked[:third]])
-    assert np.mean([counts[n] for n in ranked[-third:]]) < top / 3, counts
