@@ -50,11 +50,14 @@ class GroundPlaneConfig:
     track_weight_m: float = 4.0
     # Systematic error of the road height (triangulation bias, road camber), metres.
     road_systematic_m: float = 0.02
-    # The road under the track may slope: a plane through its points, with a Gaussian
-    # prior on the slope toward level (sigma, rise over run), replaces the level road only
-    # when its tilt is significant at this chi-square (2 degrees of freedom; 9.21 = 99 %).
+    # The road under the track may slope: the capture track's slope (a Gaussian prior on
+    # it toward level, sigma as rise over run) replaces the level road only when its tilt
+    # is significant at this chi-square (2 degrees of freedom; 9.21 = 99 %).
     road_slope_prior: float = 0.1
     road_tilt_chi2: float = 9.21
+    # Scatter of a panorama centre's height above the road within one run (SfM noise,
+    # suspension), metres.
+    track_height_sigma_m: float = 0.03
 
 
 @dataclass
@@ -249,105 +252,58 @@ def road_levels_under_track(
     return levels
 
 
-def road_plane_under_track(
-    points: FloatArray,
+def road_plane_from_track(
     centres: FloatArray,
-    segments: list[tuple[int, int]],
+    runs: NDArray[np.int64],
     level: TrackRoad,
     cfg: GroundPlaneConfig,
 ) -> PlaneFit | None:
-    """The road under the capture track as a possibly sloped plane, from points (N, 3) in a
-    levelled frame (z up), panorama centres (M, 3) and track segments.
+    """The road under the capture track as a possibly sloped plane, from the panorama
+    centres (M, 3) in a levelled frame (z up) and their capture runs (M,).
 
-    Starts from the points at ``level``'s depth below the track (within
-    ``cfg.road_window_m``), then twice fits ``z = a x + b y + c`` by least squares with the
-    slope prior ``cfg.road_slope_prior`` and re-collects the points near the track within
-    ``cfg.distance_threshold_m`` of the plane (a cross slope moves points off the level
-    away from the track). Returns None where the tilt is not significant
-    (``cfg.road_tilt_chi2``), too few points remain, or it exceeds ``cfg.max_tilt_deg``:
-    the level road stands (the levelled panoramas' up is better than a plane through a
-    few dozen noisy points)."""
-    points = np.asarray(points, float)
+    The capture camera rides at a fixed height above the road it drives on, so the road's
+    slope is the track's: ``z = a x + b y + c_run`` by least squares, one offset per run
+    (vehicles and mounts differ between runs), with the slope prior
+    ``cfg.road_slope_prior`` toward level and ``cfg.track_height_sigma_m`` per centre.
+    A direction no run drives along (a straight street's cross slope) stays level. The
+    plane then lies ``level.height`` (vertical) below the centres. Returns None where the
+    tilt is not significant (``cfg.road_tilt_chi2``) or exceeds ``cfg.max_tilt_deg``: the
+    level road stands. Road points are no substitute: their triangulation errors grow with
+    distance, and on level synthcutc sites they gave "significant" tilts of 0.3-0.4 deg."""
     centres = np.asarray(centres, float)
-    if len(points) == 0:
+    runs = np.asarray(runs, np.int64)
+    labels = sorted(set(runs.tolist()))
+    if len(centres) < 3:
         return None
-    dist, z_track = _distance_to_track(points[:, :2], centres, segments)
-    h = z_track - points[:, 2]
-    near = (dist <= cfg.track_radius_m) & (
-        np.abs(h - cfg.camera_height_m) <= 0.4 * cfg.camera_height_m
-    )
-    cand = points[near]
-    hc = h[near]
-    if len(cand) < max(3, cfg.road_min_support):
+    origin = centres.mean(axis=0)
+    q = centres - origin
+    A = np.zeros((len(q), 2 + len(labels)))
+    A[:, :2] = q[:, :2]
+    for k, r in enumerate(labels):
+        A[runs == r, 2 + k] = 1.0
+    w = 1.0 / cfg.track_height_sigma_m**2
+    prior = np.zeros((A.shape[1], A.shape[1]))
+    prior[0, 0] = prior[1, 1] = 1.0 / cfg.road_slope_prior**2
+    normal_eq = w * A.T @ A + prior
+    try:
+        cov = np.linalg.inv(normal_eq)
+    except np.linalg.LinAlgError:
         return None
-    # As for the levels: the road is right under the track, pavements beside it.
-    w_all = 1.0 / (1.0 + (dist[near] / cfg.track_weight_m) ** 2)
-    sigma_z = max(level.spread, 0.01)
-    origin = cand.mean(axis=0)
-    r = cand - origin
-    thr = cfg.distance_threshold_m
-    max_slope = np.tan(np.radians(cfg.max_tilt_deg))
-    prior = np.diag([1.0 / cfg.road_slope_prior**2, 1.0 / cfg.road_slope_prior**2, 0.0])
-
-    def weighted_fit(sel: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
-        w = w_all[sel] / sigma_z**2
-        A = np.column_stack([r[sel, 0], r[sel, 1], np.ones(int(sel.sum()))])
-        normal_eq = (A * w[:, None]).T @ A + prior
-        return np.linalg.solve(normal_eq, (A * w[:, None]).T @ r[sel, 2]), np.linalg.inv(normal_eq)
-
-    def resid(coef: FloatArray) -> FloatArray:
-        return np.asarray(r[:, 2] - (coef[0] * r[:, 0] + coef[1] * r[:, 1] + coef[2]))
-
-    # The level road is the first hypothesis; RANSAC (triples drawn near the track first)
-    # proposes sloped ones. A hypothesis counts only where its points under the track lie
-    # at the level's depth: pavements and car tops form planes too.
-    level_sel = np.abs(hc - level.height) <= cfg.road_window_m
-    hypotheses = (
-        [np.array([0.0, 0.0, float(np.median(r[level_sel, 2]))])] if level_sel.any() else []
-    )
-    rng = np.random.default_rng(cfg.seed)
-    p = w_all / w_all.sum()
-    for _ in range(400):
-        idx = rng.choice(len(cand), 3, replace=False, p=p)
-        A = np.column_stack([r[idx, :2], np.ones(3)])
-        if abs(np.linalg.det(A)) < 1e-6:
-            continue
-        coef = np.linalg.solve(A, r[idx, 2])
-        if np.hypot(coef[0], coef[1]) <= max_slope:
-            hypotheses.append(coef)
-    best, best_score = None, 0.0
-    for coef in hypotheses:
-        inl: NDArray[np.bool_] = np.abs(resid(coef)) <= thr
-        if int(inl.sum()) < cfg.road_min_support:
-            continue
-        if abs(float(np.median(hc[inl])) - level.height) > 2 * cfg.road_window_m:
-            continue
-        score = float(w_all[inl].sum())
-        if score > best_score:
-            best, best_score = coef, score
-    if best is None:
-        return None
-    sel = np.abs(resid(best)) <= thr
-    coef, cov = best, np.eye(3)
-    for _ in range(3):
-        if int(sel.sum()) < max(3, cfg.road_min_support):
-            return None
-        coef, cov = weighted_fit(sel)
-        sel = np.abs(resid(coef)) <= thr
+    coef = cov @ (w * A.T @ q[:, 2])
     slope = coef[:2]
     chi2 = float(slope @ np.linalg.solve(cov[:2, :2], slope))
     n = np.array([-slope[0], -slope[1], 1.0])
     n /= np.linalg.norm(n)
     tilt = float(np.degrees(np.arccos(n[2])))
     if chi2 < cfg.road_tilt_chi2 or tilt > cfg.max_tilt_deg:
-        log.info("road under the track: tilt %.2f deg (chi2 %.1f) not used", tilt, chi2)
+        log.info("capture track: tilt %.2f deg (chi2 %.1f): the road stays level", tilt, chi2)
         return None
-    d = -float(n @ (origin + np.array([0.0, 0.0, coef[2]])))
-    road_pts = cand[sel]
-    rmse = float(np.sqrt(np.mean((road_pts @ n + d) ** 2))) if len(road_pts) else float("nan")
+    # The road right below each centre, at the level's (vertical) depth under the track.
+    below = centres - np.array([0.0, 0.0, level.height])
+    d = -float(np.median(below @ n))
     heights = [float(x) for x in centres @ n + d]
-    fit = PlaneFit(True, "", n, d, rmse, len(road_pts), len(cand), heights)
-    log.info("road under the track slopes: tilt %.2f deg (chi2 %.1f), %s", tilt, chi2,
+    fit = PlaneFit(True, "", n, d, level.spread, level.support, level.candidates, heights)
+    log.info("the capture track slopes: tilt %.2f deg (chi2 %.1f), %s", tilt, chi2,
              fit.to_dict())  # fmt: skip
     return fit
 

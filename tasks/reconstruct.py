@@ -54,7 +54,7 @@ from tasks.ground_plane import (
     fit_ground_plane,
     road_level,
     road_levels_under_track,
-    road_plane_under_track,
+    road_plane_from_track,
 )
 from tasks.log import get_logger
 from tasks.masks import ConsistencyReport, MaskConfig, filter_inconsistent_points, geometric_mask
@@ -686,10 +686,9 @@ def georegister_and_fit_plane(
         road = road_level(levels, cfg.camera_height_m, sig_gps)
         if road is not None:
             extra["road_level_points"] = "with single-run points"
+    run_of_pano = np.array([runs[groups.index(g)] for g in pano_groups], np.int64)
     sloped = (
-        road_plane_under_track(sim.apply(road_pts_model), pano_centres, segments, road, gcfg)
-        if road is not None
-        else None
+        road_plane_from_track(pano_centres, run_of_pano, road, gcfg) if road is not None else None
     )
     if levels:
         extra["road_levels"] = [
@@ -745,10 +744,8 @@ def georegister_and_fit_plane(
             road = min(near, key=lambda lv: abs(lv.height - want)) if near else None
             sloped = None
         if road is not None:
-            sloped = road_plane_under_track(
-                sim.apply(road_pts_model), pano_centres, segments, road, gcfg
-            )
-            # Unless the road's points show a significant slope, the levelled panoramas'
+            sloped = road_plane_from_track(pano_centres, run_of_pano, road, gcfg)
+            # Unless the capture track shows a significant slope, the levelled panoramas'
             # up is far better than a plane through a few dozen noisy road points
             # (hundredths of a degree against tenths): the road plane is level, at the
             # road's height under the track.

@@ -20,10 +20,11 @@ from tasks.geo import rot_z, world_from_cam_rotation
 from tasks.georegister import GeoRegistrationConfig, Sim3, register_to_enu, rotation_between
 from tasks.ground_plane import (
     GroundPlaneConfig,
+    TrackRoad,
     fit_ground_plane,
     road_level,
     road_levels_under_track,
-    road_plane_under_track,
+    road_plane_from_track,
 )
 from tasks.masks import MaskConfig, filter_inconsistent_points, geometric_mask
 from tasks.providers.base import ImageryRecord
@@ -217,37 +218,33 @@ def test_road_under_the_track_is_the_lowest_supported_level_not_the_pavement():
     assert road_levels_under_track(far_road, centres, [(0, 1)], GroundPlaneConfig()) == []
 
 
-@pytest.mark.parametrize("grade", [0.0, 0.06])
-def test_road_under_the_track_follows_a_slope_and_stays_level_without_one(grade):
-    # A road falling 6 % toward the north-east (along and across the track), 30 noisy road
-    # points near the track, pavement 15 cm up beside it; the capture camera 2.5 m above.
+@pytest.mark.parametrize("grade", [0.0, 0.04])
+def test_the_road_plane_follows_the_capture_track_slope(grade):
+    # Two runs on crossing streets of a road falling toward the north-east (4 % east, 2 %
+    # north), each with its own camera height (2.45 and 2.58 m) and 2 cm of scatter.
     rng = np.random.default_rng(4)
-    g = np.array([grade, grade / 2])  # dz/dx, dz/dy
-
-    def ground(xy):
-        return -(xy @ g)
-
-    cxy = np.array([[0.0, 0.0], [6.0, 0.5], [12.0, 1.0], [18.0, 1.5]])
+    g = np.array([grade, grade / 2])  # dz/dx, dz/dy of the road
     n_true = np.array([g[0], g[1], 1.0]) / np.linalg.norm([g[0], g[1], 1.0])
-    centres = np.c_[cxy, ground(cxy)] + 2.5 * n_true
-    rxy = np.c_[rng.uniform(-2, 20, 30), rng.uniform(-4, 5, 30)]
-    road = np.c_[rxy, ground(rxy) + rng.normal(0, 0.015, 30)]
-    pxy = np.c_[rng.uniform(-2, 20, 30), rng.choice([-1, 1], 30) * rng.uniform(6, 8, 30)]
-    pav = np.c_[pxy, ground(pxy) + 0.15]
-    pts = np.concatenate([road, pav])
-    cfg = GroundPlaneConfig()
-    segs = [(0, 1), (1, 2), (2, 3)]
-    level = road_level(road_levels_under_track(pts, centres, segs, cfg), 2.5, 0.02)
-    assert level is not None
-    fit = road_plane_under_track(pts, centres, segs, level, cfg)
+    along_x = np.c_[np.arange(-12.0, 13.0, 6.0), np.full(5, 2.0)]
+    along_y = np.c_[np.full(4, -3.0), np.arange(-9.0, 10.0, 6.0)]
+    xy = np.concatenate([along_x, along_y])
+    runs = np.array([0] * 5 + [1] * 4)
+    height = np.where(runs == 0, 2.45, 2.58)
+    centres = np.c_[xy, -(xy @ g) + height + rng.normal(0, 0.02, len(xy))]
+    level = TrackRoad(2.5, 0.02, 20, 100, 0.02)
+    fit = road_plane_from_track(centres, runs, level, GroundPlaneConfig())
     if grade == 0.0:
-        assert fit is None  # no significant tilt: the level road stands
+        assert fit is None  # not significant: the level road stands
         return
     assert fit is not None
-    tilt_err = np.degrees(np.arccos(min(1.0, float(fit.normal @ n_true))))
-    assert tilt_err < 0.5, tilt_err
-    assert fit.camera_height_m == pytest.approx(2.5, abs=0.03)
-    assert fit.inliers >= 20
+    assert np.degrees(np.arccos(min(1.0, float(fit.normal @ n_true)))) < 0.2
+    # The plane lies the level's depth below the centres.
+    assert fit.camera_height_m == pytest.approx(2.5, abs=0.01)
+    # One street only: its cross slope is not known and stays level.
+    one = road_plane_from_track(centres[:5], runs[:5], level, GroundPlaneConfig())
+    assert one is not None
+    assert one.normal[1] == pytest.approx(0.0, abs=1e-3)
+    assert -one.normal[0] / one.normal[2] == pytest.approx(-g[0], abs=0.003)  # dz/dx
 
 
 def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
