@@ -78,10 +78,13 @@ TARGETS = {
 STAGE_ROWS: list[tuple[str, tuple[str, ...]]] = [
     ("model load", ("model_load",)),
     ("imagery", ("imagery",)),
-    ("decode", ("reconstruct/decode",)),
-    ("cutting", ("reconstruct/cutting", "cutting")),
-    ("masks", ("reconstruct/masks",)),
-    ("extraction", ("reconstruct/extraction", "extraction")),
+    # With more than one thread the site's images are cut, masked and extracted side by
+    # side: one row for the phase (the four below it are then empty).
+    ("views (threads)", ("reconstruct/views",)),
+    ("decode", ("reconstruct/decode", "reconstruct/views/decode")),
+    ("cutting", ("reconstruct/cutting", "reconstruct/views/cutting", "cutting")),
+    ("masks", ("reconstruct/masks", "reconstruct/views/masks")),
+    ("extraction", ("reconstruct/extraction", "reconstruct/views/extraction", "extraction")),
     ("retrieval", ("reconstruct/retrieval_index", "reconstruct/pair_selection")),
     ("matching", ("reconstruct/matching", "matching")),
     ("mapping", ("reconstruct/database", "reconstruct/mapping", "mapping")),
@@ -266,7 +269,7 @@ def tapped(tap: Tap | None, feature_cfg: Any) -> Iterator[None]:
 
     def make_views_tap(*a: Any, **k: Any) -> Any:
         out = make_views(*a, **k)
-        tap.views.extend(out)
+        tap.views.extend(out)  # list.extend is atomic: safe from the site's threads
         return out
 
     def match_tap(self: Any, f0: Any, f1: Any) -> Any:
@@ -347,6 +350,13 @@ def _stage_table(prof_dict: dict[str, Any]) -> dict[str, dict[str, float]]:
                 "peak_rss_gib": max(h["peak_rss_bytes"] for h in hit) / GIB,
                 "calls": sum(h["calls"] for h in hit),
             }
+    views = out.get("views (threads)")
+    if views is not None:
+        # Run on one thread, the phase's own stages are recorded beneath it (and have rows
+        # of their own): the phase row keeps only what they leave, so rows stay disjoint.
+        inner = [v for k, v in st.items() if k.startswith("reconstruct/views/")]
+        views["wall_s"] -= sum(v["wall_s"] for v in inner)
+        views["cpu_s"] -= sum(v["cpu_s"] for v in inner)
     return out
 
 
@@ -508,7 +518,10 @@ def pair_selection(
     t0 = time.perf_counter()
     reused = tap is not None and len(tap.views) > 0
     if tap is not None and reused:
-        views = list(tap.views)
+        # The run made its images' views on several threads, finishing in any order: put
+        # them back in the input order, which the retrieval vocabulary depends on.
+        rank = {img.group: k for k, img in enumerate(usable)}
+        views = sorted(tap.views, key=lambda v: (rank.get(v.group, len(rank)), v.name))
     else:
         views = [v for img in usable for v in rc.make_views(img, cfg, None)]
     t_views = time.perf_counter() - t0
@@ -642,9 +655,12 @@ def projections(doc: dict[str, Any]) -> dict[str, Any]:
         if not b or not views or not pairs:
             continue
         st = run["stages"]
-        rest = run["total_s"] - st.get("extraction", {}).get("wall_s", 0.0) - st.get(
+        # A threaded run has one row for its views (decode, cut, masks and extraction
+        # together, the last ~80 % of it): swapped out whole, it errs a little low.
+        ext = st.get("extraction") or st.get("views (threads)") or {}
+        rest = run["total_s"] - ext.get("wall_s", 0.0) - st.get(
             "matching", {}).get("wall_s", 0.0)  # fmt: skip
-        rest_cpu = cpu_total(run) - st.get("extraction", {}).get("cpu_s", 0.0) - st.get(
+        rest_cpu = cpu_total(run) - ext.get("cpu_s", 0.0) - st.get(
             "matching", {}).get("cpu_s", 0.0)  # fmt: skip
         for f, c in costs.items():
             if "extract_s_per_view" not in c:

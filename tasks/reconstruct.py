@@ -67,6 +67,7 @@ from tasks.panorama import (
     view_name,
 )
 from tasks.panorama import PRESETS as CUT_PRESETS
+from tasks.profiling import stage
 from tasks.providers.base import ImageryRecord
 from tasks.retrieval import PairReport, RetrievalConfig, RetrievalIndex, ViewGeometry, select_pairs
 
@@ -161,7 +162,11 @@ class _View:
 
 
 def _in_threads(fn: Callable[[_T], _R], items: list[_T], workers: int) -> list[_R]:
-    """``[fn(x) for x in items]``, on up to ``workers`` threads (in order)."""
+    """``[fn(x) for x in items]``, on up to ``workers`` threads (in order).
+
+    The threads do not see the caller's profiler (a context variable): stages that run
+    side by side cannot be told apart in process CPU time, so the caller times the whole
+    phase (:func:`tasks.profiling.stage`)."""
     if workers <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recon") as pool:
@@ -921,7 +926,9 @@ def reconstruct_site(
         # Images in parallel threads (decoding, remapping, SIFT and onnxruntime release
         # the GIL); results in input order, so the site is the same for any thread count.
         todo = list(usable)
-        for img, got in zip(todo, _in_threads(views_of, todo, cfg.num_threads), strict=True):
+        with stage("views"):
+            made = _in_threads(views_of, todo, cfg.num_threads)
+        for img, got in zip(todo, made, strict=True):
             if isinstance(got, ValueError):
                 log.warning("skipping %s: %s", img.record.image_id, got)
                 skipped.append({"image_id": img.record.image_id, "reason": str(got)})
@@ -957,11 +964,12 @@ def reconstruct_site(
         t = time.perf_counter()
         matcher = get_matcher(cfg.features)
         by_name = {v.name: v for v in views}
-        found = _in_threads(
-            lambda ab: matcher.match(by_name[ab[0]].features, by_name[ab[1]].features),
-            list(pair_report.pairs),
-            cfg.num_threads,
-        )
+        with stage("matching"):
+            found = _in_threads(
+                lambda ab: matcher.match(by_name[ab[0]].features, by_name[ab[1]].features),
+                list(pair_report.pairs),
+                cfg.num_threads,
+            )
         matches = dict(zip(pair_report.pairs, found, strict=True))
         timings["matching_s"] = time.perf_counter() - t
         stats["pairs"] = pair_report.summary()

@@ -92,10 +92,12 @@ def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
     doc = json.loads((out / "site_speed.json").read_text())  # strict JSON
     ours = doc["ours"]["sift"]
     assert ours["features_used"] == "sift"
-    for stage in ("imagery", "cutting", "extraction", "retrieval", "matching", "mapping",
+    # The site's views are made on 2 threads: one phase row (its stages ran side by side).
+    for stage in ("imagery", "views (threads)", "retrieval", "matching", "mapping",
                   "registration", "plane", "localization (all cameras)"):  # fmt: skip
         assert ours["stages"][stage]["wall_s"] > 0, stage
         assert ours["stages"][stage]["peak_rss_gib"] > 0.05, stage
+    assert "extraction" not in ours["stages"]  # not timed twice
     assert ours["total_s"] >= sum(v["wall_s"] for v in ours["stages"].values()) * 0.95
     assert 0 < ours["peak_rss_gib"] < 8
     assert ours["pairs"]["pairs"] > 0 and ours["views_total"] == 3 * 8
