@@ -47,6 +47,11 @@ class GateConfig:
     max_focal_sigma_frac: float = 0.05  # sigma(f) / f
     # Principal point within this fraction of the width / height of the frame centre.
     max_principal_offset_frac: float = 0.10
+    # |fy / fx - 1| at most this: digital sensors have square pixels. On synthcutc the
+    # right cameras came out within 1.4 %; two wrong ones at 5.8 % and 12.5 % (one accepted
+    # with fx 18 % off and distances 26 % off). Frames digitised from analog video with
+    # non-square pixels (720x480 at 10:11) need it raised to about 0.1.
+    max_aspect_deviation: float = 0.04
 
 
 def site_plane(site: Any) -> tuple[np.ndarray, float] | None:
@@ -138,7 +143,7 @@ def apply_gates(
 
 def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> list[str]:
     """The gates on what the camera is, not on how well it was measured: field of view,
-    principal point near the centre, distortion that keeps the frame monotonic, height
+    principal point near the centre, square pixels, distortion that keeps the frame monotonic, height
     above the road, distance from the catalog location. One reason per failed gate."""
     reasons: list[str] = []
     cam = result.intrinsics
@@ -156,6 +161,13 @@ def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> 
             reasons.append(
                 f"principal_point: ({cam.cx:.0f}, {cam.cy:.0f}) px is {100 * off:.1f} % of the "
                 f"frame from its centre > {100 * cfg.max_principal_offset_frac:.0f} %"
+            )
+        aspect = cam.fy / cam.fx if cam.fx > 0 else float("inf")
+        if abs(aspect - 1.0) > cfg.max_aspect_deviation:
+            reasons.append(
+                f"aspect: fy/fx = {aspect:.3f}, more than {100 * cfg.max_aspect_deviation:.0f} % "
+                "from square pixels (for analog video with non-square pixels raise "
+                "GateConfig.max_aspect_deviation)"
             )
         if cfg.require_monotonic_distortion and not cam.is_monotonic_in_frame():
             reasons.append(

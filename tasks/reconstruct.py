@@ -102,10 +102,11 @@ class ReconstructionConfig:
     use_height_scale: bool = True
     consistency_filter: bool = True
     min_matches: int = 15
-    # RANSAC trials of the two-view verification (COLMAP's default 10,000). Pairs that do
-    # not overlap run them all; on the standard site 2,000 halved the verification's CPU
-    # (13.3 -> 7.4 s) and kept 700 of its 706 verified pairs.
-    verification_max_trials: int = 2000
+    # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not
+    # overlap run them all: on the standard site 2,000 halved the verification's CPU
+    # (13.3 -> 7.4 s) and kept 700 of 706 verified pairs, but on synthcutc one camera's
+    # localization then went astray (a false accept, caught now by the aspect gate).
+    verification_max_trials: int = 10_000
     num_threads: int = 2
     seed: int = 0
     max_mapping_seconds: float = 1800.0

@@ -88,6 +88,23 @@ def test_principal_point_far_from_the_centre():
     assert apply_gates(good_result(intrinsics=near), PlaneSite()) == ("accepted", [])
 
 
+def test_pixels_far_from_square():
+    # Measured on synthcutc: a wrong camera accepted with fx 1143 and fy 1001 px (12.5 %).
+    cam = CameraIntrinsics(1280, 720, 1143.0, 1000.6, 616.0, 354.0)
+    status, reasons = apply_gates(good_result(intrinsics=cam), PlaneSite())
+    assert status == "rejected" and len(reasons) == 1
+    assert reasons[0].startswith("aspect: fy/fx = 0.875, more than 4 % from square pixels")
+    assert "GateConfig.max_aspect_deviation" in reasons[0]
+    near = CameraIntrinsics(1280, 720, 1000.0, 1014.0, 640.0, 360.0)  # 1.4 %: a right one
+    assert apply_gates(good_result(intrinsics=near), PlaneSite()) == ("accepted", [])
+    # Analog video digitised at 10:11 passes once the user says so.
+    ntsc = CameraIntrinsics(720, 480, 600.0, 600.0 * 11 / 10, 360.0, 240.0)
+    assert apply_gates(good_result(intrinsics=ntsc), PlaneSite())[0] == "rejected"
+    assert apply_gates(
+        good_result(intrinsics=ntsc), PlaneSite(), GateConfig(max_aspect_deviation=0.12)
+    ) == ("accepted", [])
+
+
 def test_camera_below_the_road_plane():
     status, reasons = apply_gates(good_result(), PlaneSite(plane=(np.array([0, 0, 1.0]), -8.0)))
     assert status == "rejected" and reasons[0].startswith("height_above_road: -2.00 m")
