@@ -84,6 +84,7 @@ class LocalizationConfig:
     # Cameras tried when one is implausible (see localize_frame's ``plausible``).
     max_hypotheses: int = 3
     min_view_correspondences: int = 8  # a view counts as "matched" with this many inliers
+    jackknife_focal: bool = True  # leave-one-view-out focal sigma (one refit per view)
     min_correspondences: int = 12  # below this, don't even try RANSAC
     ransac_max_error_px: float = 12.0  # generous: distortion is unknown during RANSAC
     ransac_min_inlier_ratio: float = 0.02
@@ -130,7 +131,9 @@ class LocalizationResult:
     """Outcome of localizing one frame.
 
     ``R_cam_from_enu`` (3, 3), ``t_cam_from_enu`` (3,) metres; ``intrinsics`` the refined
-    OpenCV camera; sigmas are 1-sigma from the adjustment's covariance.
+    OpenCV camera; sigmas are 1-sigma from the adjustment's covariance, except
+    ``focal_sigma_px``: the larger of that and the leave-one-view-out jackknife
+    (``focal_sigma_jackknife_px``), which sees the errors of the site's 3D points.
     """
 
     ok: bool
@@ -149,6 +152,8 @@ class LocalizationResult:
     retrieved_views: list[str] = field(default_factory=list)
     view_inliers: dict[str, int] = field(default_factory=dict)
     focal_sigma_px: float = float("nan")
+    # Leave-one-view-out spread of the focal (px; see view_jackknife_focal_sigma).
+    focal_sigma_jackknife_px: float = float("nan")
     position_sigma_m: float = float("nan")
     param_sigmas: dict[str, float] = field(default_factory=dict)
     prior_latlon: tuple[float, float] | None = None
@@ -881,6 +886,17 @@ def _localize_once(
         sol, corr = sol2, guided
     timings["guided"] = time.perf_counter() - t3
     fill_result(res, sol, corr.views, cfg)
+    if cfg.jackknife_focal:
+        t4 = time.perf_counter()
+        res.focal_sigma_jackknife_px = view_jackknife_focal_sigma(
+            sol, corr, cfg, cfg.min_view_correspondences
+        )
+        if np.isfinite(res.focal_sigma_jackknife_px):
+            # The reported sigma (and the gate's) is the larger of the two: on the demo a
+            # camera 4 % off in focal claimed 0.5 % from the covariance, 9.2 % here; the
+            # right synthcutc cameras stay within 2.5 %.
+            res.focal_sigma_px = max(res.focal_sigma_px, res.focal_sigma_jackknife_px)
+        timings["jackknife"] = time.perf_counter() - t4
     res.plausible = plausible is None or plausible(sol) is None
     res.timings_s = timings
     log.info(
@@ -889,6 +905,41 @@ def _localize_once(
         sol.intrinsics.fx, res.reprojection_error_px,
     )  # fmt: skip
     return res
+
+
+def view_jackknife_focal_sigma(
+    sol: PoseSolution,
+    corr: Correspondences,
+    cfg: LocalizationConfig,
+    min_view_inliers: int,
+) -> float:
+    """Jackknife sigma (px) of the focal length over the matched views: the camera is
+    refined again without each view's correspondences (those no other view voted for),
+    from ``sol``, and the spread of the focal estimates is scaled by (n - 1) / n. The
+    covariance sigma assumes the 3D points exact; a view whose points are off pulls the
+    focal, and only leaving it out shows by how much. NaN with fewer than 3 views."""
+    inl_views: dict[str, int] = defaultdict(int)
+    for ok, vs in zip(sol.inliers, corr.views, strict=False):
+        if ok:
+            for v in vs:
+                inl_views[v] += 1
+    views = [v for v, n in inl_views.items() if n >= min_view_inliers]
+    if len(views) < 3:
+        return float("nan")
+    w, h = sol.intrinsics.width, sol.intrinsics.height
+    focals = []
+    for v in views:
+        keep = np.array([vs != [v] and bool(vs) for vs in corr.views])
+        try:
+            alt = solve_camera(corr.uv[keep], corr.xyz[keep], w, h, cfg, init=sol)
+        except LocalizationError:
+            continue
+        focals.append(0.5 * (alt.intrinsics.fx + alt.intrinsics.fy))
+    n = len(focals)
+    if n < 3:
+        return float("nan")
+    f = np.asarray(focals)
+    return float(np.sqrt((n - 1) / n * np.sum((f - f.mean()) ** 2)))
 
 
 def _subset(corr: Correspondences, keep: NDArray[np.bool_]) -> Correspondences:

@@ -369,3 +369,52 @@ def test_guided_matching_keeps_the_camera(site, frame_image):
     assert res.num_inliers > plain.num_inliers  # more of the model's points found
     assert abs(res.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.005
     assert np.linalg.norm(res.center_in_enu - CAM_CENTRE) < 0.1
+
+
+def test_focal_jackknife_over_views_sees_one_view_with_wrong_points(site, frame_image):
+    """The leave-one-view-out focal sigma: small for a consistent site, large when one
+    view's 3D points are off (which the covariance, taking the points as exact, misses);
+    the reported focal sigma is the larger of the two."""
+    from tasks.localize import (
+        Correspondences,
+        _params_from,
+        project_params,
+        solve_camera,
+        view_jackknife_focal_sigma,
+    )
+
+    res = localize_frame(frame_image, site, LocalizationConfig())
+    assert res.ok and np.isfinite(res.focal_sigma_jackknife_px)
+    assert res.focal_sigma_jackknife_px < 0.01 * res.intrinsics.fx
+    assert res.focal_sigma_px >= res.focal_sigma_jackknife_px
+
+    # Exact correspondences on the street, split over four views; then view "d" gets its
+    # points spread 1 % wider across the camera's axis (a part of the model that is off,
+    # yet whose points stay inliers and pull the focal; at 4 % they become outliers).
+    rng = np.random.default_rng(3)
+    t_true = -R_TRUE @ CAM_CENTRE
+    xyz = np.c_[rng.uniform(-8, 8, 400), rng.uniform(5, 40, 400), rng.uniform(0, 6, 400)]
+    uv = project_params(_params_from(TRAFFIC_CAM, R_TRUE, t_true), xyz)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 960) & (uv[:, 1] > 0) & (uv[:, 1] < 540)
+    uv, xyz = uv[inside] + rng.normal(0, 0.3, (int(inside.sum()), 2)), xyz[inside]
+    views = [["abcd"[i % 4]] for i in range(len(uv))]
+    cfg = LocalizationConfig()
+
+    def jackknife(points: np.ndarray) -> tuple[float, float]:
+        sol = solve_camera(uv, points, 960, 540, cfg)
+        corr = Correspondences(uv, points, np.arange(len(uv)), views)
+        return view_jackknife_focal_sigma(sol, corr, cfg, 8), sol.intrinsics.fx
+
+    clean, _ = jackknife(xyz)
+    bent = xyz.copy()
+    d = np.array([v == ["d"] for v in views])
+    in_cam = (bent[d] - CAM_CENTRE) @ R_TRUE.T
+    bent[d] = CAM_CENTRE + (in_cam * [1.01, 1.01, 1.0]) @ R_TRUE
+    off, fx = jackknife(bent)
+    assert clean < 0.002 * fx, clean
+    assert off > 3 * clean, (off, clean)  # measured: 1.7 px against 0.3
+    # Fewer than three views: no jackknife.
+    two = Correspondences(
+        uv, xyz, np.arange(len(uv)), [["a" if i % 2 else "b"] for i in range(len(uv))]
+    )
+    assert np.isnan(view_jackknife_focal_sigma(solve_camera(uv, xyz, 960, 540, cfg), two, cfg, 8))
