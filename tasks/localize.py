@@ -545,8 +545,12 @@ def collect_correspondences(
     site: SiteLike,
     view_names: list[str],
     matcher: Any,
+    match_memo: dict[tuple[int, str], NDArray[np.int64]] | None = None,
 ) -> Correspondences:
     """Match the frame to each view and lift the matches through the views' tracks.
+
+    ``match_memo`` keeps each (part, view) match, keyed by the part object's id and the
+    view name, for the next call with the same parts (the caller keeps the parts alive).
 
     ``frame_features`` may be several extractions of the frame (scales, simulated tilts),
     each matched to the views on its own so that a point found twice does not fail the
@@ -576,7 +580,13 @@ def collect_correspondences(
             )  # fmt: skip
             continue
         for part, off in zip(parts, offsets[:-1], strict=True):
-            matches = np.asarray(matcher.match(part, vf), dtype=np.int64).reshape(-1, 2)
+            memo_key = (id(part), name)
+            if match_memo is not None and memo_key in match_memo:
+                matches = match_memo[memo_key]
+            else:
+                matches = np.asarray(matcher.match(part, vf), dtype=np.int64).reshape(-1, 2)
+                if match_memo is not None:
+                    match_memo[memo_key] = matches
             for qi, vi in matches:
                 p2 = pts2d[int(vi)]
                 if p2.has_point3D():
@@ -775,7 +785,10 @@ def localize_frame(
     except ValueError as e:
         return LocalizationResult(ok=False, reason=str(e), prior_latlon=prior_latlon)
     parts_memo: dict[tuple[float, float], Features] = {}
-    res = _localize_once(image, site, cfg, prior_latlon, plausible, parts_memo)
+    # Matches of a frame part to a view, shared by the attempts: the fallbacks match the
+    # views retrieval already matched, and the tilts' first part is the untilted frame.
+    match_memo: dict[tuple[int, str], NDArray[np.int64]] = {}
+    res = _localize_once(image, site, cfg, prior_latlon, plausible, parts_memo, match_memo)
     res.timings_s["read"] = time.perf_counter() - t0 - sum(res.timings_s.values())
     n_views = len(getattr(site, "view_names", []))
     attempts: list[tuple[str, LocalizationConfig]] = []
@@ -799,7 +812,7 @@ def localize_frame(
             break
         log.info("localization: %d inliers (%s); retrying with %s",
                  best.num_inliers, best.reason or "weak", label)  # fmt: skip
-        alt = _localize_once(image, site, acfg, prior_latlon, plausible, parts_memo)
+        alt = _localize_once(image, site, acfg, prior_latlon, plausible, parts_memo, match_memo)
         tried.append(label)
         for k, v in alt.timings_s.items():
             best.timings_s[f"{label}: {k}"] = v
@@ -825,6 +838,7 @@ def _localize_once(
     prior_latlon: tuple[float, float] | None,
     plausible: Callable[[PoseSolution], str | None] | None,
     parts_memo: dict[tuple[float, float], Features],
+    match_memo: dict[tuple[int, str], NDArray[np.int64]] | None = None,
 ) -> LocalizationResult:
     """One localization attempt of the decoded frame (see :func:`localize_frame`)."""
     from tasks.features import get_matcher
@@ -851,7 +865,7 @@ def _localize_once(
     else:
         views = site.retrieve(feats, cfg.top_k)
     res.retrieved_views = list(views)
-    corr = collect_correspondences(parts, site, list(views), get_matcher(fcfg))
+    corr = collect_correspondences(parts, site, list(views), get_matcher(fcfg), match_memo)
     timings["match"] = time.perf_counter() - t1
     res.num_correspondences = len(corr.uv)
     t2 = time.perf_counter()

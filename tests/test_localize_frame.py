@@ -418,3 +418,29 @@ def test_focal_jackknife_over_views_sees_one_view_with_wrong_points(site, frame_
         uv, xyz, np.arange(len(uv)), [["a" if i % 2 else "b"] for i in range(len(uv))]
     )
     assert np.isnan(view_jackknife_focal_sigma(solve_camera(uv, xyz, 960, 540, cfg), two, cfg, 8))
+
+
+def test_fallbacks_match_each_frame_part_to_each_view_once(site, frame_image, monkeypatch):
+    """Every attempt runs (a camera is never good enough here): retrieval's views, then
+    every view, then every view with the tilts. The untilted part meets each view once."""
+    import dataclasses
+
+    from tasks.features import get_matcher
+    from tasks.localize import frame_feature_config
+
+    cfg = dataclasses.replace(LocalizationConfig(), retry_below_inliers=10**9)
+    matcher = get_matcher(frame_feature_config(site.feature_config, cfg))
+    calls: list[tuple[int, int]] = []
+    original = type(matcher).match
+
+    def counting(self, f0, f1):
+        calls.append((id(f0), id(f1)))
+        return original(self, f0, f1)
+
+    monkeypatch.setattr(type(matcher), "match", counting)
+    monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
+    res = localize_frame(frame_image, site, cfg)
+    assert res.attempts == ["retrieval", "all views", "all views + tilts"]
+    n_views = len(site.view_names)
+    assert len(calls) == 3 * n_views  # three parts (tilts 1, 2, 3) against every view
+    assert len(set(calls)) == len(calls)
