@@ -78,6 +78,7 @@ _R = TypeVar("_R")
 
 SITE_JSON = "site.json"
 # 2: file bytes in the cache key; GPS scale sigma from the error model the residuals favour.
+# 3: the road level may use single-run points; the road plane follows the track's slope.
 SITE_VERSION = 3
 Status = Literal["ok", "rejected"]
 
@@ -617,10 +618,10 @@ def georegister_and_fit_plane(
 
     ``single_run_model`` (K, 3), model frame: points the consistency filter removed because
     one capture run alone saw them. Where the consistent points hold no road level, they
-    count for the road level under the track (only for it):
-    where the runs cross a junction on different arms, the road right under each run's
-    track is seen by that run alone, and a moving object stands above the road, never in
-    it, so it cannot pass for the deepest level."""
+    join them for the road level under the track (and for nothing else): where the runs
+    cross a junction on different arms, the road right under each run's track is seen by
+    that run alone, and a moving object stands above the road, never in it, so it cannot
+    pass for the deepest level."""
     groups, c_model, down_model = _group_centres(rec, group_of)
     gps = np.array(
         [
