@@ -257,6 +257,8 @@ def road_plane_from_track(
     runs: NDArray[np.int64],
     level: TrackRoad,
     cfg: GroundPlaneConfig,
+    points: FloatArray | None = None,
+    segments: list[tuple[int, int]] | None = None,
 ) -> PlaneFit | None:
     """The road under the capture track as a possibly sloped plane, from the panorama
     centres (M, 3) in a levelled frame (z up) and their capture runs (M,).
@@ -269,7 +271,11 @@ def road_plane_from_track(
     plane then lies ``level.height`` (vertical) below the centres. Returns None where the
     tilt is not significant (``cfg.road_tilt_chi2``) or exceeds ``cfg.max_tilt_deg``: the
     level road stands. Road points are no substitute: their triangulation errors grow with
-    distance, and on level synthcutc sites they gave "significant" tilts of 0.3-0.4 deg."""
+    distance, and on level synthcutc sites they gave "significant" tilts of 0.3-0.4 deg.
+    But they can veto: with ``points`` (N, 3) and the track ``segments``, the sloped plane
+    must hold more of the points near the track within ``cfg.distance_threshold_m`` than
+    the level road does (a two-panorama model without the rig had its centres 10 cm off
+    in height and a false 1.1 deg slope)."""
     centres = np.asarray(centres, float)
     runs = np.asarray(runs, np.int64)
     labels = sorted(set(runs.tolist()))
@@ -301,6 +307,20 @@ def road_plane_from_track(
     # The road right below each centre, at the level's (vertical) depth under the track.
     below = centres - np.array([0.0, 0.0, level.height])
     d = -float(np.median(below @ n))
+    if points is not None and segments is not None and len(points):
+        pts = np.asarray(points, float)
+        dist, z_track = _distance_to_track(pts[:, :2], centres, segments)
+        near = (dist <= cfg.track_radius_m) & (
+            np.abs(z_track - pts[:, 2] - cfg.camera_height_m) <= 0.4 * cfg.camera_height_m
+        )
+        z_level = float(np.median(centres[:, 2])) - level.height
+        on_level = int(np.sum(np.abs(pts[near, 2] - z_level) <= cfg.distance_threshold_m))
+        on_slope = int(np.sum(np.abs(pts[near] @ n + d) <= cfg.distance_threshold_m))
+        if on_slope <= on_level:
+            log.info("capture track: tilt %.2f deg (chi2 %.1f), but the road points near the "
+                     "track fit the level road as well (%d against %d): the road stays level",
+                     tilt, chi2, on_slope, on_level)  # fmt: skip
+            return None
     heights = [float(x) for x in centres @ n + d]
     fit = PlaneFit(True, "", n, d, level.spread, level.support, level.candidates, heights)
     log.info("the capture track slopes: tilt %.2f deg (chi2 %.1f), %s", tilt, chi2,

@@ -79,7 +79,8 @@ _R = TypeVar("_R")
 SITE_JSON = "site.json"
 # 2: file bytes in the cache key; GPS scale sigma from the error model the residuals favour.
 # 3: the road level may use single-run points; the road plane follows the track's slope.
-SITE_VERSION = 3
+# 4: a track slope the road points near the track do not show is vetoed.
+SITE_VERSION = 4
 Status = Literal["ok", "rejected"]
 
 
@@ -700,7 +701,11 @@ def georegister_and_fit_plane(
             extra["road_level_points"] = "with single-run points"
     run_of_pano = np.array([runs[groups.index(g)] for g in pano_groups], np.int64)
     sloped = (
-        road_plane_from_track(pano_centres, run_of_pano, road, gcfg) if road is not None else None
+        road_plane_from_track(
+            pano_centres, run_of_pano, road, gcfg, sim.apply(road_pts_model), segments
+        )
+        if road is not None
+        else None
     )
     if levels:
         extra["road_levels"] = [
@@ -756,7 +761,9 @@ def georegister_and_fit_plane(
             road = min(near, key=lambda lv: abs(lv.height - want)) if near else None
             sloped = None
         if road is not None:
-            sloped = road_plane_from_track(pano_centres, run_of_pano, road, gcfg)
+            sloped = road_plane_from_track(
+                pano_centres, run_of_pano, road, gcfg, sim.apply(road_pts_model), segments
+            )
             # Unless the capture track shows a significant slope, the levelled panoramas'
             # up is far better than a plane through a few dozen noisy road points
             # (hundredths of a degree against tenths): the road plane is level, at the

@@ -240,6 +240,15 @@ def test_the_road_plane_follows_the_capture_track_slope(grade):
     assert np.degrees(np.arccos(min(1.0, float(fit.normal @ n_true)))) < 0.2
     # The plane lies the level's depth below the centres.
     assert fit.camera_height_m == pytest.approx(2.5, abs=0.01)
+    # The road points near the track can veto a slope they do not show: on the sloped
+    # road the plane stands; with the same centres over level road points it does not.
+    segs = [(0, 1), (1, 2), (2, 3), (3, 4), (5, 6), (6, 7), (7, 8)]
+    pxy = xy[rng.integers(0, len(xy), 60)] + rng.normal(0, 2.0, (60, 2))
+    on_slope = np.c_[pxy, -(pxy @ g) + rng.normal(0, 0.01, 60)]
+    assert road_plane_from_track(centres, runs, level, GroundPlaneConfig(), on_slope, segs)
+    z_level = float(np.median(centres[:, 2])) - 2.5
+    on_level = np.c_[pxy, np.full(60, z_level) + rng.normal(0, 0.01, 60)]
+    assert road_plane_from_track(centres, runs, level, GroundPlaneConfig(), on_level, segs) is None
     # One street only: its cross slope is not known and stays level.
     one = road_plane_from_track(centres[:5], runs[:5], level, GroundPlaneConfig())
     assert one is not None
