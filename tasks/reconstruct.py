@@ -678,7 +678,9 @@ def georegister_and_fit_plane(
     ]
     sig_gps = reg.scale_rel_sigma if np.isfinite(reg.scale_rel_sigma) else 0.05
     sig_gps = max(sig_gps, 1e-3)
-    road_pts_model = pts_model
+    # The points the road level is measured on, in the model frame and in ENU (kept in
+    # step with ``sim``).
+    road_pts_model, road_pts = pts_model, pts
     levels = (
         road_levels_under_track(pts, pano_centres, segments, gcfg)
         if is_pano.any() and cfg.use_height_scale
@@ -695,15 +697,14 @@ def georegister_and_fit_plane(
         # Only then: on synthcutc s04 the single-run points smeared the road's level (a
         # weak peak) into spurious ones 10 cm deeper, and the pavement plane won.
         road_pts_model = np.concatenate([pts_model, np.asarray(single_run_model, float)])
-        levels = road_levels_under_track(sim.apply(road_pts_model), pano_centres, segments, gcfg)
+        road_pts = sim.apply(road_pts_model)
+        levels = road_levels_under_track(road_pts, pano_centres, segments, gcfg)
         road = road_level(levels, cfg.camera_height_m, sig_gps)
         if road is not None:
             extra["road_level_points"] = "with single-run points"
     run_of_pano = np.array([runs[groups.index(g)] for g in pano_groups], np.int64)
     sloped = (
-        road_plane_from_track(
-            pano_centres, run_of_pano, road, gcfg, sim.apply(road_pts_model), segments
-        )
+        road_plane_from_track(pano_centres, run_of_pano, road, gcfg, road_pts, segments)
         if road is not None
         else None
     )
@@ -750,19 +751,20 @@ def georegister_and_fit_plane(
         )
         reg.enu_from_model = sim
         pts = sim.apply(pts_model)
+        road_pts = sim.apply(road_pts_model)
         centres = sim.apply(c_model)
         pano_centres = centres[is_pano]
         plane = fit_ground_plane(pts, pano_centres, gcfg)
         if road is not None:
             # The same level, measured again in the rescaled frame.
-            again = road_levels_under_track(sim.apply(road_pts_model), pano_centres, segments, gcfg)
+            again = road_levels_under_track(road_pts, pano_centres, segments, gcfg)
             want = road.height * factor
             near = [lv for lv in again if abs(lv.height - want) <= gcfg.road_window_m]
             road = min(near, key=lambda lv: abs(lv.height - want)) if near else None
             sloped = None
         if road is not None:
             sloped = road_plane_from_track(
-                pano_centres, run_of_pano, road, gcfg, sim.apply(road_pts_model), segments
+                pano_centres, run_of_pano, road, gcfg, road_pts, segments
             )
             # Unless the capture track shows a significant slope, the levelled panoramas'
             # up is far better than a plane through a few dozen noisy road points
