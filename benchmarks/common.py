@@ -154,7 +154,8 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
     """``tasks.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
     (per view), ``views`` (per panorama), ``view_px`` (square view size), ``view_pitch``
-    (degrees, up +), ``top_k`` (retrieval neighbours per view), ``gps_pairs`` (frustum
+    (degrees, up +), ``down_views`` (views of the tilted ring per panorama),
+    ``down_pitch`` (its pitch, degrees), ``top_k`` (retrieval neighbours per view), ``gps_pairs`` (frustum
     neighbours per view); any other key is a ReconstructionConfig field (e.g. use_rig)."""
     import dataclasses
 
@@ -174,6 +175,10 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
         cut = dataclasses.replace(cut, width=px, height=px)
     if "view_pitch" in t:
         cut = dataclasses.replace(cut, pitch_deg=float(t.pop("view_pitch")))
+    if "down_views" in t:
+        cut = dataclasses.replace(cut, down_views=int(t.pop("down_views")))
+    if "down_pitch" in t:
+        cut = dataclasses.replace(cut, down_pitch_deg=float(t.pop("down_pitch")))
     if "top_k" in t:
         retrieval = dataclasses.replace(retrieval, top_k=int(t.pop("top_k")))
     if "gps_pairs" in t:

@@ -241,6 +241,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--view-pitch", type=float, default=None, help="pitch of the cut views, degrees up +"
     )
+    ap.add_argument(
+        "--down-views", type=int, default=None, help="views of the tilted ring per panorama"
+    )
+    ap.add_argument(
+        "--down-pitch", type=float, default=None, help="pitch of the tilted ring, degrees up +"
+    )
     ap.add_argument("--cameras", default="", help="comma list of camera ids (default: all)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
@@ -268,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         changes = dict(v["recon"])
         if args.features and "features" not in changes:
             changes["features"] = args.features
-        for key in ("max_keypoints", "top_k", "gps_pairs", "view_pitch"):
+        knobs = ("max_keypoints", "top_k", "gps_pairs", "view_pitch", "down_views", "down_pitch")
+        for key in knobs:
             if getattr(args, key) is not None:
                 changes[key] = getattr(args, key)
         recon = recon_config(args.recon_preset, changes)

@@ -50,6 +50,10 @@ class PanoramaCutConfig:
 
     ``hfov_deg`` is the horizontal field of view of every view; the vertical one follows
     from the aspect ratio (square pixels). ``pitch_deg`` is positive looking up.
+    ``down_views`` > 0 adds a second ring of that many yaws at ``down_pitch_deg``: the
+    level ring sees the road only at grazing angles from the capture height, the tilted
+    ring sees it beside the vehicle at 20-60 degrees down, as a pole camera does. Views
+    ``0 .. num_views - 1`` are the level ring, the rest the tilted one.
     """
 
     num_views: int = 12
@@ -58,10 +62,18 @@ class PanoramaCutConfig:
     height: int = 1024
     pitch_deg: float = 0.0
     interpolation: str = "linear"  # "linear" or "cubic"
+    down_views: int = 0
+    down_pitch_deg: float = -40.0
 
     def __post_init__(self) -> None:
         if self.num_views < 1:
             raise ValueError(f"num_views must be >= 1, got {self.num_views}")
+        if self.down_views < 0:
+            raise ValueError(f"down_views must be >= 0, got {self.down_views}")
+        if not -90.0 < self.down_pitch_deg < 0.0:
+            raise ValueError(
+                f"down_pitch_deg must be in (-90, 0) (looking down), got {self.down_pitch_deg}"
+            )
         if not 0.0 < self.hfov_deg < 180.0:
             raise ValueError(f"hfov_deg must be in (0, 180), got {self.hfov_deg}")
         if self.width < 8 or self.height < 8:
@@ -76,13 +88,25 @@ class PanoramaCutConfig:
         """The exact pinhole of every view (no distortion, centred principal point)."""
         return CameraIntrinsics.from_fov(self.width, self.height, self.hfov_deg)
 
+    @property
+    def views_per_panorama(self) -> int:
+        """Views cut from each panorama: both rings."""
+        return self.num_views + self.down_views
+
     def view_azimuth_deg(self, j: int) -> float:
         """Compass azimuth of view ``j``'s optical axis, degrees clockwise from north."""
-        return 360.0 * j / self.num_views
+        if j < self.num_views:
+            return 360.0 * j / self.num_views
+        # Half a step off the level ring's first yaw, so the two rings' seams differ.
+        return 360.0 * (j - self.num_views + 0.5) / self.down_views
+
+    def view_pitch_deg(self, j: int) -> float:
+        """Pitch of view ``j``'s optical axis, degrees, up +."""
+        return self.pitch_deg if j < self.num_views else self.down_pitch_deg
 
     def world_from_view(self, j: int) -> FloatArray:
         """Rotation (3, 3) ENU <- view ``j`` (levelled; heading = its azimuth)."""
-        return world_from_cam_rotation(self.view_azimuth_deg(j), -self.pitch_deg, 0.0)
+        return world_from_cam_rotation(self.view_azimuth_deg(j), -self.view_pitch_deg(j), 0.0)
 
     def rig_from_view(self, j: int) -> FloatArray:
         """Rotation (3, 3) view 0 (the rig's reference) <- view ``j``; the same for all panoramas."""
@@ -201,9 +225,11 @@ def equirect_view_maps(
     pano_height: int,
     cfg: PanoramaCutConfig,
     view_yaw_deg: float,
+    view_pitch_deg: float | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """cv2.remap maps (H, W) float32 of the view at ``view_yaw_deg`` (the view's azimuth
-    minus the panorama's heading, degrees) of a levelled panorama, from the cached grid.
+    minus the panorama's heading, degrees) and ``view_pitch_deg`` (default: the level
+    ring's ``cfg.pitch_deg``) of a levelled panorama, from the cached grid.
 
     The same maps as :func:`direct_equirect_maps` to within 1e-3 px (float32 rounding of
     the offset and the sum; the 0.1 px accuracy budget is 100 times that): ``map_x`` is
@@ -211,8 +237,9 @@ def equirect_view_maps(
     [-0.5, pano_width - 0.5). ``map_x`` is a new array; ``map_y`` is the cached one
     (read-only).
     """
+    pitch = cfg.pitch_deg if view_pitch_deg is None else view_pitch_deg
     base_x, map_y = base_equirect_grid(
-        pano_width, pano_height, cfg.width, cfg.height, cfg.hfov_deg, cfg.pitch_deg
+        pano_width, pano_height, cfg.width, cfg.height, cfg.hfov_deg, pitch
     )
     # float32 throughout: a float64 pass costs as much as the remap itself.
     map_x = base_x + np.float32(view_column_offset(pano_width, view_yaw_deg))
@@ -226,7 +253,7 @@ def pano_from_view_rotations(
 ) -> list[FloatArray]:
     """Rotations (3, 3) panorama frame <- view ``j`` for a panorama's provider orientation."""
     world_from_pano = world_from_pano_rotation(heading_deg, pitch_deg, roll_deg)
-    return [world_from_pano.T @ cfg.world_from_view(j) for j in range(cfg.num_views)]
+    return [world_from_pano.T @ cfg.world_from_view(j) for j in range(cfg.views_per_panorama)]
 
 
 def cut_equirectangular(
@@ -237,7 +264,8 @@ def cut_equirectangular(
     roll_deg: float = 0.0,
     use_cache: bool = True,
 ) -> list[PerspectiveView]:
-    """Cut a full-resolution equirectangular panorama (H, 2H, C) into ``cfg.num_views`` views.
+    """Cut a full-resolution equirectangular panorama (H, 2H, C) into its
+    ``cfg.views_per_panorama`` views.
 
     Angles in degrees are the provider's: compass heading of the centre column, pitch (up +)
     and roll of the panorama. Works for uint8 and float32 images (cv2.remap types).
@@ -266,7 +294,7 @@ def cut_equirectangular(
     ):
         if levelled:
             yaw = cfg.view_azimuth_deg(j) - heading_deg
-            map_x, map_y = equirect_view_maps(width, height, cfg, yaw)
+            map_x, map_y = equirect_view_maps(width, height, cfg, yaw, cfg.view_pitch_deg(j))
         else:
             map_x, map_y = direct_equirect_maps(width, height, intr, pano_from_view, rays)
         # In place: map_x is this view's own array (never the cached grid).

@@ -80,7 +80,8 @@ SITE_JSON = "site.json"
 # 2: file bytes in the cache key; GPS scale sigma from the error model the residuals favour.
 # 3: the road level may use single-run points; the road plane follows the track's slope.
 # 4: a track slope the road points near the track do not show is vetoed.
-SITE_VERSION = 4
+# 5: a fitted plane is the road only if its height passes the test a track level passes.
+SITE_VERSION = 5
 Status = Literal["ok", "rejected"]
 
 
@@ -112,6 +113,12 @@ class ReconstructionConfig:
     num_threads: int = 2
     seed: int = 0
     max_mapping_seconds: float = 1800.0
+    # Iterations of each local bundle adjustment while mapping (COLMAP's default: 100). A
+    # site of a few dozen rig frames gets a global adjustment after nearly every frame,
+    # which the local one only warms up. On a synthcutc site (96 views) mapping took 15.5
+    # CPU-s at the default, 11.3 at 10 and 8.9 at 3, with frame-centre distances the same
+    # to 0.003 % (two default runs differ by 0.002 %).
+    local_ba_max_iterations: int = 5
     write_views: bool = True
 
     def with_(self, **changes: Any) -> ReconstructionConfig:
@@ -443,7 +450,7 @@ def build_database(
         rig_configs = []
         if cfg.use_rig and any(v.rig_index is not None for v in views):
             rig_cams = []
-            for j in range(cfg.cut.num_views):
+            for j in range(cfg.cut.views_per_panorama):
                 # cam_from_rig = view_j <- view_0 (the reference), a pure rotation.
                 R_rig_from_view = cfg.cut.rig_from_view(j)
                 rig_cams.append(
@@ -483,6 +490,7 @@ def verify_and_map(
     opts.min_model_size = 3
     opts.multiple_models = True
     opts.max_runtime_seconds = int(cfg.max_mapping_seconds)
+    opts.ba_local_max_num_iterations = cfg.local_ba_max_iterations
     opts.ba_refine_principal_point = False
     opts.ba_refine_sensor_from_rig = False
     opts.extract_colors = cfg.write_views
@@ -722,13 +730,19 @@ def georegister_and_fit_plane(
             # The level's depth is vertical; the capture height stands along the normal.
             tilt_cos = float(sloped.normal[2]) if sloped is not None else 1.0
             h, sig_h = road.height * tilt_cos, road.sigma / road.height
+            sig_agree = sig_h
         else:
             h = plane.camera_height_m
             sig_h = cfg.camera_height_sigma_m / cfg.camera_height_m
+            # The fitted plane must pass the test a level under the track passes (the
+            # capture height known to centimetres): on synthcutc s04 a pavement plane
+            # 14 cm above the road, 6 % off a GPS scale good to 0.8 %, passed the loose
+            # test and put every ground distance of the site off by its height.
+            sig_agree = cfg.ground.road_systematic_m / max(h, 1e-6)
         factor_h = cfg.camera_height_m / h
         w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
         factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
-        if abs(factor_h - 1.0) > 3.0 * float(np.hypot(sig_gps, sig_h)):
+        if abs(factor_h - 1.0) > 3.0 * float(np.hypot(sig_gps, sig_agree)):
             # The two cues disagree beyond their errors: the plane is likely not the road
             # (a pavement or car tops): keep the GPS scale.
             log.warning(
@@ -1085,9 +1099,9 @@ def reconstruct_site(
                 for v in views
             },
             rig={
-                "num_views": cfg.cut.num_views,
+                "num_views": cfg.cut.views_per_panorama,
                 "rig_from_view": [
-                    cfg.cut.rig_from_view(j).tolist() for j in range(cfg.cut.num_views)
+                    cfg.cut.rig_from_view(j).tolist() for j in range(cfg.cut.views_per_panorama)
                 ],
             }
             if n_pano

@@ -123,6 +123,35 @@ def test_cached_grids_equal_the_direct_computation(interpolation: str) -> None:
         base_equirect_grid(512, 256, 96, 80, 75.0, -5.0)[0][0, 0] = 0.0
 
 
+def test_tilted_ring_views_see_their_rays_and_share_the_cached_grid_path() -> None:
+    """The second ring (``down_views`` at ``down_pitch_deg``): its views follow the level
+    ring's, look down at the configured pitch between the level ring's yaws, see the rays
+    they claim to a tenth of a pixel, and the cached path equals the ray-by-ray one."""
+    pano = _ray_field_pano(512)
+    cfg = PanoramaCutConfig(num_views=6, width=120, height=120, down_views=4, down_pitch_deg=-40.0)
+    assert cfg.views_per_panorama == 10
+    for heading, pitch, roll in ((33.0, 0.0, 0.0), (201.0, 1.5, -1.0)):
+        views = cut_equirectangular(pano, cfg, heading, pitch, roll)
+        assert len(views) == 10
+        for view in views:
+            err = _px_error(view, view.image.astype(np.float64))
+            assert err.max() < 0.1, (view.index, err.max())
+    level = cut_equirectangular(pano, cfg, 33.0)
+    for j in range(6, 10):
+        axis = level[j].world_from_view[:, 2]
+        assert np.degrees(np.arcsin(axis[2])) == pytest.approx(-40.0, abs=1e-9)
+        azimuth = np.degrees(np.arctan2(axis[0], axis[1])) % 360.0
+        assert azimuth == pytest.approx(90.0 * (j - 6 + 0.5), abs=1e-9)
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (256, 512, 3), dtype=np.uint8)
+    cached = cut_equirectangular(img, cfg, 77.0)
+    direct = cut_equirectangular(img, cfg, 77.0, use_cache=False)
+    for a, b in zip(cached, direct, strict=True):
+        assert np.abs(a.image.astype(int) - b.image.astype(int)).max() <= 1
+    with pytest.raises(ValueError, match="down_pitch_deg"):
+        PanoramaCutConfig(down_views=4, down_pitch_deg=10.0)
+
+
 def test_views_are_levelled_and_north_based_and_the_rig_is_constant():
     cfg = PanoramaCutConfig(num_views=12, width=64, height=64)
     pano = np.zeros((64, 128, 3), np.uint8)
