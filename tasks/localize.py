@@ -78,6 +78,10 @@ class LocalizationConfig:
     # the views of one (all views: 165 inliers, fx 0.3 %), the other needed the tilts
     # (278 inliers, fx 0.7 %).
     retry_below_inliers: int = 40
+    # ... or with fewer matched views than this (the gates' minimum): on synthcutc with
+    # the tilted ring, s01-melbourne-cam01's retrieved views gave a wrong camera of 61
+    # inliers from 2 views, which the gates reject; every view gave the right one.
+    retry_below_views: int = 3
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -808,7 +812,11 @@ def localize_frame(
     best, best_ok = res, _good(res, plausible is not None, cfg.retry_above_rms_px)
     tried = ["retrieval"]
     for label, acfg in attempts:
-        if best_ok and best.num_inliers >= cfg.retry_below_inliers:
+        if (
+            best_ok
+            and best.num_inliers >= cfg.retry_below_inliers
+            and best.matched_views >= cfg.retry_below_views
+        ):
             break
         log.info("localization: %d inliers (%s); retrying with %s",
                  best.num_inliers, best.reason or "weak", label)  # fmt: skip

@@ -114,7 +114,11 @@ class PanoramaCutConfig:
 
 
 PRESETS: dict[str, PanoramaCutConfig] = {
-    "default": PanoramaCutConfig(),
+    # The level ring and 4 views pitched 40 degrees down. On synthcutc (SIFT) the tilted
+    # ring gave every site a road level under the track (scale errors -0.43..+0.40 %, were
+    # -0.62..+2.24 %) and cut the distance median from 0.58 to 0.35 %, for a third more
+    # views and pairs.
+    "default": PanoramaCutConfig(down_views=4),
     # The paper's cuts: 12 yaws, 90 degrees horizontal FoV, 1920x1080.
     "paper": PanoramaCutConfig(width=1920, height=1080),
     # Matched to a 2048x1024 panorama's resolution (326 px/rad): for tests and small sites.
