@@ -328,6 +328,15 @@ def road_plane_from_track(
     return fit
 
 
+def height_agrees_with_gps(
+    height: float, camera_height_m: float, sig_gps: float, sig_height: float
+) -> bool:
+    """Whether a surface ``height`` below the capture track (GPS-scaled units) implies a
+    scale (``camera_height_m / height``) within 3 sigma of the GPS scale, for relative
+    sigmas ``sig_gps`` (GPS scale) and ``sig_height`` (the height's own)."""
+    return abs(camera_height_m / height - 1.0) <= 3.0 * float(np.hypot(sig_gps, sig_height))
+
+
 def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) -> TrackRoad | None:
     """Which of the levels under the track (:func:`road_levels_under_track`, deepest first)
     is the road: the deepest whose implied scale (camera height over the level's height)
@@ -336,8 +345,7 @@ def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) 
     one a pavement or kerb 10-20 cm higher -- about 6 % of scale, far outside the GPS
     scale's 1-2 %. None when no level agrees (the caller falls back to the plane fit)."""
     for lv in levels:
-        rel = abs(camera_height_m / lv.height - 1.0)
-        if rel <= 3.0 * float(np.hypot(sig_gps, lv.sigma / lv.height)):
+        if height_agrees_with_gps(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height):
             log.info("road under the capture track: %s", lv)
             return lv
     if levels:

@@ -52,6 +52,7 @@ from tasks.ground_plane import (
     PlaneFit,
     TrackRoad,
     fit_ground_plane,
+    height_agrees_with_gps,
     road_level,
     road_levels_under_track,
     road_plane_from_track,
@@ -742,7 +743,7 @@ def georegister_and_fit_plane(
         factor_h = cfg.camera_height_m / h
         w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
         factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
-        if abs(factor_h - 1.0) > 3.0 * float(np.hypot(sig_gps, sig_agree)):
+        if not height_agrees_with_gps(h, cfg.camera_height_m, sig_gps, sig_agree):
             # The two cues disagree beyond their errors: the plane is likely not the road
             # (a pavement or car tops): keep the GPS scale.
             log.warning(

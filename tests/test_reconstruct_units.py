@@ -22,6 +22,7 @@ from tasks.ground_plane import (
     GroundPlaneConfig,
     TrackRoad,
     fit_ground_plane,
+    height_agrees_with_gps,
     road_level,
     road_levels_under_track,
     road_plane_from_track,
@@ -272,6 +273,18 @@ def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
     # No level agrees (the road is not seen): none, the plane fit decides.
     assert road_level([paving, kerb_top], 2.5, 0.011) is None
     assert road_level([], 2.5, 0.011) is None
+
+
+def test_a_fitted_plane_must_pass_the_road_levels_test_not_the_capture_heights():
+    # synthcutc s04 without a road level under the track: the RANSAC plane was the
+    # pavement, 2.357 m below the track, with the GPS scale good to 0.8 %. Against the
+    # capture height's own 6 % sigma it passed and became the road (14 cm high); against
+    # a level's 2 cm it does not, and the nominal height stands.
+    cfg = GroundPlaneConfig()
+    sig_gps = 0.008
+    assert height_agrees_with_gps(2.357, 2.5, sig_gps, 0.15 / 2.5)  # the old, loose test
+    assert not height_agrees_with_gps(2.357, 2.5, sig_gps, cfg.road_systematic_m / 2.357)
+    assert height_agrees_with_gps(2.49, 2.5, sig_gps, cfg.road_systematic_m / 2.49)
 
 
 # --- masks ----------------------------------------------------------------------------
