@@ -14,6 +14,8 @@ the site is localized in it. Worlds are generated once under ``--cache``.
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import json
 import logging
 import sys
@@ -94,9 +96,28 @@ def existing_site(work: Path, images: list[tuple[Any, Path]]) -> Any | None:
     return None
 
 
+def localization_overrides(text: str, ap: argparse.ArgumentParser) -> dict[str, Any]:
+    """``key=value,...`` -> LocalizationConfig field overrides; an unknown field or a value
+    that is not a Python literal is a usage error naming it."""
+    from tasks.localize import LocalizationConfig
+
+    fields = {f.name for f in dataclasses.fields(LocalizationConfig)}
+    out: dict[str, Any] = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        key, sep, value = item.partition("=")
+        if not sep or key.strip() not in fields:
+            ap.error(f"--localization: {item!r} is not FIELD=VALUE of LocalizationConfig")
+        try:
+            out[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            ap.error(f"--localization: {value!r} for {key} is not a Python literal")
+    return out
+
+
 def run_variant(
     name: str, world: Path, recon: Any, work: Path, out: Path, max_sites: int | None = None,
     reuse_sites: bool = False, cameras: set[str] | None = None,
+    localization: dict[str, Any] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Calibrate every camera of ``world`` (of its first ``max_sites`` sites); returns the
     evaluation summary (+ timings). The evaluation is rewritten after every site, so an
@@ -108,6 +129,10 @@ def run_variant(
     cat = catalog_positions(world)
     provider = SyntheticProvider(world)
     cfg = CalibrateConfig(reconstruction=recon)
+    if localization:
+        cfg = dataclasses.replace(
+            cfg, localization=dataclasses.replace(cfg.localization, **localization)
+        )
     records: list[CalibrationRecord] = []
     site_info: dict[str, Any] = {}
     t0 = time.perf_counter()
@@ -247,6 +272,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--down-pitch", type=float, default=None, help="pitch of the tilted ring, degrees up +"
     )
+    ap.add_argument(
+        "--localization",
+        default="",
+        help="LocalizationConfig overrides, e.g. 'top_k=20,principal_point_prior_frac=0.01' "
+        "(scalar values, as Python literals)",
+    )
     ap.add_argument("--cameras", default="", help="comma list of camera ids (default: all)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
@@ -283,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         summaries[name] = run_variant(
             name, world, recon, work, args.out, args.max_sites, args.reuse_sites,
             {c.strip() for c in args.cameras.split(",") if c.strip()} or None,
+            localization_overrides(args.localization, ap),
         )  # fmt: skip
     md = markdown_table(summaries) + "".join(
         f"\n`{n}` site models:\n\n" + site_table(s.get("sites", {})) for n, s in summaries.items()
