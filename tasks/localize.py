@@ -71,13 +71,16 @@ class LocalizationConfig:
     frame_tilts: tuple[float, ...] = (1.0,)
     # Longest side of the frame the extractor sees (None: the site's resize_max).
     frame_resize_max: int | None = None
-    # Fallbacks when the first attempt has no plausible camera with this many inliers
-    # (the gates' minimum): match every view of a site with at most
+    # Fallbacks when the first attempt has no plausible camera with this many inliers:
+    # match every view of a site with at most
     # ``fallback_all_views_up_to`` views, then add ``fallback_tilts``. Measured on the two
     # synthcutc cameras SIFT lost (11 m up, 33 deg down at a street): retrieval had missed
     # the views of one (all views: 165 inliers, fx 0.3 %), the other needed the tilts
     # (278 inliers, fx 0.7 %).
-    retry_below_inliers: int = 40
+    # 100, not the gates' minimum of 40: on synthcutc s03-berlin-cam02's retrieved views gave a wrong
+    # camera of 59 inliers from 4 views (fx 28 % off) that passed every gate; every view
+    # gave 300 inliers and the right one. Two more cameras of 20 ran the fallbacks.
+    retry_below_inliers: int = 100
     # ... or with fewer matched views than this (the gates' minimum): on synthcutc with
     # the tilted ring, s01-melbourne-cam01's retrieved views gave a wrong camera of 61
     # inliers from 2 views, which the gates reject; every view gave the right one.
@@ -111,9 +114,15 @@ class LocalizationConfig:
     robust_loss: str = "huber"  # scipy least_squares loss
     loss_scale_px: float = 1.0
     # Gaussian prior on the principal point around the frame centre, sigma as a fraction of
-    # the width. Real and synthetic cameras are off-centre by up to ~3 %; at 25 % the Lund
-    # photos' principal points drifted 76-90 px and their rotations 2-8 deg with them.
-    principal_point_prior_frac: float | None = 0.03
+    # the width, weighed like one pixel residual. At 25 % the Lund photos' principal points
+    # drifted 76-90 px and their rotations 2-8 deg with them. The residuals' own evidence
+    # is overconfident: a traffic camera sees mostly road, where the principal point and
+    # the rotation trade off, and the site's 3D points carry correlated errors. On
+    # synthcutc (SIFT, 18 cameras, true offsets up to 3 % of each side) sigma 3 % gave cx /
+    # cy errors of 1.15 / 2.04 % and distances 0.35 / 0.64 / 3.63 % (median / RMSE / max),
+    # 1 %: 1.17 / 1.29 % and 0.33 / 0.59 / 3.41 %, 0.5 %: 0.80 / 1.35 % and 0.34 / 0.43 /
+    # 1.31 %. Well-observed principal points still move (tests).
+    principal_point_prior_frac: float | None = 0.005
     # Weak Gaussian priors where the data can be degenerate: tangential distortion near
     # zero (real lenses: |p| of a few 1e-3) and square pixels (fy/fx near 1). Measured on
     # synthcutc (SIFT): two cameras whose inliers bunched in part of the frame were
@@ -779,7 +788,8 @@ def localize_frame(
     ``cfg.max_hypotheses`` cameras), as a repeated structure can outvote the true one.
 
     When the first attempt finds no plausible camera with ``cfg.retry_below_inliers``
-    inliers and an RMS within ``cfg.retry_above_rms_px``, the fallbacks run in turn (every
+    inliers from ``cfg.retry_below_views`` matched views and an RMS within
+    ``cfg.retry_above_rms_px``, the fallbacks run in turn (every
     view of a small site, then simulated tilts too) and the plausible result with the most
     inliers is kept.
     """
