@@ -48,6 +48,9 @@ class LocalizationConfig:
     with the frame's width (a 1920 px frame gets twice the threshold)."""
 
     top_k: int = 15  # views retrieved by global descriptor
+    # Views of the site looking further down than this (degrees, up +) are not matched;
+    # None matches every view.
+    min_view_pitch_deg: float | None = None
     # Sites with at most this many views are matched against every view. On the tiny world
     # the views richest in 3D matches for a pole camera were not in VLAD's top 15 (which
     # held ~150 of the 1400 matches with 3D points), but matching all 72 views also let
@@ -875,13 +878,16 @@ def _localize_once(
         res.timings_s = timings
         return res
     t1 = time.perf_counter()
-    all_views = [str(v) for v in getattr(site, "view_names", [])]
+    skip: frozenset[str] = frozenset()
+    if cfg.min_view_pitch_deg is not None and hasattr(site, "views_below_pitch"):
+        skip = site.views_below_pitch(cfg.min_view_pitch_deg)
+    all_views = [str(v) for v in getattr(site, "view_names", []) if v not in skip]
     if all_views and len(all_views) <= cfg.match_all_views_up_to:
         # Retrieval order first (for the record), then the rest.
-        ranked = site.retrieve(feats, cfg.top_k)
+        ranked = site.retrieve(feats, cfg.top_k, skip) if skip else site.retrieve(feats, cfg.top_k)
         views = ranked + [v for v in all_views if v not in set(ranked)]
     else:
-        views = site.retrieve(feats, cfg.top_k)
+        views = site.retrieve(feats, cfg.top_k, skip) if skip else site.retrieve(feats, cfg.top_k)
     res.retrieved_views = list(views)
     corr = collect_correspondences(parts, site, list(views), get_matcher(fcfg), match_memo)
     timings["match"] = time.perf_counter() - t1

@@ -248,15 +248,29 @@ class SiteModel:
             raise SiteModelError(f"no features for view {image_name!r} in {self.site_dir}")
         return load_features(p)
 
-    def retrieve(self, features: Features, k: int) -> list[str]:
-        """Names of the ``k`` registered views most similar to ``features``, best first.
+    def retrieve(
+        self, features: Features, k: int, exclude: frozenset[str] = frozenset()
+    ) -> list[str]:
+        """Names of the ``k`` registered views most similar to ``features``, best first,
+        none of ``exclude``.
 
         Unregistered views are skipped: they have no 3D points to lift matches through (on
         the Lund street 4 of the top 5 for one photo were unregistered)."""
-        posed = self._posed_views()
+        posed = self._posed_views() - exclude
         n = len(self.view_names)
         ranked = self.index.query(features.descriptors, min(n, k + (n - len(posed))))
         return [v for v in ranked if v in posed][:k]
+
+    def views_below_pitch(self, min_pitch_deg: float) -> frozenset[str]:
+        """Registered views whose optical axis points further down than ``min_pitch_deg``
+        (degrees, up +; the model is in ENU, so z is up)."""
+        out = set()
+        for img in self.reconstruction.images.values():
+            if img.has_pose:
+                axis = img.cam_from_world().rotation.matrix()[2]  # the optical axis in ENU
+                if np.degrees(np.arcsin(np.clip(axis[2], -1.0, 1.0))) < min_pitch_deg:
+                    out.add(str(img.name))
+        return frozenset(out)
 
     def _posed_views(self) -> frozenset[str]:
         if self._posed is None:

@@ -254,7 +254,8 @@ def test_cli_help_and_bad_input(tmp_path: Path) -> None:
         assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["run", "--catalog", str(tmp_path / "missing.parquet"),
                               "--db", str(tmp_path / "x.duckdb"), "--no-progress"])  # fmt: skip
-    assert res.exit_code == 2 and "does not exist" in res.output
+    # The console wraps long lines (the temporary path's length decides where).
+    assert res.exit_code == 2 and "does not exist" in " ".join(res.output.split())
     res = runner.invoke(app, ["serve", "--catalog", "c.parquet", "--db", "d.duckdb",
                               "--cron", "not a cron"])  # fmt: skip
     assert res.exit_code == 2 and "cron" in res.output
