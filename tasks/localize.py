@@ -213,7 +213,9 @@ class SiteLike(Protocol):
 
     def features(self, image_name: str) -> Features: ...
 
-    def retrieve(self, features: Features, k: int) -> list[str]: ...
+    def retrieve(
+        self, features: Features, k: int, exclude: frozenset[str] = frozenset()
+    ) -> list[str]: ...
 
 
 # --- projection ---------------------------------------------------------------------
@@ -884,10 +886,10 @@ def _localize_once(
     all_views = [str(v) for v in getattr(site, "view_names", []) if v not in skip]
     if all_views and len(all_views) <= cfg.match_all_views_up_to:
         # Retrieval order first (for the record), then the rest.
-        ranked = site.retrieve(feats, cfg.top_k, skip) if skip else site.retrieve(feats, cfg.top_k)
+        ranked = site.retrieve(feats, cfg.top_k, skip)
         views = ranked + [v for v in all_views if v not in set(ranked)]
     else:
-        views = site.retrieve(feats, cfg.top_k, skip) if skip else site.retrieve(feats, cfg.top_k)
+        views = site.retrieve(feats, cfg.top_k, skip)
     res.retrieved_views = list(views)
     corr = collect_correspondences(parts, site, list(views), get_matcher(fcfg), match_memo)
     timings["match"] = time.perf_counter() - t1

@@ -207,8 +207,11 @@ class PlanarSite:
     def features(self, image_name: str) -> Features:
         return self._features[image_name]
 
-    def retrieve(self, features: Features, k: int) -> list[str]:
-        return self.index.query(features.descriptors, k)
+    def retrieve(
+        self, features: Features, k: int, exclude: frozenset[str] = frozenset()
+    ) -> list[str]:
+        return [v for v in self.index.query(features.descriptors, k + len(exclude))
+                if v not in exclude][:k]  # fmt: skip
 
 
 TRAFFIC_CAM = CameraIntrinsics(960, 540, 640.0, 642.0, 492.0, 264.0, -0.22, 0.06, 0.0008, -0.0006)
