@@ -124,8 +124,11 @@ class LocalizationConfig:
     # synthcutc (SIFT, 18 cameras, true offsets up to 3 % of each side) sigma 3 % gave cx /
     # cy errors of 1.15 / 2.04 % and distances 0.35 / 0.64 / 3.63 % (median / RMSE / max),
     # 1 %: 1.17 / 1.29 % and 0.33 / 0.59 / 3.41 %, 0.5 %: 0.80 / 1.35 % and 0.34 / 0.43 /
-    # 1.31 %. Well-observed principal points still move (tests).
-    principal_point_prior_frac: float | None = 0.005
+    # 1.31 %. But at 0.5 % the pinned principal point steadied the view jackknife: a demo
+    # camera 4.3 % off in focal showed a focal sigma of 0.7 % and was accepted (distances
+    # up to 9.7 % off); at 1 % and 3 % its sigma was 9 % and it was rejected. Well-observed
+    # principal points still move (tests).
+    principal_point_prior_frac: float | None = 0.01
     # Weak Gaussian priors where the data can be degenerate: tangential distortion near
     # zero (real lenses: |p| of a few 1e-3) and square pixels (fy/fx near 1). Measured on
     # synthcutc (SIFT): two cameras whose inliers bunched in part of the frame were

@@ -103,10 +103,10 @@ def test_exact_data_gives_exact_camera():
     np.testing.assert_allclose(-sol.R_cam_from_enu.T @ sol.t_cam_from_enu, centre, atol=1e-5)
     assert sol.rms_px < 1e-3
     # ... and with them (the default) it moves by a negligible amount on good data: the
-    # principal point, 10 px off centre here, by under half a pixel.
+    # principal point, 10 px off centre here, by under a tenth of a pixel.
     dflt = solve_camera(uv, p, 960, 540)
     np.testing.assert_allclose(dflt.intrinsics.colmap_params[:4], TRUE_CAM.colmap_params[:4],
-                               rtol=0, atol=0.5)  # fmt: skip
+                               rtol=0, atol=0.1)  # fmt: skip
     assert dflt.rms_px < 0.05
 
 
