@@ -155,8 +155,9 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
     (per view), ``views`` (per panorama), ``view_px`` (square view size), ``view_pitch``
     (degrees, up +), ``down_views`` (views of the tilted ring per panorama),
-    ``down_pitch`` (its pitch, degrees), ``top_k`` (retrieval neighbours per view), ``gps_pairs`` (frustum
-    neighbours per view); any other key is a ReconstructionConfig field (e.g. use_rig)."""
+    ``down_pitch`` (its pitch, degrees), ``top_k`` (retrieval neighbours per view),
+    ``gps_pairs`` (frustum neighbours per view); any other key is a ReconstructionConfig
+    field (e.g. use_rig)."""
     import dataclasses
 
     from tasks.reconstruct import PRESETS

@@ -31,7 +31,7 @@ class GateConfig:
     min_keypoints: int = 100  # fewer: blank, sky, blurred or featureless frame
     min_inliers: int = 40
     # Right cameras on synthcutc (SIFT) keep 0.43-0.91 of their correspondences, the Lund
-    # photos 0.53-0.59; a wrong camera on the hard world (100 inliers, 5 views, fx 7 %
+    # photos 0.53-0.59; a wrong camera on the hard world (100 inliers, 5 views, fx 7-8 %
     # off, distances 15 % off) kept 0.21 and passed every other gate.
     min_inlier_ratio: float = 0.30
     max_reprojection_error_px: float = 2.5  # RMS over inliers

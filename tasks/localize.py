@@ -80,9 +80,10 @@ class LocalizationConfig:
     # synthcutc cameras SIFT lost (11 m up, 33 deg down at a street): retrieval had missed
     # the views of one (all views: 165 inliers, fx 0.3 %), the other needed the tilts
     # (278 inliers, fx 0.7 %).
-    # 100, not the gates' minimum of 40: on synthcutc s03-berlin-cam02's retrieved views gave a wrong
-    # camera of 59 inliers from 4 views (fx 28 % off) that passed every gate; every view
-    # gave 300 inliers and the right one. Two more cameras of 20 ran the fallbacks.
+    # 100, not the gates' minimum of 40: on synthcutc s03-berlin-cam02's retrieved views
+    # gave a wrong camera of 59 inliers from 4 views (fx 28 % off) that passed every gate;
+    # every view gave 300 inliers and the right one. Two more cameras of 20 ran the
+    # fallbacks.
     retry_below_inliers: int = 100
     # ... or with fewer matched views than this (the gates' minimum): on synthcutc with
     # the tilted ring, s01-melbourne-cam01's retrieved views gave a wrong camera of 61

@@ -308,3 +308,42 @@ def test_panoramas_and_street_photos_reconstruct_together(tmp_path: Path):
     assert fig["centre_rmse_m"] <= fig["gps_rmse_m"] + 0.1, fig
     assert fig["normal_error_deg"] <= 0.5, fig
     assert abs(fig["camera_height_error_m"]) <= 0.1, fig
+
+
+# --- the tilted ring -------------------------------------------------------------------
+
+
+def test_tilted_ring_views_join_the_rig_and_register(tmp_path: Path):
+    """Panoramas cut into the level ring plus 4 views pitched 40 degrees down (the
+    default preset's cut): one rig frame of 16 views per panorama, registered, the
+    site's figures as good as the level ring's targets, and the site tells its tilted
+    views apart by their registered pose."""
+    import dataclasses
+
+    from tasks.providers.synthetic import SyntheticProvider
+    from tasks.reconstruct import reconstruct_site
+    from tasks.site_model import SiteModel
+    from tests.synth_cache import synth_world
+
+    world = synth_world("tiny", 0)
+    images = [(r, Path(r.uri or "")) for r in SyntheticProvider(world).records]
+    cfg = _cfg()
+    cfg = cfg.with_(cut=dataclasses.replace(cfg.cut, down_views=4, down_pitch_deg=-40.0))
+    res = reconstruct_site(images, tmp_path / "site", cfg)
+    assert res.status == "ok", res.reason
+    assert res.stats["views_total"] == 6 * 16
+    assert res.stats["views_registered"] >= 0.95 * res.stats["views_total"]
+    doc = json.loads((res.site_dir / "site.json").read_text())
+    assert doc["rig"]["num_views"] == 16
+    fig = site_figures(res.site_dir, world)
+    log.info("tilted-ring tiny-world figures: %s", fig)
+    assert fig["panoramas_registered"] == 6
+    assert abs(fig["scale_error"]) <= 0.02, fig
+    assert fig["normal_error_deg"] <= 0.5, fig
+    assert abs(fig["camera_height_error_m"]) <= 0.1, fig
+    site = SiteModel.load(res.site_dir)
+    tilted = site.views_below_pitch(-20.0)
+    registered = {n for n, v in doc["views"].items() if v["registered"]}
+    want = {n for n in registered if int(n[1:3]) >= 12}
+    assert tilted == want and len(want) >= 0.9 * 6 * 4
+    assert not set(site.retrieve(site.features(sorted(want)[0]), 10, tilted)) & tilted
