@@ -295,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
     args.out.mkdir(parents=True, exist_ok=True)
     summaries: dict[str, dict[str, Any]] = {}
+    localization = localization_overrides(args.localization, ap)
     for name in names:
         v = VARIANTS[name]
         world = (
@@ -314,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         summaries[name] = run_variant(
             name, world, recon, work, args.out, args.max_sites, args.reuse_sites,
             {c.strip() for c in args.cameras.split(",") if c.strip()} or None,
-            localization_overrides(args.localization, ap),
+            localization,
         )  # fmt: skip
     md = markdown_table(summaries) + "".join(
         f"\n`{n}` site models:\n\n" + site_table(s.get("sites", {})) for n, s in summaries.items()

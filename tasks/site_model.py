@@ -172,6 +172,7 @@ class SiteModel:
         self.site_dir = Path(site_dir)
         self.doc = doc
         self._posed: frozenset[str] | None = None
+        self._below_pitch: dict[float, frozenset[str]] = {}
 
     @classmethod
     def load(cls, site_dir: str | os.PathLike[str]) -> SiteModel:
@@ -263,14 +264,17 @@ class SiteModel:
 
     def views_below_pitch(self, min_pitch_deg: float) -> frozenset[str]:
         """Registered views whose optical axis points further down than ``min_pitch_deg``
-        (degrees, up +; the model is in ENU, so z is up)."""
-        out = set()
-        for img in self.reconstruction.images.values():
-            if img.has_pose:
-                axis = img.cam_from_world().rotation.matrix()[2]  # the optical axis in ENU
-                if np.degrees(np.arcsin(np.clip(axis[2], -1.0, 1.0))) < min_pitch_deg:
-                    out.add(str(img.name))
-        return frozenset(out)
+        (degrees, up +; the model is in ENU, so z is up). Remembered per threshold: every
+        localization attempt of every camera of the site asks."""
+        if min_pitch_deg not in self._below_pitch:
+            out = set()
+            for img in self.reconstruction.images.values():
+                if img.has_pose:
+                    axis = img.cam_from_world().rotation.matrix()[2]  # optical axis in ENU
+                    if np.degrees(np.arcsin(np.clip(axis[2], -1.0, 1.0))) < min_pitch_deg:
+                        out.add(str(img.name))
+            self._below_pitch[min_pitch_deg] = frozenset(out)
+        return self._below_pitch[min_pitch_deg]
 
     def _posed_views(self) -> frozenset[str]:
         if self._posed is None:
