@@ -144,6 +144,9 @@ class LocalizationConfig:
     max_principal_offset_frac: float = 0.10
     max_tangential: float = 0.008
     max_iterations: int = 200
+    # Refine the frame's camera with its inlier points freed, the site's views held
+    # (tasks.joint_refinement; the paper's last step).
+    joint_refinement: bool = False
 
 
 @dataclass
@@ -342,6 +345,24 @@ def _free_mask(cfg: LocalizationConfig, stage: int, n_inliers: int = 10**9) -> N
     return free
 
 
+def prior_residuals(
+    p: FloatArray, free: NDArray[np.bool_], width: int, height: int, cfg: LocalizationConfig
+) -> FloatArray:
+    """The weak priors' residuals for the free parameters of ``p`` (14,), each weighing
+    like one pixel residual at 1 sigma: tangential terms near zero, fy / fx near 1, the
+    principal point near the frame centre (see :class:`LocalizationConfig`)."""
+    priors: list[float] = []
+    if cfg.tangential_prior_sigma and free[_I["p1"]]:
+        priors += [p[_I["p1"]] / cfg.tangential_prior_sigma,
+                   p[_I["p2"]] / cfg.tangential_prior_sigma]  # fmt: skip
+    if cfg.aspect_prior_sigma and free[_I["fy"]]:
+        priors.append((p[_I["fy"]] / p[_I["fx"]] - 1.0) / cfg.aspect_prior_sigma)
+    if cfg.principal_point_prior_frac and free[_I["cx"]]:
+        sigma = cfg.principal_point_prior_frac * width
+        priors += [(p[_I["cx"]] - width / 2.0) / sigma, (p[_I["cy"]] - height / 2.0) / sigma]
+    return np.asarray(priors, dtype=np.float64)
+
+
 def _adjust(
     params0: FloatArray,
     uv: FloatArray,
@@ -354,7 +375,6 @@ def _adjust(
     """One-image bundle adjustment with constant 3D points. Returns (params, covariance)."""
     tie_fy = not free[_I["fy"]]
     scale = width / 1000.0
-    prior_sigma = cfg.principal_point_prior_frac * width if cfg.principal_point_prior_frac else None
 
     def full(x: FloatArray) -> FloatArray:
         p = params0.copy()
@@ -366,26 +386,7 @@ def _adjust(
     def residuals(x: FloatArray) -> FloatArray:
         p = full(x)
         r = (project_params(p, xyz) - uv).ravel()
-        priors: list[float] = []
-        if cfg.tangential_prior_sigma and free[_I["p1"]]:
-            priors += [p[_I["p1"]] / cfg.tangential_prior_sigma,
-                       p[_I["p2"]] / cfg.tangential_prior_sigma]  # fmt: skip
-        if cfg.aspect_prior_sigma and free[_I["fy"]]:
-            priors.append((p[_I["fy"]] / p[_I["fx"]] - 1.0) / cfg.aspect_prior_sigma)
-        if priors:
-            r = np.concatenate([r, priors])
-        if prior_sigma and free[_I["cx"]]:
-            # Scaled so that one prior residual weighs like one pixel residual at 1 sigma.
-            r = np.concatenate(
-                [
-                    r,
-                    [
-                        (p[_I["cx"]] - width / 2.0) / prior_sigma,
-                        (p[_I["cy"]] - height / 2.0) / prior_sigma,
-                    ],
-                ]
-            )
-        return r
+        return np.concatenate([r, prior_residuals(p, free, width, height, cfg)])
 
     x0 = params0[free]
     sol = least_squares(
@@ -929,6 +930,10 @@ def _localize_once(
             break
         sol, corr = sol2, guided
     timings["guided"] = time.perf_counter() - t3
+    if cfg.joint_refinement:
+        t5 = time.perf_counter()
+        sol = _jointly_refined(sol, corr, site, cfg, plausible)
+        timings["joint"] = time.perf_counter() - t5
     fill_result(res, sol, corr.views, cfg)
     if cfg.jackknife_focal:
         t4 = time.perf_counter()
@@ -949,6 +954,35 @@ def _localize_once(
         sol.intrinsics.fx, res.reprojection_error_px,
     )  # fmt: skip
     return res
+
+
+def _jointly_refined(
+    sol: PoseSolution,
+    corr: Correspondences,
+    site: SiteLike,
+    cfg: LocalizationConfig,
+    plausible: Callable[[PoseSolution], str | None] | None,
+) -> PoseSolution:
+    """``sol`` refined with its points freed (:mod:`tasks.joint_refinement`), or ``sol``
+    itself where that fails or gives an implausible camera. The jackknife that follows
+    refits from the refined camera with the site's points as built: points that have
+    absorbed the frame's observations would hide the spread it measures."""
+    from tasks.joint_refinement import refine_with_site_points
+
+    try:
+        refined, _ = refine_with_site_points(sol, corr, site.reconstruction, cfg)
+    except (LocalizationError, ValueError) as e:
+        log.info("joint refinement skipped: %s", e)
+        return sol
+    if not _lens_plausible(_params_from(refined.intrinsics, refined.R_cam_from_enu,
+                                        refined.t_cam_from_enu), refined.intrinsics.width,
+                           refined.intrinsics.height, cfg):  # fmt: skip
+        log.info("joint refinement gave an implausible lens; kept the camera before it")
+        return sol
+    if plausible is not None and plausible(refined) is not None:
+        log.info("joint refinement gave an implausible camera; kept the camera before it")
+        return sol
+    return refined
 
 
 def view_jackknife_focal_sigma(
