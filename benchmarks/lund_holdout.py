@@ -153,9 +153,10 @@ def recon_config(features: str) -> Any:
 
 def localization_variants() -> dict[str, Any]:
     """Localization settings measured: ``default`` (LocalizationConfig(), the result) and
-    two diagnostics showing what the weakly observed parameters cost: ``centred`` imposes
+    diagnostics: ``centred`` imposes
     the usual phone camera (principal point at the centre, fx = fy, p1 = p2 = 0; k1, k2
-    free) and ``focal_only`` also drops distortion (pose and one focal: P4Pf refined)."""
+    free), ``focal_only`` also drops distortion (pose and one focal: P4Pf refined), and
+    ``fixed_points`` leaves out the joint refinement (the site's points held)."""
     from tasks.localize import LocalizationConfig
 
     return {
@@ -173,6 +174,7 @@ def localization_variants() -> dict[str, Any]:
             refine_aspect=False,
             refine_distortion=False,
         ),
+        "fixed_points": dataclasses.replace(LocalizationConfig(), joint_refinement=False),
     }
 
 
@@ -550,11 +552,13 @@ def markdown(doc: dict[str, Any]) -> str:
     var = [(h["photo"], f"{h['features']}, {v}", r) for h in hold for v, r in h["variants"].items()]
     if var:
         lines += [
-            "## Diagnostics: fewer free intrinsics\n",
+            "## Diagnostics: fewer free intrinsics, and the site's points held\n",
             "The same hold-outs and models. `centred`: `LocalizationConfig("
             "refine_principal_point=False, refine_tangential=False, refine_aspect=False)` "
             "(principal point at the centre, fx = fy, p1 = p2 = 0; k1, k2 refined). "
-            "`focal_only`: also `refine_distortion=False` (one focal and the pose).\n",
+            "`focal_only`: also `refine_distortion=False` (one focal and the pose). "
+            "`fixed_points`: `joint_refinement=False` (the one-image adjustment's camera, "
+            "the site's points held).\n",
             holdout_table(var),
         ]
     models = [*doc["references"].values(), *[h["site"] for h in hold]]

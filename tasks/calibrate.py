@@ -61,8 +61,8 @@ _CACHEABLE_STATUSES = ("accepted", "rejected")
 # edit to it invalidates the cache, so that a cached record is never one the present
 # code would not write.
 _LOCALIZATION_SOURCES: tuple[str, ...] = (
-    "calibrate.py", "localize.py", "gates.py", "evaluate.py", "geo.py", "camera.py",
-    "site_model.py", "retrieval.py", "record.py", "features",
+    "calibrate.py", "localize.py", "joint_refinement.py", "gates.py", "evaluate.py",
+    "geo.py", "camera.py", "site_model.py", "retrieval.py", "record.py", "features",
 )  # fmt: skip
 # Libraries whose numerics decide the record (feature extraction, matching, RANSAC, the
 # refinement); a version change invalidates the cache.

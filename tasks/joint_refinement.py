@@ -134,7 +134,8 @@ def refine_with_site_points(
 
     ``sol`` solved from ``corr``; ``rec`` the site's pycolmap.Reconstruction (ENU metres)
     that ``corr.point3D_ids`` index. The frame's free parameters stay those of ``sol``
-    (with its priors); the inlier set stays ``sol.inliers``. Each residual is weighed as
+    (with its priors); the inlier set stays ``sol.inliers``; points seen by fewer than two
+    views are held. Each residual is weighed as
     a pixel of its own image, in the frame's pixels (a view 1024 px wide and a frame
     1920 px wide: a view pixel counts 1.9 frame pixels), under the same robust loss.
 
@@ -157,6 +158,10 @@ def refine_with_site_points(
     free_idx = np.flatnonzero(free)
     tie_fy = not free[PARAM_NAMES.index("fy")]
     n_pts, n_cam = len(inl), len(free_idx)
+    # A point seen by fewer than two of the site's views has no depth of its own in the
+    # site: freed, the frame alone would place it, and it would stop constraining the
+    # frame. Such points stay where they are.
+    held = np.bincount(obs.point, minlength=n_pts) < 2
     delta = cfg.loss_scale_px * scale
     huber = cfg.robust_loss == "huber"
 
@@ -232,6 +237,7 @@ def refine_with_site_points(
             Ud = U + lam * np.diag(np.diag(U))
             Vd = V + lam * np.einsum("kaa->ka", V)[:, :, None] * np.eye(3)
             Vinv = np.linalg.inv(Vd + 1e-12 * np.eye(3))
+            Vinv[held] = 0.0
             WVinv = np.einsum("kab,kbc->kac", W, Vinv)
             S = Ud - np.einsum("kac,kdc->ad", WVinv, W)
             b = gc - np.einsum("kac,kc->a", WVinv, gp)
@@ -254,8 +260,10 @@ def refine_with_site_points(
             break
     # Frame block of s^2 (J^T J)^-1 at the solution: the undamped Schur complement.
     n_res = 2 * n_pts + 2 * len(obs.point) + len(prior_res(p))
-    dof = max(n_res - n_cam - 3 * n_pts, 1)
-    S0 = U - np.einsum("kac,kdc->ad", np.einsum("kab,kbc->kac", W, np.linalg.pinv(V)), W)
+    dof = max(n_res - n_cam - 3 * int((~held).sum()), 1)
+    V0inv = np.linalg.pinv(V)
+    V0inv[held] = 0.0
+    S0 = U - np.einsum("kac,kdc->ad", np.einsum("kab,kbc->kac", W, V0inv), W)
     cov = np.zeros((_N, _N))
     cov[np.ix_(free_idx, free_idx)] = 2.0 * c / dof * np.linalg.pinv(S0)
     if tie_fy:

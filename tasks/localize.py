@@ -6,7 +6,8 @@ the pose and focal length with RANSAC (pycolmap's P4Pf inside LO-RANSAC), then r
 every OpenCV intrinsic (fx, fy, cx, cy, k1, k2, p1, p2) and the pose by robust least
 squares with the 3D points held constant -- a one-image bundle adjustment. Pose refinement
 alone cannot move the principal point; this adjustment can, because the points are fixed
-in metric ENU coordinates and span depth.
+in metric ENU coordinates and span depth. Last, the camera is refined once more with its
+inlier points freed and held by the site's views (:mod:`tasks.joint_refinement`).
 
 Everything is in the site's ENU frame (metres); pixels follow :mod:`tasks.geo` (centres at
 +0.5). ``R_cam_from_enu``/``t_cam_from_enu`` map ENU points into the camera frame.
@@ -144,9 +145,15 @@ class LocalizationConfig:
     max_principal_offset_frac: float = 0.10
     max_tangential: float = 0.008
     max_iterations: int = 200
-    # Refine the frame's camera with its inlier points freed, the site's views held
-    # (tasks.joint_refinement; the paper's last step).
-    joint_refinement: bool = False
+    # Last, refine the frame's camera with its inlier points freed, the site's views held
+    # (tasks.joint_refinement; the paper's last step), 0.1-0.2 s a camera. Measured in the
+    # same cached synthcutc sites (SIFT, 18 cameras): fx 0.40 -> 0.35 %, fy 0.42 -> 0.35,
+    # cx 1.17 -> 0.86, cy 1.29 -> 1.27, k1 17.6 -> 9.8, distances 0.33 / 0.59 / 3.41 ->
+    # 0.32 / 0.59 / 3.34 % (median / RMSE / max); hard world fx 0.67 -> 0.50, cx 2.58 ->
+    # 2.44. Worse on the demo's three accepted cameras (fx 0.39 -> 0.49 %, cy 1.31 -> 1.94),
+    # distances the same. Each synthcutc point is held by ~14 views and moves a few mm:
+    # the principal point is weakly observed, and that much moves it by pixels.
+    joint_refinement: bool = True
 
 
 @dataclass
@@ -930,6 +937,7 @@ def _localize_once(
             break
         sol, corr = sol2, guided
     timings["guided"] = time.perf_counter() - t3
+    fixed_points_sol = sol
     if cfg.joint_refinement:
         t5 = time.perf_counter()
         sol = _jointly_refined(sol, corr, site, cfg, plausible)
@@ -937,8 +945,11 @@ def _localize_once(
     fill_result(res, sol, corr.views, cfg)
     if cfg.jackknife_focal:
         t4 = time.perf_counter()
+        # From the camera the site's points gave as built: started from the jointly
+        # refined one, the refits of a demo camera 4 % off in focal stayed in its basin
+        # (sigma 6 px against 56 px) and the gate let it through.
         res.focal_sigma_jackknife_px = view_jackknife_focal_sigma(
-            sol, corr, cfg, cfg.min_view_correspondences
+            fixed_points_sol, corr, cfg, cfg.min_view_correspondences
         )
         if np.isfinite(res.focal_sigma_jackknife_px):
             # The reported sigma (and the gate's) is the larger of the two: on the demo a
@@ -964,9 +975,7 @@ def _jointly_refined(
     plausible: Callable[[PoseSolution], str | None] | None,
 ) -> PoseSolution:
     """``sol`` refined with its points freed (:mod:`tasks.joint_refinement`), or ``sol``
-    itself where that fails or gives an implausible camera. The jackknife that follows
-    refits from the refined camera with the site's points as built: points that have
-    absorbed the frame's observations would hide the spread it measures."""
+    itself where that fails or gives an implausible camera."""
     from tasks.joint_refinement import refine_with_site_points
 
     try:

@@ -26,9 +26,10 @@ FRAME_CENTRE = np.array([9.0, 2.0, 7.0])
 R_FRAME = world_from_cam_rotation(-25.0, 14.0, 0.5).T
 
 
-def _site(seed: int):
+def _site(seed: int, single_every: int = 0):
     """A reconstruction of three close street views and their points, the stored points
-    moved along the views' mean ray by 4 % of their depth (sigma); the true points (N, 3)."""
+    moved along the views' mean ray by 4 % of their depth (sigma); the true points (N, 3).
+    With ``single_every`` k, every k-th point is seen by the first view alone."""
     rng = np.random.default_rng(seed)
     n = 1500
     truth = np.c_[rng.uniform(-12, 12, n), rng.uniform(12, 40, n), rng.uniform(0, 9, n)]
@@ -54,14 +55,17 @@ def _site(seed: int):
         image = pycolmap.Image(
             name=f"v{i}.jpg", keypoints=obs[i - 1][0][seen], camera_id=1, image_id=i
         )
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R_view), -R_view @ c))
+        rec.add_image_with_trivial_frame(
+            image, pycolmap.Rigid3d(pycolmap.Rotation3d(R_view), -R_view @ c)
+        )
     ids = []
     for k, xyz in enumerate(stored):
+        seen_by = [1] if single_every and k % single_every == 0 else [1, 2, 3]
         track = pycolmap.Track()
-        for i in range(1, len(VIEW_CENTRES) + 1):
+        for i in seen_by:
             track.add_element(i, k)
         pid = rec.add_point3D(xyz, track)
-        for i in range(1, len(VIEW_CENTRES) + 1):
+        for i in seen_by:
             rec.image(i).set_point3D_for_point2D(k, pid)
         ids.append(pid)
     return rec, truth, stored, np.asarray(ids, dtype=np.int64)
@@ -117,3 +121,16 @@ def test_joint_refinement_recovers_what_wrong_points_bent(seed):
     assert np.median(moved_err) < 0.3 * np.median(stored_err)
     assert joint.rms_px < sol.rms_px
     assert joint.sigma("fx") > 0 and np.isfinite(joint.sigma("cx"))
+
+
+def test_points_of_a_single_view_are_held():
+    rec, truth, stored, ids = _site(0, single_every=2)
+    corr, inside = _frame_correspondences(truth, stored, ids, 0)
+    sol = solve_camera(corr.uv, corr.xyz, 960, 540, LocalizationConfig())
+    inl = np.flatnonzero(sol.inliers)
+    _, points = refine_with_site_points(sol, corr, rec, LocalizationConfig())
+    moved = np.linalg.norm(points - corr.xyz[inl], axis=1)
+    held = np.flatnonzero(inside)[inl] % 2 == 0
+    assert held.sum() > 50 and (~held).sum() > 50
+    assert np.all(moved[held] == 0.0)
+    assert np.median(moved[~held]) > 0.01

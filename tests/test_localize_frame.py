@@ -447,3 +447,17 @@ def test_fallbacks_match_each_frame_part_to_each_view_once(site, frame_image, mo
     n_views = len(site.view_names)
     assert len(calls) == 3 * n_views  # three parts (tilts 1, 2, 3) against every view
     assert len(set(calls)) == len(calls)
+
+
+def test_joint_refinement_holds_points_of_one_view_and_not_the_jackknife(site, frame_image):
+    """The joint refinement (on by default) runs last; every point of this site is seen by
+    one view, so none is freed and the camera stays the one-image adjustment's. The view
+    jackknife refits from that camera either way."""
+    on = localize_frame(frame_image, site, LocalizationConfig())
+    off = localize_frame(frame_image, site, LocalizationConfig(joint_refinement=False))
+    assert on.ok and off.ok
+    assert "joint" in on.timings_s and "joint" not in off.timings_s
+    assert on.focal_sigma_jackknife_px == pytest.approx(off.focal_sigma_jackknife_px)
+    assert on.intrinsics.fx == pytest.approx(off.intrinsics.fx, rel=1e-4)
+    assert on.intrinsics.cx == pytest.approx(off.intrinsics.cx, abs=0.5)  # solvers differ
+    assert np.linalg.norm(on.center_in_enu - off.center_in_enu) < 1e-3
