@@ -135,9 +135,9 @@ def refine_with_site_points(
     ``sol`` solved from ``corr``; ``rec`` the site's pycolmap.Reconstruction (ENU metres)
     that ``corr.point3D_ids`` index. The frame's free parameters stay those of ``sol``
     (with its priors); the inlier set stays ``sol.inliers``; points seen by fewer than two
-    views are held. Each residual is weighed as
-    a pixel of its own image, in the frame's pixels (a view 1024 px wide and a frame
-    1920 px wide: a view pixel counts 1.9 frame pixels), under the same robust loss.
+    views are held. Each residual is weighed as a pixel of its own image, in the frame's
+    pixels (a view 1024 px wide and a frame 1920 px wide: a view pixel counts 1.9 frame
+    pixels), under the same robust loss.
 
     Levenberg-Marquardt on the Schur complement of the points: each point's 3x3 block is
     eliminated, leaving a system in the camera's parameters alone, so an iteration costs
@@ -195,7 +195,8 @@ def refine_with_site_points(
         return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-12))
 
     def cost(p: FloatArray, pts: FloatArray) -> float:
-        return rho(frame_res(p, pts)) + rho(view_res(pts)) + 0.5 * float(np.sum(prior_res(p) ** 2))
+        # The priors pass through the loss too, as in the one-image adjustment.
+        return rho(frame_res(p, pts)) + rho(view_res(pts)) + rho(prior_res(p))
 
     p = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
     pts = corr.xyz[inl].copy()
@@ -223,10 +224,10 @@ def refine_with_site_points(
             hs = q[:, axis] - pts[:, axis]
             Jf[:, :, axis] = (frame_res(p, q) - rf) / hs[:, None]
             Jv[:, :, axis] = (view_res(q) - rv) / hs[obs.point, None]
-        wf, wv = weights(rf), weights(rv)
+        wf, wv, wp = weights(rf), weights(rv), weights(rp)
         # Normal equations: U (camera), V (3x3 per point), W (camera x point), gradients.
-        U = np.einsum("kia,ki,kib->ab", Jc, wf, Jc) + Jpc.T @ Jpc
-        gc = -np.einsum("kia,ki,ki->a", Jc, wf, rf) - Jpc.T @ rp
+        U = np.einsum("kia,ki,kib->ab", Jc, wf, Jc) + Jpc.T @ (wp[:, None] * Jpc)
+        gc = -np.einsum("kia,ki,ki->a", Jc, wf, rf) - Jpc.T @ (wp * rp)
         V = np.einsum("kia,ki,kib->kab", Jf, wf, Jf)
         np.add.at(V, obs.point, np.einsum("mia,mi,mib->mab", Jv, wv, Jv))
         gp = -np.einsum("kia,ki,ki->ka", Jf, wf, rf)
