@@ -146,11 +146,11 @@ class LocalizationConfig:
     max_tangential: float = 0.008
     max_iterations: int = 200
     # Last, refine the frame's camera with its inlier points freed, the site's views held
-    # (tasks.joint_refinement; the paper's last step), 0.1-0.2 s a camera. Measured in the
+    # (tasks.joint_refinement; the paper's last step), 0.1-0.8 s a camera. Measured in the
     # same cached synthcutc sites (SIFT, 18 cameras): fx 0.40 -> 0.35 %, fy 0.42 -> 0.35,
-    # cx 1.17 -> 0.86, cy 1.29 -> 1.27, k1 17.6 -> 9.8, distances 0.33 / 0.59 / 3.41 ->
-    # 0.32 / 0.59 / 3.34 % (median / RMSE / max); hard world fx 0.67 -> 0.50, cx 2.58 ->
-    # 2.44. Worse on the demo's three accepted cameras (fx 0.39 -> 0.49 %, cy 1.31 -> 1.94),
+    # cx 1.17 -> 0.99, cy 1.29 -> 1.28, k1 17.6 -> 9.8, distances 0.33 / 0.59 / 3.41 ->
+    # 0.31 / 0.58 / 3.34 % (median / RMSE / max); hard world fx 0.67 -> 0.49, cx 2.58 ->
+    # 2.45. Worse on the demo's three accepted cameras (fx 0.39 -> 0.48 %, cy 1.31 -> 1.94),
     # distances the same. Each synthcutc point is held by ~14 views and moves a few mm:
     # the principal point is weakly observed, and that much moves it by pixels.
     joint_refinement: bool = True
