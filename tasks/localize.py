@@ -116,6 +116,17 @@ class LocalizationConfig:
     # 11 synthcutc cameras (SIFT): inliers +40 %, fx error 0.63 -> 0.45 %, cx 3.8 -> 2.8 %,
     # rotation 0.94 -> 0.63 deg, ground distances unchanged, localization time +15 %.
     guided_radii_px: tuple[float, ...] = (40.0, 15.0)
+    # After the guided rounds, one more at the last radius over every view of the site,
+    # not only the matched ones: points the retrieved views do not see can fill the parts
+    # of the frame they miss. The fallbacks and the jackknife go by what the matched views
+    # gave before it (a wrong camera gains points this way too: applied to both guided
+    # rounds and to the evidence, it lifted s03-berlin-cam02's wrong 59-inlier camera past
+    # the fallbacks and the gates, fx 28 % off). Measured in cached sites (SIFT), distance
+    # median / RMSE / max %: synthcutc 0.31 / 0.58 / 3.34 -> 0.38 / 0.58 / 2.95 (cx 0.99 ->
+    # 1.48, fy 0.35 -> 0.52), hard 1.26 / 1.69 / 2.69 -> 1.13 / 1.51 / 2.46 (fx 0.49 ->
+    # 0.16), a held-out world (synthcutc seed 2025) 0.55 / 0.83 / 3.15 -> 0.44 / 0.79 /
+    # 2.03 (fx 0.25 -> 0.17, cy 0.90 -> 0.48); about 1 s a camera.
+    guided_all_views: bool = True
     robust_loss: str = "huber"  # scipy least_squares loss
     loss_scale_px: float = 1.0
     # Gaussian prior on the principal point around the frame centre, sigma as a fraction of
@@ -189,6 +200,10 @@ class LocalizationResult:
     prior_latlon: tuple[float, float] | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
     plausible: bool = True  # the plausibility check passed (or none ran)
+    # Inliers and matched views before guided matching over every view (the evidence the
+    # fallbacks go by; -1: not localized).
+    base_inliers: int = -1
+    base_matched_views: int = -1
     attempts: list[str] = field(default_factory=list)  # "retrieval", then fallbacks tried
 
     @property
@@ -654,28 +669,20 @@ def guided_correspondences(
 
     rec = site.reconstruction
     width, height = sol.intrinsics.width, sol.intrinsics.height
-    pid_list: list[int] = []
-    desc_list: list[NDArray[np.float32]] = []
+    pid_parts: list[NDArray[np.int64]] = []
+    desc_parts: list[NDArray[np.float32]] = []
     view_of: list[str] = []
     for name in view_names:
-        image = rec.find_image_with_name(name)
-        if image is None:
-            continue
-        vf = site.features(name)
-        pts2d = image.points2D
-        if len(vf) != len(pts2d):
-            continue
-        for idx, p2 in enumerate(pts2d):
-            if p2.has_point3D():
-                pid_list.append(int(p2.point3D_id))
-                desc_list.append(vf.descriptors[idx])
-                view_of.append(name)
+        pids, vdesc = _observed_points(site, name)
+        pid_parts.append(pids)
+        desc_parts.append(vdesc)
+        view_of += [name] * len(pids)
     empty = Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64), [])
-    if not pid_list or len(feats) == 0:
+    if not view_of or len(feats) == 0:
         return empty
-    uniq = sorted(set(pid_list))
-    xyz_of = {pid: np.asarray(rec.point3D(pid).xyz, dtype=np.float64) for pid in uniq}
-    xyz = np.array([xyz_of[p] for p in pid_list])
+    pid_list = np.concatenate(pid_parts)
+    uniq, inverse = np.unique(pid_list, return_inverse=True)
+    xyz = np.array([rec.point3D(int(pid)).xyz for pid in uniq], dtype=np.float64)[inverse]
     params = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
     uv = project_params(params, xyz)
     R = sol.R_cam_from_enu
@@ -691,29 +698,56 @@ def guided_correspondences(
     r = radius_px * width / 1000.0
     ratio = cfg.match_ratio if cfg.match_ratio is not None else 0.9
     fdesc = feats.descriptors.astype(np.float32)
-    desc = np.asarray(desc_list, dtype=np.float32)
-    best: dict[int, tuple[float, int]] = {}  # keypoint -> (distance, observation index)
-    for i in np.flatnonzero(valid):
-        cand = tree.query_ball_point(uv[i], r)
-        if not cand:
-            continue
-        d = np.linalg.norm(fdesc[cand] - desc[i], axis=1)
-        order = np.argsort(d)
-        if len(order) > 1 and d[order[0]] > ratio * d[order[1]]:
-            continue
-        k = int(cand[order[0]])
-        if k not in best or d[order[0]] < best[k][0]:
-            best[k] = (float(d[order[0]]), int(i))
-    if not best:
+    desc = np.concatenate(desc_parts)
+    obs_ids = np.flatnonzero(valid)
+    # Every (observation, keypoint within r of its projection) candidate, as arrays.
+    near = tree.sparse_distance_matrix(cKDTree(uv[obs_ids]), r, output_type="ndarray")
+    if len(near) == 0:
         return empty
-    kps = sorted(best)
-    obs = [best[k][1] for k in kps]
+    cand_kp = near["i"].astype(np.int64)
+    cand_obs = obs_ids[near["j"]]
+    dist = np.empty(len(cand_kp), dtype=np.float32)
+    for a in range(0, len(cand_kp), 1 << 16):  # bounded memory: 64k candidates at a time
+        b = a + (1 << 16)
+        dist[a:b] = np.linalg.norm(fdesc[cand_kp[a:b]] - desc[cand_obs[a:b]], axis=1)
+    # Per observation (candidates are grouped by observation): nearest and second nearest
+    # descriptor in its window, then Lowe's ratio among them.
+    order = np.lexsort((dist, cand_obs))
+    cand_obs, cand_kp, dist = cand_obs[order], cand_kp[order], dist[order]
+    first = np.flatnonzero(np.r_[True, cand_obs[1:] != cand_obs[:-1]])
+    n_in = np.diff(np.r_[first, len(cand_obs)])
+    second = np.where(n_in > 1, dist[np.minimum(first + 1, len(dist) - 1)], np.inf)
+    keep = ~(dist[first] > ratio * second)
+    win_obs, win_kp, win_d = cand_obs[first][keep], cand_kp[first][keep], dist[first][keep]
+    # One observation per keypoint: the smallest distance (ties: the first observation).
+    order = np.lexsort((win_obs, win_d, win_kp))
+    win_obs, win_kp, win_d = win_obs[order], win_kp[order], win_d[order]
+    lead = np.r_[True, win_kp[1:] != win_kp[:-1]]
+    kps, obs = win_kp[lead], win_obs[lead]  # keypoints ascending
+    if not len(kps):
+        return empty
     return Correspondences(
         feats.keypoints[kps].astype(np.float64),
         xyz[obs],
-        np.array([pid_list[o] for o in obs], dtype=np.int64),
+        pid_list[obs],
         [[view_of[o]] for o in obs],
     )
+
+
+def _observed_points(site: SiteLike, name: str) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """3D point ids (K,) a view observes and its descriptors of them (K, D): the site's
+    memo where it keeps one (:meth:`tasks.site_model.SiteModel.observed_points`)."""
+    memo = getattr(site, "observed_points", None)
+    if memo is not None:
+        out: tuple[NDArray[np.int64], NDArray[np.float32]] = memo(name)
+        return out
+    image = site.reconstruction.find_image_with_name(name)
+    vf = site.features(name)
+    if image is None or not image.has_pose or len(vf) != image.num_points2D():
+        return np.zeros(0, np.int64), np.zeros((0, vf.descriptors.shape[1]), np.float32)
+    idx = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
+    pids = np.array([image.point2D(int(i)).point3D_id for i in idx], dtype=np.int64)
+    return pids, np.ascontiguousarray(vf.descriptors[idx], dtype=np.float32)
 
 
 def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> FeatureConfig:
@@ -841,22 +875,30 @@ def localize_frame(
     for label, acfg in attempts:
         if (
             best_ok
-            and best.num_inliers >= cfg.retry_below_inliers
-            and best.matched_views >= cfg.retry_below_views
+            and _support(best)[0] >= cfg.retry_below_inliers
+            and _support(best)[1] >= cfg.retry_below_views
         ):
             break
         log.info("localization: %d inliers (%s); retrying with %s",
-                 best.num_inliers, best.reason or "weak", label)  # fmt: skip
+                 _support(best)[0], best.reason or "weak", label)  # fmt: skip
         alt = _localize_once(image, site, acfg, prior_latlon, plausible, parts_memo, match_memo)
         tried.append(label)
         for k, v in alt.timings_s.items():
             best.timings_s[f"{label}: {k}"] = v
         alt_ok = _good(alt, plausible is not None, cfg.retry_above_rms_px)
-        if (alt_ok, alt.num_inliers) > (best_ok, best.num_inliers):
+        if (alt_ok, _support(alt)[0]) > (best_ok, _support(best)[0]):
             alt.timings_s = best.timings_s
             best, best_ok = alt, alt_ok
     best.attempts = tried
     return best
+
+
+def _support(res: LocalizationResult) -> tuple[int, int]:
+    """Inliers and matched views the retrieved (or matched) views gave, before guided
+    matching over every view."""
+    if res.base_inliers >= 0:
+        return res.base_inliers, res.base_matched_views
+    return res.num_inliers, res.matched_views
 
 
 def _good(res: LocalizationResult, checked: bool, max_rms_px: float) -> bool:
@@ -920,24 +962,21 @@ def _localize_once(
         # and match each only to frame keypoints near its projection. Far more true matches
         # survive than in unguided image-to-image matching across the pole-to-street
         # change of viewpoint.
-        guided = guided_correspondences(feats, site, list(views), sol, radius, cfg)
-        if len(guided.uv) <= int(sol.inliers.sum()):
+        sol, corr, grown = _guided_round(feats, site, list(views), sol, corr, radius, cfg,
+                                         plausible)  # fmt: skip
+        if not grown:
             break
-        try:
-            # From the current camera, not a fresh RANSAC: the guided pairs were chosen
-            # near its projections, and a fresh RANSAC over them can settle on another
-            # camera that the window's ambiguous matches happen to support.
-            sol2 = solve_camera(guided.uv, guided.xyz, width, height, cfg, init=sol)
-        except LocalizationError as e:
-            log.info("guided matching at %.0f px gave no better camera: %s", radius, e)
-            break
-        if int(sol2.inliers.sum()) <= int(sol.inliers.sum()):
-            break
-        if plausible is not None and plausible(sol2) is not None:
-            break
-        sol, corr = sol2, guided
+    # What the matched views support decides the fallbacks and which attempt wins, and the
+    # jackknife refits over them: the extension below finds points near any camera's
+    # projections, a wrong one's too.
+    base_sol, base_corr = sol, corr
+    res.base_inliers = int(sol.inliers.sum())
+    res.base_matched_views = _matched_views(sol, corr.views, cfg)
+    others = [v for v in getattr(site, "view_names", []) if v not in set(views)]
+    if cfg.guided_all_views and cfg.guided_radii_px and others:
+        sol, corr, _ = _guided_round(feats, site, list(views) + others, sol, corr,
+                                     cfg.guided_radii_px[-1], cfg, plausible)  # fmt: skip
     timings["guided"] = time.perf_counter() - t3
-    fixed_points_sol = sol
     if cfg.joint_refinement:
         t5 = time.perf_counter()
         sol = _jointly_refined(sol, corr, site, cfg, plausible)
@@ -945,11 +984,11 @@ def _localize_once(
     fill_result(res, sol, corr.views, cfg)
     if cfg.jackknife_focal:
         t4 = time.perf_counter()
-        # From the camera the site's points gave as built: started from the jointly
-        # refined one, the refits of a demo camera 4 % off in focal stayed in its basin
-        # (sigma 6 px against 56 px) and the gate let it through.
+        # From the camera the site's points gave as built, before the extension: started
+        # from the jointly refined one, the refits of a demo camera 4 % off in focal stayed
+        # in its basin (sigma 6 px against 56 px) and the gate let it through.
         res.focal_sigma_jackknife_px = view_jackknife_focal_sigma(
-            fixed_points_sol, corr, cfg, cfg.min_view_correspondences
+            base_sol, base_corr, cfg, cfg.min_view_correspondences
         )
         if np.isfinite(res.focal_sigma_jackknife_px):
             # The reported sigma (and the gate's) is the larger of the two: on the demo a
@@ -965,6 +1004,47 @@ def _localize_once(
         sol.intrinsics.fx, res.reprojection_error_px,
     )  # fmt: skip
     return res
+
+
+def _guided_round(
+    feats: Features,
+    site: SiteLike,
+    view_names: list[str],
+    sol: PoseSolution,
+    corr: Correspondences,
+    radius: float,
+    cfg: LocalizationConfig,
+    plausible: Callable[[PoseSolution], str | None] | None,
+) -> tuple[PoseSolution, Correspondences, bool]:
+    """One round of guided matching over ``view_names``: the refined camera and its
+    correspondences when it has more inliers and is plausible (True), else the inputs."""
+    width, height = sol.intrinsics.width, sol.intrinsics.height
+    guided = guided_correspondences(feats, site, view_names, sol, radius, cfg)
+    if len(guided.uv) <= int(sol.inliers.sum()):
+        return sol, corr, False
+    try:
+        # From the current camera, not a fresh RANSAC: the guided pairs were chosen near
+        # its projections, and a fresh RANSAC over them can settle on another camera that
+        # the window's ambiguous matches happen to support.
+        sol2 = solve_camera(guided.uv, guided.xyz, width, height, cfg, init=sol)
+    except LocalizationError as e:
+        log.info("guided matching at %.0f px gave no better camera: %s", radius, e)
+        return sol, corr, False
+    if int(sol2.inliers.sum()) <= int(sol.inliers.sum()):
+        return sol, corr, False
+    if plausible is not None and plausible(sol2) is not None:
+        return sol, corr, False
+    return sol2, guided, True
+
+
+def _matched_views(sol: PoseSolution, views: list[list[str]], cfg: LocalizationConfig) -> int:
+    """Views with at least ``cfg.min_view_correspondences`` of the solution's inliers."""
+    per_view: dict[str, int] = defaultdict(int)
+    for ok, vs in zip(sol.inliers, views, strict=False):
+        if ok:
+            for v in vs:
+                per_view[v] += 1
+    return sum(1 for n in per_view.values() if n >= cfg.min_view_correspondences)
 
 
 def _jointly_refined(

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tasks.camera import CameraIntrinsics
 from tasks.features.base import FeatureConfig, Features
@@ -173,6 +174,7 @@ class SiteModel:
         self.doc = doc
         self._posed: frozenset[str] | None = None
         self._below_pitch: dict[float, frozenset[str]] = {}
+        self._observed: dict[str, tuple[NDArray[np.int64], NDArray[np.float32]]] = {}
 
     @classmethod
     def load(cls, site_dir: str | os.PathLike[str]) -> SiteModel:
@@ -261,6 +263,23 @@ class SiteModel:
         n = len(self.view_names)
         ranked = self.index.query(features.descriptors, min(n, k + (n - len(posed))))
         return [v for v in ranked if v in posed][:k]
+
+    def observed_points(self, image_name: str) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+        """The 3D point ids (K,) a registered view observes and the view's descriptors of
+        them (K, D), in keypoint order; empty for a view without a pose. Remembered: guided
+        matching asks for every view of the site, for every camera and round."""
+        if image_name not in self._observed:
+            img = self.reconstruction.find_image_with_name(image_name)
+            f = self.features(image_name)
+            if img is None or not img.has_pose or len(f) != img.num_points2D():
+                pids = np.zeros(0, np.int64)
+                desc = np.zeros((0, f.descriptors.shape[1]), np.float32)
+            else:
+                idx = np.asarray(img.get_observation_point2D_idxs(), dtype=np.int64)
+                pids = np.array([img.point2D(int(i)).point3D_id for i in idx], dtype=np.int64)
+                desc = np.ascontiguousarray(f.descriptors[idx], dtype=np.float32)
+            self._observed[image_name] = (pids, desc)
+        return self._observed[image_name]
 
     def views_below_pitch(self, min_pitch_deg: float) -> frozenset[str]:
         """Registered views whose optical axis points further down than ``min_pitch_deg``

@@ -461,3 +461,21 @@ def test_joint_refinement_holds_points_of_one_view_and_not_the_jackknife(site, f
     assert on.intrinsics.fx == pytest.approx(off.intrinsics.fx, rel=1e-4)
     assert on.intrinsics.cx == pytest.approx(off.intrinsics.cx, abs=0.5)  # solvers differ
     assert np.linalg.norm(on.center_in_enu - off.center_in_enu) < 1e-3
+
+
+def test_guided_matching_over_every_view_finds_more_of_the_frame(
+    site, frame_image, monkeypatch
+):
+    """Guided over every view of the site, not only the matched ones, the camera keeps
+    points the retrieved views do not see."""
+    monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
+    few = LocalizationConfig(top_k=3, guided_all_views=False, fallback_tilts=())
+    matched = localize_frame(frame_image, site, few)
+    every = localize_frame(
+        frame_image, site, LocalizationConfig(top_k=3, guided_all_views=True, fallback_tilts=())
+    )
+    assert matched.ok and every.ok
+    assert every.num_inliers > matched.num_inliers
+    assert len(every.view_inliers) > len(matched.view_inliers)
+    assert abs(every.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.01
+    assert np.linalg.norm(every.center_in_enu - CAM_CENTRE) < 0.1
