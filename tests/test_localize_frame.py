@@ -463,9 +463,7 @@ def test_joint_refinement_holds_points_of_one_view_and_not_the_jackknife(site, f
     assert np.linalg.norm(on.center_in_enu - off.center_in_enu) < 1e-3
 
 
-def test_guided_matching_over_every_view_finds_more_of_the_frame(
-    site, frame_image, monkeypatch
-):
+def test_guided_matching_over_every_view_finds_more_of_the_frame(site, frame_image, monkeypatch):
     """Guided over every view of the site, not only the matched ones, the camera keeps
     points the retrieved views do not see."""
     monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
