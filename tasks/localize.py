@@ -737,17 +737,13 @@ def guided_correspondences(
 def _observed_points(site: SiteLike, name: str) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
     """3D point ids (K,) a view observes and its descriptors of them (K, D): the site's
     memo where it keeps one (:meth:`tasks.site_model.SiteModel.observed_points`)."""
+    from tasks.site_model import observed_points
+
     memo = getattr(site, "observed_points", None)
     if memo is not None:
         out: tuple[NDArray[np.int64], NDArray[np.float32]] = memo(name)
         return out
-    image = site.reconstruction.find_image_with_name(name)
-    vf = site.features(name)
-    if image is None or not image.has_pose or len(vf) != image.num_points2D():
-        return np.zeros(0, np.int64), np.zeros((0, vf.descriptors.shape[1]), np.float32)
-    idx = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
-    pids = np.array([image.point2D(int(i)).point3D_id for i in idx], dtype=np.int64)
-    return pids, np.ascontiguousarray(vf.descriptors[idx], dtype=np.float32)
+    return observed_points(site.reconstruction, name, site.features(name))
 
 
 def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> FeatureConfig:
@@ -1037,13 +1033,19 @@ def _guided_round(
     return sol2, guided, True
 
 
-def _matched_views(sol: PoseSolution, views: list[list[str]], cfg: LocalizationConfig) -> int:
-    """Views with at least ``cfg.min_view_correspondences`` of the solution's inliers."""
+def _inliers_per_view(inliers: NDArray[np.bool_], views: list[list[str]]) -> dict[str, int]:
+    """Inlier correspondences per view (a correspondence counts for each view it came from)."""
     per_view: dict[str, int] = defaultdict(int)
-    for ok, vs in zip(sol.inliers, views, strict=False):
+    for ok, vs in zip(inliers, views, strict=False):
         if ok:
             for v in vs:
                 per_view[v] += 1
+    return dict(per_view)
+
+
+def _matched_views(sol: PoseSolution, views: list[list[str]], cfg: LocalizationConfig) -> int:
+    """Views with at least ``cfg.min_view_correspondences`` of the solution's inliers."""
+    per_view = _inliers_per_view(sol.inliers, views)
     return sum(1 for n in per_view.values() if n >= cfg.min_view_correspondences)
 
 
@@ -1085,11 +1087,7 @@ def view_jackknife_focal_sigma(
     from ``sol``, and the spread of the focal estimates is scaled by (n - 1) / n. The
     covariance sigma assumes the 3D points exact; a view whose points are off pulls the
     focal, and only leaving it out shows by how much. NaN with fewer than 3 views."""
-    inl_views: dict[str, int] = defaultdict(int)
-    for ok, vs in zip(sol.inliers, corr.views, strict=False):
-        if ok:
-            for v in vs:
-                inl_views[v] += 1
+    inl_views = _inliers_per_view(sol.inliers, corr.views)
     views = [v for v, n in inl_views.items() if n >= min_view_inliers]
     if len(views) < 3:
         return float("nan")
@@ -1162,13 +1160,10 @@ def fill_result(
     res.num_inliers = int(sol.inliers.sum())
     res.inlier_ratio = res.num_inliers / max(len(sol.inliers), 1)
     res.reprojection_error_px = sol.rms_px
-    per_view: dict[str, int] = defaultdict(int)
-    for ok, vs in zip(sol.inliers, views, strict=False):
-        if ok:
-            for v in vs:
-                per_view[v] += 1
-    res.view_inliers = dict(per_view)
-    res.matched_views = sum(1 for n in per_view.values() if n >= cfg.min_view_correspondences)
+    res.view_inliers = _inliers_per_view(sol.inliers, views)
+    res.matched_views = sum(
+        1 for n in res.view_inliers.values() if n >= cfg.min_view_correspondences
+    )
     res.param_sigmas = {n: sol.sigma(n) for n in PARAM_NAMES}
     res.focal_sigma_px = float(np.hypot(sol.sigma("fx"), sol.sigma("fy")) / np.sqrt(2.0))
     res.position_sigma_m = float(np.sqrt(max(np.trace(position_covariance(sol)), 0.0)))

@@ -162,6 +162,20 @@ def write_site_atomically(
         raise
 
 
+def observed_points(
+    rec: Any, image_name: str, features: Features
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """The 3D point ids (K,) a registered view of ``rec`` (a pycolmap.Reconstruction)
+    observes and the view's descriptors of them (K, D) from ``features``, in keypoint
+    order; empty for a view without a pose or whose keypoints do not match the model's."""
+    img = rec.find_image_with_name(image_name)
+    if img is None or not img.has_pose or len(features) != img.num_points2D():
+        return np.zeros(0, np.int64), np.zeros((0, features.descriptors.shape[1]), np.float32)
+    idx = np.asarray(img.get_observation_point2D_idxs(), dtype=np.int64)
+    pids = np.array([img.point2D(int(i)).point3D_id for i in idx], dtype=np.int64)
+    return pids, np.ascontiguousarray(features.descriptors[idx], dtype=np.float32)
+
+
 class SiteModelError(RuntimeError):
     """A site folder that is missing, rejected or unreadable; the message says which."""
 
@@ -265,20 +279,12 @@ class SiteModel:
         return [v for v in ranked if v in posed][:k]
 
     def observed_points(self, image_name: str) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
-        """The 3D point ids (K,) a registered view observes and the view's descriptors of
-        them (K, D), in keypoint order; empty for a view without a pose. Remembered: guided
-        matching asks for every view of the site, for every camera and round."""
+        """:func:`observed_points` of one view, remembered: guided matching asks for every
+        view of the site, for every camera and round."""
         if image_name not in self._observed:
-            img = self.reconstruction.find_image_with_name(image_name)
-            f = self.features(image_name)
-            if img is None or not img.has_pose or len(f) != img.num_points2D():
-                pids = np.zeros(0, np.int64)
-                desc = np.zeros((0, f.descriptors.shape[1]), np.float32)
-            else:
-                idx = np.asarray(img.get_observation_point2D_idxs(), dtype=np.int64)
-                pids = np.array([img.point2D(int(i)).point3D_id for i in idx], dtype=np.int64)
-                desc = np.ascontiguousarray(f.descriptors[idx], dtype=np.float32)
-            self._observed[image_name] = (pids, desc)
+            self._observed[image_name] = observed_points(
+                self.reconstruction, image_name, self.features(image_name)
+            )
         return self._observed[image_name]
 
     def views_below_pitch(self, min_pitch_deg: float) -> frozenset[str]:
