@@ -31,8 +31,8 @@ from tasks.localize import (
     LocalizationConfig,
     LocalizationError,
     PoseSolution,
-    _params_from,
-    _split,
+    camera_from_params,
+    params_from_camera,
     prior_residuals,
     project_params,
 )
@@ -198,7 +198,7 @@ def refine_with_site_points(
         # The priors pass through the loss too, as in the one-image adjustment.
         return rho(frame_res(p, pts)) + rho(view_res(pts)) + rho(prior_res(p))
 
-    p = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
+    p = params_from_camera(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
     pts = corr.xyz[inl].copy()
     xyz0 = pts.copy()
     c = cost(p, pts)
@@ -271,7 +271,7 @@ def refine_with_site_points(
         cov[1, :], cov[:, 1] = cov[0, :], cov[:, 0]
     p = full(p)
     try:
-        intr, R, t = _split(p, width, height)
+        intr, R, t = camera_from_params(p, width, height)
     except ValueError as e:
         raise LocalizationError(f"joint refinement produced an invalid camera: {e}") from e
     err = np.linalg.norm(frame_res(p, pts), axis=1)

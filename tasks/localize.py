@@ -265,14 +265,16 @@ def project_params(params: FloatArray, p_in_enu: FloatArray) -> FloatArray:
     return np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
 
 
-def _params_from(cam: CameraIntrinsics, R: FloatArray, t: FloatArray) -> FloatArray:
+def params_from_camera(cam: CameraIntrinsics, R: FloatArray, t: FloatArray) -> FloatArray:
+    """The 14-vector of :data:`PARAM_NAMES` of a camera and its pose R (3, 3), t (3,)."""
     rv = Rotation.from_matrix(R).as_rotvec()
     return np.array([*cam.colmap_params, *rv, *np.asarray(t, dtype=np.float64).ravel()])
 
 
-def _split(
+def camera_from_params(
     params: FloatArray, width: int, height: int
 ) -> tuple[CameraIntrinsics, FloatArray, FloatArray]:
+    """The camera and pose (R (3, 3), t (3,)) of a 14-vector; ValueError if invalid."""
     cam = CameraIntrinsics.from_colmap_params(width, height, params[:8])
     R = Rotation.from_rotvec(params[8:11]).as_matrix()
     return cam, R, params[11:14].copy()
@@ -464,14 +466,14 @@ def solve_camera(
         cam, R, t, inl = _ransac_pose_focal(uv, xyz, width, height, cfg)
     else:
         cam, R, t = init.intrinsics, init.R_cam_from_enu, init.t_cam_from_enu
-        err0 = np.linalg.norm(project_params(_params_from(cam, R, t), xyz) - uv, axis=1)
+        err0 = np.linalg.norm(project_params(params_from_camera(cam, R, t), xyz) - uv, axis=1)
         inl = err0 < cfg.ransac_max_error_px * scale
     if int(inl.sum()) < cfg.min_correspondences:
         raise LocalizationError(
             f"RANSAC kept only {int(inl.sum())} inliers (need {cfg.min_correspondences})"
         )
     inl0 = inl.copy()
-    params = _params_from(cam, R, t)
+    params = params_from_camera(cam, R, t)
     cov = np.zeros((14, 14))
     free = _free_mask(cfg, 0)
     n_rounds = len(cfg.refine_thresholds_px)
@@ -517,7 +519,7 @@ def solve_camera(
         return solve_camera(uv, xyz, width, height, centred, init=first)
     err = np.linalg.norm(project_params(params, xyz) - uv, axis=1)
     try:
-        intr, R, t = _split(params, width, height)
+        intr, R, t = camera_from_params(params, width, height)
     except ValueError as e:
         raise LocalizationError(f"refinement produced an invalid camera: {e}") from e
     return PoseSolution(
@@ -542,7 +544,7 @@ def _lens_plausible(params: FloatArray, width: int, height: int, cfg: Localizati
 
 def _monotonic(params: FloatArray, width: int, height: int) -> bool:
     try:
-        cam, _, _ = _split(params, width, height)
+        cam, _, _ = camera_from_params(params, width, height)
     except ValueError:
         return False
     return bool(cam.is_monotonic_in_frame())
@@ -555,7 +557,7 @@ def _in_front(params: FloatArray, xyz: FloatArray) -> NDArray[np.bool_]:
 
 def position_covariance(sol: PoseSolution) -> FloatArray:
     """Covariance (3, 3) of the camera centre C = -R^T t in ENU metres, by propagation."""
-    params = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
+    params = params_from_camera(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
 
     def centre(p: FloatArray) -> FloatArray:
         R = Rotation.from_rotvec(p[8:11]).as_matrix()
@@ -683,7 +685,7 @@ def guided_correspondences(
     pid_list = np.concatenate(pid_parts)
     uniq, inverse = np.unique(pid_list, return_inverse=True)
     xyz = np.array([rec.point3D(int(pid)).xyz for pid in uniq], dtype=np.float64)[inverse]
-    params = _params_from(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
+    params = params_from_camera(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
     uv = project_params(params, xyz)
     R = sol.R_cam_from_enu
     depth = (xyz @ R.T + sol.t_cam_from_enu)[:, 2]
@@ -1065,7 +1067,7 @@ def _jointly_refined(
     except (LocalizationError, ValueError) as e:
         log.info("joint refinement skipped: %s", e)
         return sol
-    if not _lens_plausible(_params_from(refined.intrinsics, refined.R_cam_from_enu,
+    if not _lens_plausible(params_from_camera(refined.intrinsics, refined.R_cam_from_enu,
                                         refined.t_cam_from_enu), refined.intrinsics.width,
                            refined.intrinsics.height, cfg):  # fmt: skip
         log.info("joint refinement gave an implausible lens; kept the camera before it")

@@ -14,7 +14,7 @@ from tasks.joint_refinement import project_views, refine_with_site_points, view_
 from tasks.localize import (
     Correspondences,
     LocalizationConfig,
-    _params_from,
+    params_from_camera,
     project_params,
     solve_camera,
 )
@@ -74,7 +74,7 @@ def _site(seed: int, single_every: int = 0):
 def _frame_correspondences(truth, stored, ids, seed: int):
     rng = np.random.default_rng(seed + 100)
     t = -R_FRAME @ FRAME_CENTRE
-    uv = project_params(_params_from(FRAME_CAM, R_FRAME, t), truth)
+    uv = project_params(params_from_camera(FRAME_CAM, R_FRAME, t), truth)
     z = (truth @ R_FRAME.T + t)[:, 2]
     inside = (z > 0) & (uv >= 0).all(axis=1) & (uv < [960, 540]).all(axis=1)
     uv = uv[inside] + rng.normal(0, 0.3, (int(inside.sum()), 2))

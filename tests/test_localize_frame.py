@@ -380,7 +380,7 @@ def test_focal_jackknife_over_views_sees_one_view_with_wrong_points(site, frame_
     the reported focal sigma is the larger of the two."""
     from tasks.localize import (
         Correspondences,
-        _params_from,
+        params_from_camera,
         project_params,
         solve_camera,
         view_jackknife_focal_sigma,
@@ -397,7 +397,7 @@ def test_focal_jackknife_over_views_sees_one_view_with_wrong_points(site, frame_
     rng = np.random.default_rng(3)
     t_true = -R_TRUE @ CAM_CENTRE
     xyz = np.c_[rng.uniform(-8, 8, 400), rng.uniform(5, 40, 400), rng.uniform(0, 6, 400)]
-    uv = project_params(_params_from(TRAFFIC_CAM, R_TRUE, t_true), xyz)
+    uv = project_params(params_from_camera(TRAFFIC_CAM, R_TRUE, t_true), xyz)
     inside = (uv[:, 0] > 0) & (uv[:, 0] < 960) & (uv[:, 1] > 0) & (uv[:, 1] < 540)
     uv, xyz = uv[inside] + rng.normal(0, 0.3, (int(inside.sum()), 2)), xyz[inside]
     views = [["abcd"[i % 4]] for i in range(len(uv))]
