@@ -75,24 +75,24 @@ def view_observations(rec: Any, point3D_ids: NDArray[np.int64]) -> ViewObservati
                 if not image.has_pose:
                     continue
                 cam = rec.camera(image.camera_id)
+                pose = image.cam_from_world()
                 poses[image_id] = (
-                    np.asarray(image.cam_from_world().rotation.matrix(), dtype=np.float64),
-                    np.asarray(image.cam_from_world().translation, dtype=np.float64),
+                    np.asarray(pose.rotation.matrix(), dtype=np.float64),
+                    np.asarray(pose.translation, dtype=np.float64),
                     _view_K(cam),
                     cam.width / 1000.0,
                 )
             R, t, K, s = poses[image_id]
             point.append(i)
-            uv.append(np.asarray(rec.image(image_id).points2D[int(el.point2D_idx)].xy))
+            uv.append(np.asarray(rec.image(image_id).point2D(int(el.point2D_idx)).xy))
             Rs.append(R)
             ts.append(t)
             Ks.append(K)
             scales.append(s)
     if not point:
-        z = np.zeros((0,))
         return ViewObservations(
             np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3, 3)), np.zeros((0, 3)),
-            np.zeros((0, 5)), z,
+            np.zeros((0, 5)), np.zeros(0),
         )  # fmt: skip
     return ViewObservations(
         np.asarray(point, dtype=np.int64), np.asarray(uv, dtype=np.float64),

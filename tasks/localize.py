@@ -939,7 +939,8 @@ def _localize_once(
     if all_views and len(all_views) <= cfg.match_all_views_up_to:
         # Retrieval order first (for the record), then the rest.
         ranked = site.retrieve(feats, cfg.top_k, skip)
-        views = ranked + [v for v in all_views if v not in set(ranked)]
+        in_ranked = set(ranked)
+        views = ranked + [v for v in all_views if v not in in_ranked]
     else:
         views = site.retrieve(feats, cfg.top_k, skip)
     res.retrieved_views = list(views)
@@ -970,7 +971,8 @@ def _localize_once(
     base_sol, base_corr = sol, corr
     res.base_inliers = int(sol.inliers.sum())
     res.base_matched_views = _matched_views(sol, corr.views, cfg)
-    others = [v for v in getattr(site, "view_names", []) if v not in set(views)]
+    matched = set(views)
+    others = [v for v in getattr(site, "view_names", []) if v not in matched]
     if cfg.guided_all_views and cfg.guided_radii_px and others:
         sol, corr, _ = _guided_round(feats, site, list(views) + others, sol, corr,
                                      cfg.guided_radii_px[-1], cfg, plausible)  # fmt: skip
