@@ -343,11 +343,35 @@ def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) 
     agrees with the GPS scale (relative sigma ``sig_gps``) within 3 sigma. Asphalt carries
     less texture than paving, so the road's level can be the weaker peak and the strongest
     one a pavement or kerb 10-20 cm higher -- about 6 % of scale, far outside the GPS
-    scale's 1-2 %. None when no level agrees (the caller falls back to the plane fit)."""
-    for lv in levels:
-        if height_agrees_with_gps(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height):
-            log.info("road under the capture track: %s", lv)
-            return lv
+    scale's 1-2 %. None when no level agrees (the caller falls back to the plane fit).
+
+    Nothing extensive lies below a road, so a level under it is noise (single-run points
+    mis-triangulated along their rays; a gutter): the deepest agreeing level yields to the
+    next agreeing one above it when that one is both the stronger peak and the closer to
+    the GPS scale. A pavement above a weak road is the stronger peak but not the closer
+    (it fails the GPS test outright where the scale is good to 1-2 %)."""
+
+    def z_gps(lv: TrackRoad) -> float:
+        return abs(camera_height_m / lv.height - 1.0) / float(
+            np.hypot(sig_gps, lv.sigma / lv.height)
+        )
+
+    agreeing = [
+        lv
+        for lv in levels
+        if height_agrees_with_gps(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height)
+    ]
+    if agreeing:
+        pick = agreeing[0]
+        for above in agreeing[1:]:
+            if above.strength > pick.strength and z_gps(above) < z_gps(pick):
+                log.info("level %.3f m below the road is taken for noise: %s is stronger "
+                         "and closer to the GPS scale", pick.height, above)  # fmt: skip
+                pick = above
+            else:
+                break
+        log.info("road under the capture track: %s", pick)
+        return pick
     if levels:
         log.warning(
             "no surface level under the capture track agrees with the GPS scale "

@@ -82,7 +82,8 @@ SITE_JSON = "site.json"
 # 3: the road level may use single-run points; the road plane follows the track's slope.
 # 4: a track slope the road points near the track do not show is vetoed.
 # 5: a fitted plane is the road only if its height passes the test a track level passes.
-SITE_VERSION = 5
+# 6: a level below the road that is weaker and farther from the GPS scale is noise.
+SITE_VERSION = 6
 Status = Literal["ok", "rejected"]
 
 

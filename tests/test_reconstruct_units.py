@@ -275,6 +275,29 @@ def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
     assert road_level([], 2.5, 0.011) is None
 
 
+def test_a_weaker_level_below_the_road_that_the_gps_disfavours_is_noise():
+    from tasks.ground_plane import TrackRoad
+
+    # Held-out synthcutc (seed 2025) s02-mumbai, with single-run points: 18 points 9 cm
+    # below the road (no surface there in the world) passed the GPS test at 2.4 sigma and
+    # put the site's scale 2.7 % off; the road is the stronger peak and 1.3 sigma off.
+    below = TrackRoad(2.556, 0.02, 18, 200, 0.02, strength=0.46)
+    road = TrackRoad(2.472, 0.02, 31, 200, 0.02, strength=0.68)
+    paving = TrackRoad(2.318, 0.02, 62, 200, 0.02, strength=1.0)
+    assert road_level([below, road, paving], 2.5, 0.0087) is road
+    # Hard world s00 (GPS scale good to 10 %): the deepest level is the strongest, the
+    # paving 20 cm above it is closer to the GPS scale but weaker: the deepest stands.
+    deep_road = TrackRoad(3.187, 0.02, 19, 200, 0.02, strength=1.0)
+    deep_paving = TrackRoad(2.990, 0.02, 13, 200, 0.02, strength=0.61)
+    other = TrackRoad(2.669, 0.02, 5, 200, 0.02, strength=0.24)
+    assert road_level([deep_road, deep_paving, other], 2.5, 0.101) is deep_road
+    # A weak road under a strong paving that the GPS scale prefers: with a GPS scale good
+    # to 1 % the paving fails the test; it is never taken for being the stronger alone.
+    weak_road = TrackRoad(2.51, 0.02, 5, 200, 0.01, strength=0.1)
+    strong_paving = TrackRoad(2.36, 0.02, 40, 200, 0.01, strength=1.0)
+    assert road_level([weak_road, strong_paving], 2.5, 0.01) is weak_road
+
+
 def test_a_fitted_plane_must_pass_the_road_levels_test_not_the_capture_heights():
     # synthcutc s04 without a road level under the track: the RANSAC plane was the
     # pavement, 2.357 m below the track, with the GPS scale good to 0.8 %. Against the
