@@ -494,6 +494,32 @@ def solve_camera(
     free = _free_mask(cfg, min(2, n_rounds - 1), int(inl.sum()))
     start = params.copy()
     params, cov = _adjust(start, uv[inl], xyz[inl], free, width, height, cfg)
+    k1, k2 = params[_I["k1"]], params[_I["k2"]]
+    if (
+        free[_I["k2"]]
+        and k1 < 0.0
+        and k2 < _k2_monotonic(k1)
+        and not _monotonic(params, width, height)
+    ):
+        # A barrel lens needs k2 >= 9 k1^2 / 20 to stay monotonic at every radius, and real
+        # ones sit near that edge (synthcutc s02-toronto-cam03: k1 -0.216, k2 0.026 against
+        # 0.021): a fit just past it is the lens, not a fit gone astray. Hold k2 at the edge.
+        # Dropping k2 instead folded the frame more, and the cascade ended with no
+        # distortion at 9.7 px RMS and fx 36 % off (a view jackknife refit).
+        # k1 grows to make up for the held k2, and may cross the edge again: a few rounds.
+        free_k2 = free.copy()
+        free_k2[_I["k2"]] = False
+        p_edge = params
+        for _ in range(4):
+            at_edge = start.copy()
+            at_edge[_I["k1"]] = p_edge[_I["k1"]]
+            at_edge[_I["k2"]] = _k2_monotonic(p_edge[_I["k1"]])
+            p_edge, cov_edge = _adjust(at_edge, uv[inl], xyz[inl], free_k2, width, height, cfg)
+            if _monotonic(p_edge, width, height):
+                log.info("distortion folds over (k1=%.3f, k2=%.3f): k2 held at the "
+                         "monotonic edge %.4f", k1, k2, p_edge[_I["k2"]])  # fmt: skip
+                params, cov, free = p_edge, cov_edge, free_k2
+                break
     for drop in (("k2",), ("k2", "p1", "p2"), ("k1", "k2", "p1", "p2")):
         # Distortion that folds the frame over is the fit bending to points bunched in one
         # part of the frame, not a camera: refit with fewer terms (held at zero).
@@ -540,6 +566,13 @@ def _lens_plausible(params: FloatArray, width: int, height: int, cfg: Localizati
     return bool(
         max(off_x, off_y) <= cfg.max_principal_offset_frac and tangential <= cfg.max_tangential
     )
+
+
+def _k2_monotonic(k1: float, margin: float = 1.05) -> float:
+    """The k2 (times ``margin``) above which r (1 + k1 r^2 + k2 r^4) increases at every
+    radius, for a barrel k1 < 0: the derivative 1 + 3 k1 r^2 + 5 k2 r^4 has no real root
+    when 9 k1^2 < 20 k2."""
+    return margin * 9.0 * k1 * k1 / 20.0
 
 
 def _monotonic(params: FloatArray, width: int, height: int) -> bool:

@@ -170,3 +170,21 @@ def test_an_implausible_lens_is_refit_with_the_principal_point_centred():
     # The default bound keeps the true, slightly off-centre principal point.
     full = solve_camera(uv, p, 960, 540)
     assert abs(full.intrinsics.cx - TRUE_CAM.cx) < 2.0
+
+
+def test_a_barrel_lens_just_past_the_monotonic_edge_keeps_its_distortion():
+    """A fit whose barrel distortion folds the frame's corners over by a hair (k2 just
+    under 9 k1^2 / 20) is refit with k2 held at that edge, not stripped of k2: without k2
+    a barrel lens folds over sooner, and the cascade ended with no distortion at all (a
+    synthcutc jackknife refit at 9.7 px RMS, fx 36 % off)."""
+    edge_cam = CameraIntrinsics(1280, 720, 698.0, 698.0, 642.0, 361.0, -0.206, 0.0185, 0.0, 0.0)
+    assert not edge_cam.is_monotonic_in_frame()
+    uv, p, *_ = synthetic_scene(5, cam=edge_cam, outlier_frac=0.1)
+    sol = solve_camera(uv, p, 1280, 720)
+    cam = sol.intrinsics
+    assert cam.is_monotonic_in_frame()
+    assert cam.k2 == pytest.approx(1.05 * 9 * cam.k1**2 / 20, rel=0.05)
+    assert abs(cam.k1 - edge_cam.k1) < 0.01
+    assert abs(cam.fx - edge_cam.fx) / edge_cam.fx < 0.005
+    # The truth folds over in the corners, so no monotonic lens fits there to the noise.
+    assert sol.rms_px < 2.0
