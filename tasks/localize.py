@@ -90,6 +90,12 @@ class LocalizationConfig:
     # the tilted ring, s01-melbourne-cam01's retrieved views gave a wrong camera of 61
     # inliers from 2 views, which the gates reject; every view gave the right one.
     retry_below_views: int = 3
+    # ... or keeping fewer of its correspondences than this: on the held-out synthcutc
+    # (seed 2025) with tangential_prior_sigma 0.0005, s01-pittsburgh-cam00's retrieved
+    # views gave a wrong camera of 134 inliers (0.36 of 374, 6 views, fx 16 % off) that
+    # passed every gate; right cameras keep 0.46-0.89 with SIFT (0.34 with ALIKED, where
+    # the retry costs time, not accuracy: the attempt with the most inliers wins).
+    retry_below_inlier_ratio: float = 0.4
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -143,10 +149,18 @@ class LocalizationConfig:
     # principal points still move (tests).
     principal_point_prior_frac: float | None = 0.01
     # Weak Gaussian priors where the data can be degenerate: tangential distortion near
-    # zero (real lenses: |p| of a few 1e-3) and square pixels (fy/fx near 1). Measured on
-    # synthcutc (SIFT): two cameras whose inliers bunched in part of the frame were
-    # accepted with p2 = -0.018 and -0.031, cx 110 px off and fx 18 % off; None = off.
-    tangential_prior_sigma: float | None = 0.003
+    # zero and square pixels (fy/fx near 1). Measured on synthcutc (SIFT): two cameras
+    # whose inliers bunched in part of the frame were accepted with p2 = -0.018 and
+    # -0.031, cx 110 px off and fx 18 % off; None = off. Tangential terms trade off with
+    # the principal point, which the data barely fix; real lenses keep |p| near 1e-3 (the
+    # synthetic world draws them uniform in +-0.002, sigma 0.0012). sigma 0.003 -> 0.001,
+    # in the same cached sites: synthcutc cx / cy 1.48 / 1.27 -> 0.96 / 0.84 %, rotation
+    # median 0.78 -> 0.47 deg, distances 0.38 / 0.58 / 2.95 -> 0.36 / 0.59 / 3.16 %; the
+    # held-out world cx / cy 0.53 / 0.48 -> 0.37 / 0.63 %, rotation 0.34 -> 0.23 deg,
+    # distances 0.44 / 0.54 / 1.54 -> 0.48 / 0.56 / 1.60 %; hard 2/3 -> 3/3 accepted,
+    # distances 1.13 / 1.51 / 2.46 -> 0.62 / 1.08 / 2.22 %. At 0.0005 the held-out world
+    # had a false accept (134 inliers, fx 16 % off) until the inlier-ratio retry.
+    tangential_prior_sigma: float | None = 0.001
     aspect_prior_sigma: float | None = 0.01
     # A principal point this far from the centre (fraction of the width / height) or
     # tangential terms this large are the fit bending to a wrong or one-sided inlier set,
@@ -870,8 +884,9 @@ def localize_frame(
     ``cfg.max_hypotheses`` cameras), as a repeated structure can outvote the true one.
 
     When the first attempt finds no plausible camera with ``cfg.retry_below_inliers``
-    inliers from ``cfg.retry_below_views`` matched views and an RMS within
-    ``cfg.retry_above_rms_px``, the fallbacks run in turn (every
+    inliers from ``cfg.retry_below_views`` matched views, an inlier ratio of
+    ``cfg.retry_below_inlier_ratio`` and an RMS within ``cfg.retry_above_rms_px``, the
+    fallbacks run in turn (every
     view of a small site, then simulated tilts too) and the plausible result with the most
     inliers is kept.
     """
@@ -908,6 +923,7 @@ def localize_frame(
             best_ok
             and _support(best)[0] >= cfg.retry_below_inliers
             and _support(best)[1] >= cfg.retry_below_views
+            and best.inlier_ratio >= cfg.retry_below_inlier_ratio
         ):
             break
         log.info("localization: %d inliers (%s); retrying with %s",
