@@ -194,9 +194,13 @@ def refine_with_site_points(
         a = np.abs(r)
         return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-12))
 
+    def prior_rho(r: FloatArray) -> float:
+        return rho(r) if cfg.robust_priors else float(0.5 * np.sum(r**2))
+
     def cost(p: FloatArray, pts: FloatArray) -> float:
-        # The priors pass through the loss too, as in the one-image adjustment.
-        return rho(frame_res(p, pts)) + rho(view_res(pts)) + rho(prior_res(p))
+        # The priors pass through the loss too unless cfg.robust_priors is off, as in the
+        # one-image adjustment.
+        return rho(frame_res(p, pts)) + rho(view_res(pts)) + prior_rho(prior_res(p))
 
     p = params_from_camera(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
     pts = corr.xyz[inl].copy()
@@ -224,7 +228,8 @@ def refine_with_site_points(
             hs = q[:, axis] - pts[:, axis]
             Jf[:, :, axis] = (frame_res(p, q) - rf) / hs[:, None]
             Jv[:, :, axis] = (view_res(q) - rv) / hs[obs.point, None]
-        wf, wv, wp = weights(rf), weights(rv), weights(rp)
+        wf, wv = weights(rf), weights(rv)
+        wp = weights(rp) if cfg.robust_priors else np.ones_like(rp)
         # Normal equations: U (camera), V (3x3 per point), W (camera x point), gradients.
         U = np.einsum("kia,ki,kib->ab", Jc, wf, Jc) + Jpc.T @ (wp[:, None] * Jpc)
         gc = -np.einsum("kia,ki,ki->a", Jc, wf, rf) - Jpc.T @ (wp * rp)

@@ -134,6 +134,12 @@ class LocalizationConfig:
     # 2.03 (fx 0.25 -> 0.17, cy 0.90 -> 0.48); about 1 s a camera.
     guided_all_views: bool = True
     robust_loss: str = "huber"  # scipy least_squares loss
+    # Whether the priors pass through the robust loss too (True) or stay quadratic (Huber
+    # only). Quadratic, in the same cached sites: synthcutc cx / cy 0.96 / 0.84 -> 0.70 /
+    # 0.78 %, distances 0.36 / 0.59 / 3.16 -> 0.40 / 0.61 / 3.24 %, the held-out world
+    # the same, but the demo's world accepted a camera 10 % off in focal (distances up to
+    # 30 % off): a prior that cannot yield holds a wrong basin as firmly as a right one.
+    robust_priors: bool = True
     loss_scale_px: float = 1.0
     # Gaussian prior on the principal point around the frame centre, sigma as a fraction of
     # the width, weighed like one pixel residual. At 25 % the Lund photos' principal points
@@ -401,6 +407,23 @@ def prior_residuals(
     return np.asarray(priors, dtype=np.float64)
 
 
+def huber_on_first(n: int) -> Callable[[FloatArray], FloatArray]:
+    """A least_squares loss: Huber on the first ``n`` residuals, squared on the rest."""
+
+    def loss(z: FloatArray) -> FloatArray:
+        out = np.empty((3, z.size))
+        out[0], out[1], out[2] = z, 1.0, 0.0
+        d = z[:n]
+        big = d > 1.0
+        sq = np.sqrt(d[big])
+        out[0, :n][big] = 2.0 * sq - 1.0
+        out[1, :n][big] = 1.0 / sq
+        out[2, :n][big] = -0.5 / (sq * d[big])
+        return out
+
+    return loss
+
+
 def _adjust(
     params0: FloatArray,
     uv: FloatArray,
@@ -427,10 +450,13 @@ def _adjust(
         return np.concatenate([r, prior_residuals(p, free, width, height, cfg)])
 
     x0 = params0[free]
+    n_data = 2 * len(uv)
     sol = least_squares(
         residuals,
         x0,
-        loss=cfg.robust_loss,
+        loss=huber_on_first(n_data)
+        if cfg.robust_loss == "huber" and not cfg.robust_priors
+        else cfg.robust_loss,
         f_scale=cfg.loss_scale_px * scale,
         x_scale="jac",
         max_nfev=cfg.max_iterations * 4,

@@ -11,6 +11,7 @@ from tasks.localize import (
     PARAM_NAMES,
     LocalizationConfig,
     LocalizationError,
+    huber_on_first,
     position_covariance,
     project_params,
     solve_camera,
@@ -188,3 +189,21 @@ def test_a_barrel_lens_just_past_the_monotonic_edge_keeps_its_distortion():
     assert abs(cam.fx - edge_cam.fx) / edge_cam.fx < 0.005
     # The truth folds over in the corners, so no monotonic lens fits there to the noise.
     assert sol.rms_px < 2.0
+
+
+def test_huber_on_the_data_and_squares_on_the_priors():
+    z = np.array([0.25, 4.0, 9.0, 4.0, 9.0])
+    rho = huber_on_first(3)(z)
+    # Huber (scipy's, in z = r^2 / f^2) on the first three ...
+    np.testing.assert_allclose(rho[0, :3], [0.25, 3.0, 5.0])
+    np.testing.assert_allclose(rho[1, :3], [1.0, 0.5, 1.0 / 3.0])
+    np.testing.assert_allclose(rho[2, :3], [0.0, -0.5 / 8.0, -0.5 / 27.0])
+    # ... squared (rho = z) on the rest, however large.
+    np.testing.assert_allclose(rho[:, 3:], [[4.0, 9.0], [1.0, 1.0], [0.0, 0.0]])
+    uv, p, *_ = synthetic_scene(0)
+    a = solve_camera(uv, p, 960, 540)
+    b = solve_camera(uv, p, 960, 540, LocalizationConfig(robust_priors=False))
+    assert (
+        abs(a.intrinsics.fx - b.intrinsics.fx) < 0.1
+        and abs(a.intrinsics.cx - b.intrinsics.cx) < 0.1
+    )
