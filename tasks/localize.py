@@ -1152,6 +1152,12 @@ def _jointly_refined(
     if plausible is not None and plausible(refined) is not None:
         log.info("joint refinement gave an implausible camera; kept the camera before it")
         return sol
+    if not refined.intrinsics.is_monotonic_in_frame() and sol.intrinsics.is_monotonic_in_frame():
+        # The one-image fit refits a folding lens (see solve_camera); this refinement has
+        # no such cascade. On the Lund hold-out (real photos) it took 17.jpg's k1 from
+        # 0.05 to 0.10 with k2 < 0, and the gates rejected a camera they had accepted.
+        log.info("joint refinement folded the distortion over; kept the camera before it")
+        return sol
     return refined
 
 

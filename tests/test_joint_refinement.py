@@ -135,3 +135,29 @@ def test_points_of_a_single_view_are_held():
     assert held.sum() > 50 and (~held).sum() > 50
     assert np.all(moved[held] == 0.0)
     assert np.median(moved[~held]) > 0.01
+
+
+def test_a_refinement_that_folds_the_lens_over_is_not_kept(monkeypatch):
+    """The one-image fit refits a lens that folds the frame over; the joint refinement has
+    no such cascade, so a folding result gives way to the camera before it."""
+    import dataclasses
+
+    import tasks.joint_refinement as jr
+    from tasks.localize import _jointly_refined
+
+    rec, truth, stored, ids = _site(0)
+    corr, _ = _frame_correspondences(truth, stored, ids, 0)
+    sol = solve_camera(corr.uv, corr.xyz, 960, 540, LocalizationConfig())
+    assert sol.intrinsics.is_monotonic_in_frame()
+
+    class Site:
+        reconstruction = rec
+
+    kept = _jointly_refined(sol, corr, Site(), LocalizationConfig(), None)
+    assert kept is not sol  # a sound refinement is taken
+    folded = dataclasses.replace(
+        sol, intrinsics=dataclasses.replace(sol.intrinsics, k1=0.10, k2=-0.8)
+    )
+    assert not folded.intrinsics.is_monotonic_in_frame()
+    monkeypatch.setattr(jr, "refine_with_site_points", lambda *a, **k: (folded, None))
+    assert _jointly_refined(sol, corr, Site(), LocalizationConfig(), None) is sol
