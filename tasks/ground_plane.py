@@ -328,13 +328,21 @@ def road_plane_from_track(
     return fit
 
 
+def gps_disagreement(
+    height: float, camera_height_m: float, sig_gps: float, sig_height: float
+) -> float:
+    """How many sigmas the scale a surface ``height`` below the capture track (GPS-scaled
+    units) implies (``camera_height_m / height``) lies from the GPS scale, for relative
+    sigmas ``sig_gps`` (GPS scale) and ``sig_height`` (the height's own)."""
+    return abs(camera_height_m / height - 1.0) / float(np.hypot(sig_gps, sig_height))
+
+
 def height_agrees_with_gps(
     height: float, camera_height_m: float, sig_gps: float, sig_height: float
 ) -> bool:
-    """Whether a surface ``height`` below the capture track (GPS-scaled units) implies a
-    scale (``camera_height_m / height``) within 3 sigma of the GPS scale, for relative
-    sigmas ``sig_gps`` (GPS scale) and ``sig_height`` (the height's own)."""
-    return abs(camera_height_m / height - 1.0) <= 3.0 * float(np.hypot(sig_gps, sig_height))
+    """Whether the scale a surface ``height`` implies is within 3 sigma of the GPS scale
+    (:func:`gps_disagreement`)."""
+    return gps_disagreement(height, camera_height_m, sig_gps, sig_height) <= 3.0
 
 
 def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) -> TrackRoad | None:
@@ -352,15 +360,9 @@ def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) 
     (it fails the GPS test outright where the scale is good to 1-2 %)."""
 
     def z_gps(lv: TrackRoad) -> float:
-        return abs(camera_height_m / lv.height - 1.0) / float(
-            np.hypot(sig_gps, lv.sigma / lv.height)
-        )
+        return gps_disagreement(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height)
 
-    agreeing = [
-        lv
-        for lv in levels
-        if height_agrees_with_gps(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height)
-    ]
+    agreeing = [lv for lv in levels if z_gps(lv) <= 3.0]
     if agreeing:
         pick = agreeing[0]
         for above in agreeing[1:]:
