@@ -153,11 +153,11 @@ def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
 def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -> Any:
     """``tasks.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
-    (per view), ``views`` (per panorama), ``view_px`` (square view size), ``view_pitch``
-    (degrees, up +), ``down_views`` (views of the tilted ring per panorama),
-    ``down_pitch`` (its pitch, degrees), ``top_k`` (retrieval neighbours per view),
-    ``gps_pairs`` (frustum neighbours per view); any other key is a ReconstructionConfig
-    field (e.g. use_rig)."""
+    (per view), ``resize_max`` (longest side the extractor sees, px), ``views`` (per
+    panorama), ``view_px`` (square view size), ``view_pitch`` (degrees, up +),
+    ``down_views`` (views of the tilted ring per panorama), ``down_pitch`` (its pitch,
+    degrees), ``top_k`` (retrieval neighbours per view), ``gps_pairs`` (frustum neighbours
+    per view); any other key is a ReconstructionConfig field (e.g. use_rig)."""
     import dataclasses
 
     from tasks.reconstruct import PRESETS
@@ -169,6 +169,8 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
         fc = dataclasses.replace(fc, name=t.pop("features"))
     if "max_keypoints" in t:
         fc = dataclasses.replace(fc, max_keypoints=int(t.pop("max_keypoints")))
+    if "resize_max" in t:
+        fc = dataclasses.replace(fc, resize_max=int(t.pop("resize_max")))
     if "views" in t:
         cut = dataclasses.replace(cut, num_views=int(t.pop("views")))
     if "view_px" in t:

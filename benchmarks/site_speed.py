@@ -898,6 +898,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
         "views": args.views,
         "view_px": args.view_px,
         "max_keypoints": args.max_keypoints,
+        "resize_max": args.resize_max,
         "top_k": args.top_k,
         "gps_pairs": args.gps_pairs,
     }
@@ -1026,6 +1027,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--views", type=int, default=None, help="views per panorama (ours)")
     ap.add_argument("--view-px", type=int, default=None, help="view size in pixels (ours)")
     ap.add_argument("--max-keypoints", type=int, default=None, help="keypoints per view (ours)")
+    ap.add_argument("--resize-max", type=int, default=None, help="longest side SIFT/learned sees")
     ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
     ap.add_argument("--peer-yaws", type=int, default=12, help="peer's yaw views per panorama")

@@ -261,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
         "default: the reconstruction preset's",
     )
     ap.add_argument("--max-keypoints", type=int, default=None, help="per view (site model)")
+    ap.add_argument(
+        "--resize-max", type=int, default=None, help="longest side the extractor sees, px"
+    )
     ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
     ap.add_argument(
@@ -306,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
         changes = dict(v["recon"])
         if args.features and "features" not in changes:
             changes["features"] = args.features
-        knobs = ("max_keypoints", "top_k", "gps_pairs", "view_pitch", "down_views", "down_pitch")
+        knobs = ("max_keypoints", "resize_max", "top_k", "gps_pairs", "view_pitch",
+                 "down_views", "down_pitch")  # fmt: skip
         for key in knobs:
             if getattr(args, key) is not None:
                 changes[key] = getattr(args, key)
