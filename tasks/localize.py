@@ -99,6 +99,12 @@ class LocalizationConfig:
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
+    # The tilts make up for SIFT's limited affine invariance; the learned matchers are
+    # trained across such changes of view. Measured with the tilted ring: the tilts ran for
+    # two ALIKED cameras on synthcutc (s03-berlin) and one XFeat camera on the speed site
+    # and rescued none, while they cost 2 x every view through the matcher (XFeat: 130 of
+    # the site's 346 s). With SIFT they rescued s01-melbourne-cam01 (40 -> 437 inliers).
+    fallback_tilts_learned: bool = False
     # Cameras tried when one is implausible (see localize_frame's ``plausible``).
     max_hypotheses: int = 3
     min_view_correspondences: int = 8  # a view counts as "matched" with this many inliers
@@ -912,10 +918,12 @@ def localize_frame(
     When the first attempt finds no plausible camera with ``cfg.retry_below_inliers``
     inliers from ``cfg.retry_below_views`` matched views, an inlier ratio of
     ``cfg.retry_below_inlier_ratio`` and an RMS within ``cfg.retry_above_rms_px``, the
-    fallbacks run in turn (every
-    view of a small site, then simulated tilts too) and the plausible result with the most
-    inliers is kept.
+    fallbacks run in turn (every view of a small site, then simulated tilts too, for
+    SIFT: :func:`fallback_tilts_for`) and the plausible result with the most inliers is
+    kept.
     """
+    from tasks.features import resolve_feature_config
+
     t0 = time.perf_counter()
     try:
         image = read_frame(Path(frame)) if not isinstance(frame, np.ndarray) else frame
@@ -928,20 +936,20 @@ def localize_frame(
     res = _localize_once(image, site, cfg, prior_latlon, plausible, parts_memo, match_memo)
     res.timings_s["read"] = time.perf_counter() - t0 - sum(res.timings_s.values())
     n_views = len(getattr(site, "view_names", []))
+    tilts = fallback_tilts_for(cfg, resolve_feature_config(frame_feature_config(
+        site.feature_config, cfg)).name)  # fmt: skip
     attempts: list[tuple[str, LocalizationConfig]] = []
     if 0 < n_views <= cfg.fallback_all_views_up_to:
         attempts.append(("all views", dataclasses.replace(cfg, match_all_views_up_to=n_views)))
-        if cfg.fallback_tilts and cfg.fallback_tilts != cfg.frame_tilts:
+        if tilts:
             attempts.append(
                 (
                     "all views + tilts",
-                    dataclasses.replace(
-                        cfg, match_all_views_up_to=n_views, frame_tilts=cfg.fallback_tilts
-                    ),
+                    dataclasses.replace(cfg, match_all_views_up_to=n_views, frame_tilts=tilts),
                 )
             )
-    elif cfg.fallback_tilts and cfg.fallback_tilts != cfg.frame_tilts:
-        attempts.append(("tilts", dataclasses.replace(cfg, frame_tilts=cfg.fallback_tilts)))
+    elif tilts:
+        attempts.append(("tilts", dataclasses.replace(cfg, frame_tilts=tilts)))
     best, best_ok = res, _good(res, plausible is not None, cfg.retry_above_rms_px)
     tried = ["retrieval"]
     for label, acfg in attempts:
@@ -964,6 +972,17 @@ def localize_frame(
             best, best_ok = alt, alt_ok
     best.attempts = tried
     return best
+
+
+def fallback_tilts_for(cfg: LocalizationConfig, features: str) -> tuple[float, ...]:
+    """The simulated tilts the fallbacks add for frames matched with ``features`` (the
+    extractor actually used): none where they would repeat the first attempt's, or for
+    learned features unless ``cfg.fallback_tilts_learned``."""
+    if not cfg.fallback_tilts or cfg.fallback_tilts == cfg.frame_tilts:
+        return ()
+    if features != "sift" and not cfg.fallback_tilts_learned:
+        return ()
+    return cfg.fallback_tilts
 
 
 def _support(res: LocalizationResult) -> tuple[int, int]:

@@ -477,3 +477,20 @@ def test_guided_matching_over_every_view_finds_more_of_the_frame(site, frame_ima
     assert len(every.view_inliers) > len(matched.view_inliers)
     assert abs(every.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.01
     assert np.linalg.norm(every.center_in_enu - CAM_CENTRE) < 0.1
+
+
+def test_fallback_tilts_are_for_sift_unless_asked():
+    """The learned matchers skip the tilts (they rescued no camera, at 2x every view's
+    matching); SIFT keeps them, and a config can ask for them with learned features too."""
+    import dataclasses
+
+    from tasks.localize import fallback_tilts_for
+
+    cfg = LocalizationConfig()
+    assert fallback_tilts_for(cfg, "sift") == (1.0, 2.0, 3.0)
+    assert fallback_tilts_for(cfg, "xfeat") == ()
+    assert fallback_tilts_for(cfg, "aliked") == ()
+    asked = dataclasses.replace(cfg, fallback_tilts_learned=True)
+    assert fallback_tilts_for(asked, "aliked") == (1.0, 2.0, 3.0)
+    same = dataclasses.replace(cfg, frame_tilts=(1.0, 2.0, 3.0))
+    assert fallback_tilts_for(same, "sift") == ()
