@@ -396,6 +396,26 @@ def test_sift_matches_a_shifted_image_consistently():
     np.testing.assert_array_equal(mt.match(tripled(f0), tripled(f1)), m)
 
 
+def test_sift_one_product_matcher_agrees_with_the_general_path_with_ties():
+    """The unit-descriptor path ranks both directions with one product; on random
+    descriptors, near matches and exact duplicates (a tie for a column's best, which the
+    ratio test fails) it returns what the general path's two-sided search does."""
+    rng = np.random.default_rng(3)
+    d1 = rng.random((500, 128)).astype(np.float32)
+    d0 = np.concatenate([d1[:200] + rng.normal(0, 0.02, (200, 128)), rng.random((300, 128))])
+    d0 = d0.astype(np.float32)
+    d0[250] = d0[10]  # two rows of d0 tie for d1[10]'s best
+    d1[400] = d1[20]  # two columns tie for d0[20]'s best
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    mt = get_matcher(FeatureConfig(name="sift", ratio=0.9))
+    unit = mt._match_unit(d0.copy(), d1.copy())
+    general = mt._match_general(d0, d1, np.sum(d0**2, 1), np.sum(d1**2, 1))
+    assert len(unit) > 150
+    np.testing.assert_array_equal(unit, general)
+    assert 10 not in unit[:, 0] and 250 not in unit[:, 0] and 20 not in unit[:, 0]
+
+
 def test_dispatch_falls_back_to_sift_with_a_log_line(monkeypatch, caplog):
     import tasks.features as feats
 

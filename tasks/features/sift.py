@@ -90,31 +90,37 @@ class MutualNNMatcher:
         return self._match_general(d0, d1, n0, n1)
 
     def _match_unit(self, d0: NDArray[np.float32], d1: NDArray[np.float32]) -> NDArray[np.int64]:
-        """Unit descriptors (RootSIFT's are): the squared distance is 2 - 2 a.b, so each
-        direction ranks by a similarity matrix alone, searched in place along its rows.
-        Both products are computed: numpy's argmax down the columns of a C-ordered
-        matrix takes 4-5 times the product itself, and the copies the general path makes
-        cost more than the product too."""
-        sim = d0 @ d1.T  # (N0, N1)
-        sim_t = d1 @ d0.T  # (N1, N0)
+        """Unit descriptors (RootSIFT's are): the squared distance is 2 - 2 a.b, so both
+        directions rank by one similarity matrix (N0, N1). Only reductions numpy does fast
+        are used on it: argmax and max along rows, max down the columns (an argmax down
+        the columns of a C-ordered matrix takes 4-5 times the product itself). A row's best
+        is mutual when it is its column's maximum too; a column's second best is its
+        maximum once the column's maximum is masked."""
+        sim = d0 @ d1.T
         idx0 = np.arange(len(d0))
-        idx1 = np.arange(len(d1))
         nn01 = np.argmax(sim, axis=1)
-        nn10 = np.argmax(sim_t, axis=1)
         best01 = sim[idx0, nn01]
-        best10 = sim_t[idx1, nn10]
+        col_best = np.max(sim, axis=0)
         sim[idx0, nn01] = -np.inf
         second01 = np.max(sim, axis=1)
-        sim_t[idx1, nn10] = -np.inf
-        second10 = np.max(sim_t, axis=1)
+        sim[idx0, nn01] = best01
+        at_best = sim >= col_best[None, :]
+        tied = None
+        if np.count_nonzero(at_best) > sim.shape[1]:
+            tied = np.count_nonzero(at_best, axis=0) > 1
+        np.putmask(sim, at_best, -np.inf)
+        col_second = np.max(sim, axis=0)
+        if tied is not None:
+            # A tie for a column's best is its second best too: the ratio test fails it.
+            col_second[tied] = col_best[tied]
 
         def dist(s: NDArray[np.float32]) -> NDArray[np.float32]:
             return np.maximum(2.0 - 2.0 * s, 0.0)
 
         r2 = self.cfg.ratio**2
-        ok = nn10[nn01] == idx0
+        ok = best01 >= col_best[nn01]
         ok &= dist(best01) < r2 * dist(second01)
-        ok &= dist(best10[nn01]) < r2 * dist(second10[nn01])
+        ok &= dist(best01) < r2 * dist(col_second[nn01])
         return np.stack([idx0[ok], nn01[ok]], axis=1).astype(np.int64)
 
     def _match_general(
