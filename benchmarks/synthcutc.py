@@ -266,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
+    ap.add_argument("--views", type=int, default=None, help="level views per panorama")
     ap.add_argument(
         "--view-pitch", type=float, default=None, help="pitch of the cut views, degrees up +"
     )
@@ -309,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
         changes = dict(v["recon"])
         if args.features and "features" not in changes:
             changes["features"] = args.features
-        knobs = ("max_keypoints", "resize_max", "top_k", "gps_pairs", "view_pitch",
+        knobs = ("max_keypoints", "resize_max", "top_k", "gps_pairs", "views", "view_pitch",
                  "down_views", "down_pitch")  # fmt: skip
         for key in knobs:
             if getattr(args, key) is not None:
