@@ -193,7 +193,7 @@ def test_views_cut_from_cube_faces_equal_views_cut_from_the_panorama():
     rec = ImageryRecord("local", row["name"], 0.0, 0.0, camera_type="cubemap", heading_deg=heading)
     from_cube = cut_panorama(strip, rec, cut)
     from_pano = cut_equirectangular(pano, cut, heading)
-    assert len(from_cube) == len(from_pano) == cut.num_views
+    assert len(from_cube) == len(from_pano) == cut.views_per_panorama
     worst_shift, worst_diff = 0.0, 0.0
     for vc, ve in zip(from_cube, from_pano, strict=True):
         np.testing.assert_allclose(vc.world_from_view, ve.world_from_view, atol=1e-12)
