@@ -102,8 +102,9 @@ class LocalizationConfig:
     # The tilts make up for SIFT's limited affine invariance; the learned matchers are
     # trained across such changes of view. Measured with the tilted ring: the tilts ran for
     # two ALIKED cameras on synthcutc (s03-berlin) and one XFeat camera on the speed site
-    # and rescued none, while they cost 2 x every view through the matcher (XFeat: 130 of
-    # the site's 346 s). With SIFT they rescued s01-melbourne-cam01 (40 -> 437 inliers).
+    # and rescued none, while they cost 2 x every view through the matcher (without them
+    # XFeat's speed site took 189 s, was 346). With SIFT they rescued s01-melbourne-cam01
+    # (40 -> 437 inliers).
     fallback_tilts_learned: bool = False
     # Cameras tried when one is implausible (see localize_frame's ``plausible``).
     max_hypotheses: int = 3
