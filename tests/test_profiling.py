@@ -66,8 +66,13 @@ def test_nested_stages_get_paths() -> None:
 
 def test_peak_rss_sees_a_transient_allocation() -> None:
     with Profiler(sample_interval_s=0.005) as prof, prof.stage("alloc"):
+        start = prof.records["alloc"].rss_start_bytes
         a = np.ones(160 * MIB // 8)  # touched pages: RSS really grows
-        time.sleep(0.05)
+        # Wait for the sampling thread to see them before they go: a fixed 50 ms sleep
+        # was not enough on a loaded box (it saw 96 of the 160 MiB).
+        deadline = time.monotonic() + 5.0
+        while prof.peak_rss_bytes < start + 120 * MIB and time.monotonic() < deadline:
+            time.sleep(0.01)
         del a
     rec = prof.records["alloc"]
     assert rec.peak_rss_bytes - rec.rss_start_bytes >= 120 * MIB
