@@ -124,6 +124,14 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
     assert abs(scale_err) <= 0.02, figures
     assert normal_err <= 0.5, figures
     assert abs(height_err) <= 0.1, figures
+    # Replaying the road level on the stored model (benchmarks.road_level_replay) gives
+    # back the scale the pipeline chose; a narrower kernel is a different search.
+    from benchmarks.road_level_replay import replay_site
+
+    rep = replay_site(site_dir, gt, {"now": {}, "narrow": {"road_bandwidth_m": 0.005}})
+    assert rep is not None and rep["stored"] == pytest.approx(scale_err, abs=1e-9)
+    assert rep["variants"]["now"]["scale_error"] == pytest.approx(scale_err, abs=1e-4)
+    assert len(rep["variants"]["narrow"]["levels"]) > len(rep["variants"]["now"]["levels"])
     # The model answers E's queries.
     some = model.view_names[0]
     f = model.features(some)

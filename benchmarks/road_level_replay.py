@@ -1,0 +1,187 @@
+"""Replay the metric scale's road level on site models already built, under other settings of
+the road-level search (``GroundPlaneConfig``), against the worlds' ground truth.
+
+A change to :func:`tasks.ground_plane.road_levels_under_track` or
+:func:`tasks.ground_plane.road_level` changes every site's scale, and measuring it end to end
+means rebuilding every site model (over an hour here). The scale cue needs only the site's
+points, its panorama centres and the capture track, all in the stored model: undo the
+applied height factor, search the levels again with each setting, combine with the GPS scale
+as the pipeline does, and read the new scale error off the stored one.
+
+    .venv/bin/python -m benchmarks.road_level_replay \\
+        --set synthcutc='build/bench/synthcutc/work/sift/sites/*':build/bench/worlds/synthcutc-2024 \\
+        --variant narrow=road_bandwidth_m=0.015,road_window_m=0.025
+
+Approximations, named: sites whose stored scale came from the fitted plane or from the
+single-run points are skipped (their "now" would not be the stored choice); a sloped road's
+level is taken as vertical (the pipeline projects it on the road normal: on the `hard` world
+the replayed "now" is 0.07 % from the stored scale error, elsewhere it matches to 0.01 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from benchmarks.common import RESULTS_DIR, markdown_table, write_json, write_markdown  # noqa: E402
+from tasks.log import configure, get_logger  # noqa: E402
+
+log = get_logger("benchmarks.road_level_replay")
+
+
+def _parse_overrides(text: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, _, value = item.partition("=")
+        out[key.strip()] = float(value)
+    return out
+
+
+def track_of(site: Any) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Panorama centres (M, 3) of a site model and its capture track's segments (consecutive
+    panoramas of one run: names ``<site>_r<run>_p<index>``, in index order)."""
+    centres: dict[str, list[np.ndarray]] = {}
+    for img in site.reconstruction.images.values():
+        if img.has_pose and "/" in img.name:
+            centres.setdefault(img.name.split("/", 1)[1], []).append(
+                np.asarray(img.projection_center(), dtype=np.float64).ravel()
+            )
+    names = sorted(centres, key=lambda n: (n.rsplit("_", 2)[-2], n))
+    run = [n.rsplit("_", 2)[-2] for n in names]
+    segments = [(a, a + 1) for a in range(len(names) - 1) if run[a] == run[a + 1]]
+    return np.array([np.mean(centres[n], axis=0) for n in names]), segments
+
+
+def replay_site(
+    site_dir: Path, gt_site: dict[str, Any], variants: dict[str, dict[str, float]]
+) -> dict[str, Any] | None:
+    """The stored scale error and each variant's replayed one (fractions) for one site model;
+    None where the stored scale did not come from a level under the track."""
+    from tasks.evaluate import evaluate_site
+    from tasks.ground_plane import (
+        GroundPlaneConfig,
+        height_agrees_with_gps,
+        road_level,
+        road_levels_under_track,
+    )
+    from tasks.site_model import SiteModel
+
+    site = SiteModel.load(site_dir)
+    if site.status != "ok":
+        return None
+    doc = site.doc
+    reg = doc["stats"]["registration"]
+    if reg.get("scale_height_source") != "road under track" or reg.get("road_level_points"):
+        return None
+    camera_h = float(doc["config"]["camera_height_m"])
+    fields = {f.name for f in dataclasses.fields(GroundPlaneConfig)}
+    base = GroundPlaneConfig(**{k: v for k, v in doc["config"]["ground"].items() if k in fields})
+    base = dataclasses.replace(base, camera_height_m=camera_h)
+    applied = float(reg["scale_factor_applied"])
+    sig_gps = max(float(reg["scale_sigma_gps"]), 1e-3)
+    centres, segments = track_of(site)
+    points = np.array([p.xyz for p in site.reconstruction.points3D.values()], dtype=np.float64)
+    pivot = centres.mean(axis=0)
+    # Back to the GPS scale the levels were searched at (the height factor is applied about
+    # the panoramas' mean centre).
+    points_gps = pivot + (points - pivot) / applied
+    centres_gps = pivot + (centres - pivot) / applied
+    stored = float(evaluate_site(site, gt_site)["scale_error_pct"]) / 100.0
+    out: dict[str, Any] = {"stored": stored, "variants": {}}
+    for name, overrides in variants.items():
+        cfg = dataclasses.replace(base, **overrides)
+        levels = road_levels_under_track(points_gps, centres_gps, segments, cfg)
+        road = road_level(levels, camera_h, sig_gps)
+        rec: dict[str, Any] = {
+            "levels": [(lv.height, lv.support, lv.strength) for lv in levels],
+            "road_height": None if road is None else road.height,
+        }
+        factor = 1.0
+        if road is not None:
+            sig_h = road.sigma / road.height
+            if height_agrees_with_gps(road.height, camera_h, sig_gps, sig_h):
+                w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
+                factor = (w_gps + w_h * camera_h / road.height) / (w_gps + w_h)
+        rec["scale_error"] = (1.0 + stored) * factor / applied - 1.0
+        out["variants"][name] = rec
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="NAME=SITES_GLOB:WORLD_DIR (site model folders and their world); repeatable",
+    )
+    ap.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="NAME=key=value,key=value (GroundPlaneConfig overrides); 'now' is always run",
+    )
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "road_level_replay")
+    args = ap.parse_args(argv)
+    configure(logging.INFO)
+    variants: dict[str, dict[str, float]] = {"now": {}}
+    for v in args.variant:
+        name, _, spec = v.partition("=")
+        variants[name.strip()] = _parse_overrides(spec)
+    results: dict[str, dict[str, Any]] = {}
+    for s in args.set:
+        name, _, rest = s.partition("=")
+        pattern, _, world = rest.rpartition(":")
+        truth = json.loads((Path(world) / "ground_truth.json").read_text())
+        sites = {t["site_id"]: t for t in truth["sites"]}
+        for site_dir in sorted(glob.glob(pattern)):
+            doc = json.loads((Path(site_dir) / "site.json").read_text())
+            sid = str(doc["imagery"][0]["image_id"]).rsplit("_r", 1)[0]
+            if sid not in sites:
+                log.warning("%s: site %s is not in %s; skipped", site_dir, sid, world)
+                continue
+            rep = replay_site(Path(site_dir), sites[sid], variants)
+            if rep is None:
+                log.info("%s %s: scale not from a level under the track; skipped", name, sid)
+                continue
+            results[f"{name}/{sid}"] = rep
+            log.info("%s %s: stored %+.2f %%, %s", name, sid, 100 * rep["stored"], ", ".join(
+                f"{k} {100 * r['scale_error']:+.2f} %" for k, r in rep["variants"].items()))  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = [
+        [key, 100 * r["stored"], *(100 * r["variants"][v]["scale_error"] for v in variants)]
+        for key, r in results.items()
+    ]
+    summary = [
+        ["max abs error", max((abs(r[1]) for r in rows), default=float("nan"))]
+        + [max((abs(r[2 + i]) for r in rows), default=float("nan")) for i in range(len(variants))],
+        ["median abs error", float(np.median([abs(r[1]) for r in rows])) if rows else float("nan")]
+        + [
+            float(np.median([abs(r[2 + i]) for r in rows])) if rows else float("nan")
+            for i in range(len(variants))
+        ],
+    ]
+    headers = ["site", "stored scale error %", *(f"{v} %" for v in variants)]
+    md = "# Road level replayed on stored site models\n\n"
+    md += "Variants: " + "; ".join(f"`{k}` {v or 'as built'}" for k, v in variants.items())
+    md += "\n\n" + markdown_table(headers, rows + summary, digits=2) + "\n"
+    write_json(args.out / "road_level_replay.json", {"variants": variants, "sites": results})
+    write_markdown(args.out / "road_level_replay.md", md)
+    log.info("wrote %s", args.out / "road_level_replay.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
