@@ -72,6 +72,7 @@ def replay_site(
     from tasks.evaluate import evaluate_site
     from tasks.ground_plane import (
         GroundPlaneConfig,
+        blended_scale_factor,
         height_agrees_with_gps,
         road_level,
         road_levels_under_track,
@@ -112,8 +113,7 @@ def replay_site(
         if road is not None:
             sig_h = road.sigma / road.height
             if height_agrees_with_gps(road.height, camera_h, sig_gps, sig_h):
-                w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
-                factor = (w_gps + w_h * camera_h / road.height) / (w_gps + w_h)
+                factor = blended_scale_factor(road.height, camera_h, sig_gps, sig_h)
         rec["scale_error"] = (1.0 + stored) * factor / applied - 1.0
         out["variants"][name] = rec
     return out

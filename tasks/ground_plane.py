@@ -345,6 +345,16 @@ def height_agrees_with_gps(
     return gps_disagreement(height, camera_height_m, sig_gps, sig_height) <= 3.0
 
 
+def blended_scale_factor(
+    height: float, camera_height_m: float, sig_gps: float, sig_height: float
+) -> float:
+    """The scale factor to apply to a GPS-scaled model: the height cue's
+    ``camera_height_m / height`` and the GPS scale's 1, weighed by inverse variance of
+    their relative sigmas ``sig_height`` and ``sig_gps``."""
+    w_gps, w_h = 1.0 / sig_gps**2, 1.0 / sig_height**2
+    return (w_gps * 1.0 + w_h * camera_height_m / height) / (w_gps + w_h)
+
+
 def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) -> TrackRoad | None:
     """Which of the levels under the track (:func:`road_levels_under_track`, deepest first)
     is the road: the deepest whose implied scale (camera height over the level's height)

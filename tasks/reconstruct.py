@@ -51,6 +51,7 @@ from tasks.ground_plane import (
     GroundPlaneConfig,
     PlaneFit,
     TrackRoad,
+    blended_scale_factor,
     fit_ground_plane,
     height_agrees_with_gps,
     road_level,
@@ -742,8 +743,7 @@ def georegister_and_fit_plane(
             # test and put every ground distance of the site off by its height.
             sig_agree = cfg.ground.road_systematic_m / max(h, 1e-6)
         factor_h = cfg.camera_height_m / h
-        w_gps, w_h = 1 / sig_gps**2, 1 / sig_h**2
-        factor = (w_gps * 1.0 + w_h * factor_h) / (w_gps + w_h)
+        factor = blended_scale_factor(h, cfg.camera_height_m, sig_gps, sig_h)
         if not height_agrees_with_gps(h, cfg.camera_height_m, sig_gps, sig_agree):
             # The two cues disagree beyond their errors: the plane is likely not the road
             # (a pavement or car tops): keep the GPS scale.

@@ -21,6 +21,7 @@ from tasks.georegister import GeoRegistrationConfig, Sim3, register_to_enu, rota
 from tasks.ground_plane import (
     GroundPlaneConfig,
     TrackRoad,
+    blended_scale_factor,
     fit_ground_plane,
     height_agrees_with_gps,
     road_level,
@@ -598,3 +599,11 @@ def test_work_in_threads_keeps_the_input_order():
     assert _in_threads(slow_square, list(range(6)), 3) == [0, 1, 4, 9, 16, 25]
     assert _in_threads(slow_square, [3], 4) == [9]
     assert _in_threads(slow_square, [], 2) == []
+
+
+def test_blended_scale_factor_weighs_the_cues_by_inverse_variance():
+    """Equal sigmas meet halfway; a height cue four times as sure (half the sigma) takes
+    four fifths of the way."""
+    assert blended_scale_factor(2.0, 2.5, 0.01, 0.01) == pytest.approx(1.125)
+    assert blended_scale_factor(2.0, 2.5, 0.02, 0.01) == pytest.approx(1.0 + 0.8 * 0.25)
+    assert blended_scale_factor(2.5, 2.5, 0.05, 0.01) == pytest.approx(1.0)
