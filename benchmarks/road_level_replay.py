@@ -12,8 +12,9 @@ as the pipeline does, and read the new scale error off the stored one.
         --set synthcutc='build/bench/synthcutc/work/sift/sites/*':build/bench/worlds/synthcutc-2024 \\
         --variant narrow=road_bandwidth_m=0.015,road_window_m=0.025
 
-Approximations, named: sites whose stored scale came from the fitted plane or from the
-single-run points are skipped (their "now" would not be the stored choice); a sloped road's
+Approximations, named: sites whose stored scale came from the fitted plane are skipped, and
+so are those whose level took the single-run points when the site folder predates
+``points_single_run.ply`` (their "now" would not be the stored choice); a sloped road's
 level is taken as vertical (the pipeline projects it on the road normal: on the `hard` world
 the replayed "now" is 0.07 % from the stored scale error, elsewhere it matches to 0.01 %).
 """
@@ -39,6 +40,11 @@ from benchmarks.common import RESULTS_DIR, markdown_table, write_json, write_mar
 from tasks.log import configure, get_logger  # noqa: E402
 
 log = get_logger("benchmarks.road_level_replay")
+
+
+# What a setting did before it existed, for site models built before it: their "now" must
+# replay the choice they made.
+_BEFORE_FIELD = {"road_line_tol_m": 0.0, "road_yield_ratio": 1.0}
 
 
 def _parse_overrides(text: str) -> dict[str, float]:
@@ -77,18 +83,22 @@ def replay_site(
         road_level,
         road_levels_under_track,
     )
-    from tasks.site_model import SiteModel
+    from tasks.site_model import SINGLE_RUN_PLY, SiteModel, read_ply_xyz
 
     site = SiteModel.load(site_dir)
     if site.status != "ok":
         return None
     doc = site.doc
     reg = doc["stats"]["registration"]
-    if reg.get("scale_height_source") != "road under track" or reg.get("road_level_points"):
+    single_run_ply = site_dir / SINGLE_RUN_PLY
+    if reg.get("scale_height_source") != "road under track" or (
+        reg.get("road_level_points") and not single_run_ply.is_file()
+    ):
         return None
     camera_h = float(doc["config"]["camera_height_m"])
     fields = {f.name for f in dataclasses.fields(GroundPlaneConfig)}
-    base = GroundPlaneConfig(**{k: v for k, v in doc["config"]["ground"].items() if k in fields})
+    stored_cfg = {k: v for k, v in doc["config"]["ground"].items() if k in fields}
+    base = GroundPlaneConfig(**{**_BEFORE_FIELD, **stored_cfg})
     base = dataclasses.replace(base, camera_height_m=camera_h)
     applied = float(reg["scale_factor_applied"])
     sig_gps = max(float(reg["scale_sigma_gps"]), 1e-3)
@@ -99,12 +109,23 @@ def replay_site(
     # the panoramas' mean centre).
     points_gps = pivot + (points - pivot) / applied
     centres_gps = pivot + (centres - pivot) / applied
+    single_gps = (
+        pivot + (read_ply_xyz(single_run_ply) - pivot) / applied
+        if single_run_ply.is_file()
+        else np.zeros((0, 3))
+    )
     stored = float(evaluate_site(site, gt_site)["scale_error_pct"]) / 100.0
     out: dict[str, Any] = {"stored": stored, "variants": {}}
     for name, overrides in variants.items():
         cfg = dataclasses.replace(base, **overrides)
         levels = road_levels_under_track(points_gps, centres_gps, segments, cfg)
-        road = road_level(levels, camera_h, sig_gps)
+        road = road_level(levels, camera_h, sig_gps, cfg.road_yield_ratio)
+        if road is None and len(single_gps):
+            # As the pipeline does: only then the single-run points join.
+            levels = road_levels_under_track(
+                np.concatenate([points_gps, single_gps]), centres_gps, segments, cfg
+            )
+            road = road_level(levels, camera_h, sig_gps, cfg.road_yield_ratio)
         rec: dict[str, Any] = {
             "levels": [(lv.height, lv.support, lv.strength) for lv in levels],
             "road_height": None if road is None else road.height,

@@ -39,15 +39,27 @@ class GroundPlaneConfig:
     seed: int = 0
     # Road under the capture track (the scale cue): points within track_radius_m of the
     # path between panorama centres; the road is the lowest well-supported height level
-    # (kerbs and pavements stand 15 cm above it).
+    # (kerbs and pavements stand 15 cm above it). The kernel is narrow enough to part the
+    # road from a line feature 5 cm off it (tiny-0 with the tilted ring: 2.579 against
+    # 2.519; a 3 cm kernel merged them into one level between the two).
     track_radius_m: float = 8.0
-    road_bandwidth_m: float = 0.03
-    road_window_m: float = 0.05
+    road_bandwidth_m: float = 0.015
+    road_window_m: float = 0.025
     road_min_support: int = 4
     road_peak_fraction: float = 0.5
     # Points count less with horizontal distance from the track (the road is right under
     # it, pavements beside it): weight 1 / (1 + (distance / track_weight_m)^2).
     track_weight_m: float = 4.0
+    # Points on one line parallel to the track (a painted edge line) share one error: seen
+    # from a run along it, the line lies in one epipolar plane, so a match slid along it
+    # still triangulates, off the road within that plane. Points within road_line_tol_m of
+    # each other in distance from the track and within road_bandwidth_m in depth share
+    # one weight. 0 turns it off.
+    road_line_tol_m: float = 0.10
+    # A level under the road is taken for noise only when the level above it is this many
+    # times the stronger peak (:func:`road_level`): between two levels of near-equal
+    # strength the peaks say nothing, and the deepest stands.
+    road_yield_ratio: float = 1.25
     # Systematic error of the road height (triangulation bias, road camber), metres.
     road_systematic_m: float = 0.02
     # The road under the track may slope: the capture track's slope (a Gaussian prior on
@@ -201,6 +213,22 @@ def _distance_to_track(
     return dist, z
 
 
+def _same_line_counts(
+    dist: FloatArray, depth: FloatArray, tol_dist: float, tol_depth: float, block: int = 2048
+) -> FloatArray:
+    """For each point (N,), how many points (itself included) lie within ``tol_dist`` of its
+    distance from the track and ``tol_depth`` of its depth (metres); in row blocks, so
+    memory stays O(block * N)."""
+    out = np.empty(len(dist))
+    for a in range(0, len(dist), block):
+        b = min(a + block, len(dist))
+        near = (np.abs(dist[a:b, None] - dist[None, :]) <= tol_dist) & (
+            np.abs(depth[a:b, None] - depth[None, :]) <= tol_depth
+        )
+        out[a:b] = near.sum(axis=1)
+    return out
+
+
 def road_levels_under_track(
     points: FloatArray,
     centres: FloatArray,
@@ -217,7 +245,9 @@ def road_levels_under_track(
     the track has a peak per surface; each peak with ``cfg.road_min_support`` points within
     ``cfg.road_window_m`` is a level. Which level is the road is for the caller to decide
     (:func:`road_level`: the deepest that agrees with the GPS scale): asphalt has less
-    texture than paving, so the road's peak can be the weaker one.
+    texture than paving, so the road's peak can be the weaker one. Points of one line
+    parallel to the track share a weight (``cfg.road_line_tol_m``): a painted line seen
+    along the run gives many points with one error, a peak of its own.
     """
     points = np.asarray(points, float)
     centres = np.asarray(centres, float)
@@ -228,6 +258,10 @@ def road_levels_under_track(
     band = 0.4 * cfg.camera_height_m
     keep = (dist <= cfg.track_radius_m) & (np.abs(h - cfg.camera_height_m) <= band)
     h, weight = h[keep], 1.0 / (1.0 + (dist[keep] / cfg.track_weight_m) ** 2)
+    if cfg.road_line_tol_m > 0 and len(h):
+        weight = weight / _same_line_counts(
+            dist[keep], h, cfg.road_line_tol_m, cfg.road_bandwidth_m
+        )
     if len(h) < cfg.road_min_support:
         return []
     grid = np.arange(h.min(), h.max() + 1e-9, cfg.road_bandwidth_m / 6.0)
@@ -355,7 +389,12 @@ def blended_scale_factor(
     return (w_gps * 1.0 + w_h * camera_height_m / height) / (w_gps + w_h)
 
 
-def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) -> TrackRoad | None:
+def road_level(
+    levels: list[TrackRoad],
+    camera_height_m: float,
+    sig_gps: float,
+    yield_ratio: float = GroundPlaneConfig.road_yield_ratio,
+) -> TrackRoad | None:
     """Which of the levels under the track (:func:`road_levels_under_track`, deepest first)
     is the road: the deepest whose implied scale (camera height over the level's height)
     agrees with the GPS scale (relative sigma ``sig_gps``) within 3 sigma. Asphalt carries
@@ -365,9 +404,9 @@ def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) 
 
     Nothing extensive lies below a road, so a level under it is noise (single-run points
     mis-triangulated along their rays; a gutter): the deepest agreeing level yields to the
-    next agreeing one above it when that one is both the stronger peak and the closer to
-    the GPS scale. A pavement above a weak road is the stronger peak but not the closer
-    (it fails the GPS test outright where the scale is good to 1-2 %)."""
+    next agreeing one above it when that one is both the stronger peak (by ``yield_ratio``)
+    and the closer to the GPS scale. A pavement above a weak road is the stronger peak but
+    not the closer (it fails the GPS test outright where the scale is good to 1-2 %)."""
 
     def z_gps(lv: TrackRoad) -> float:
         return gps_disagreement(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height)
@@ -376,7 +415,7 @@ def road_level(levels: list[TrackRoad], camera_height_m: float, sig_gps: float) 
     if agreeing:
         pick = agreeing[0]
         for above in agreeing[1:]:
-            if above.strength > pick.strength and z_gps(above) < z_gps(pick):
+            if above.strength > yield_ratio * pick.strength and z_gps(above) < z_gps(pick):
                 log.info("level %.3f m below the road is taken for noise: %s is stronger "
                          "and closer to the GPS scale", pick.height, above)  # fmt: skip
                 pick = above

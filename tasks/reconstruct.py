@@ -697,7 +697,7 @@ def georegister_and_fit_plane(
         if is_pano.any() and cfg.use_height_scale
         else []
     )
-    road = road_level(levels, cfg.camera_height_m, sig_gps)
+    road = road_level(levels, cfg.camera_height_m, sig_gps, gcfg.road_yield_ratio)
     if (
         road is None
         and is_pano.any()
@@ -710,7 +710,7 @@ def georegister_and_fit_plane(
         road_pts_model = np.concatenate([pts_model, np.asarray(single_run_model, float)])
         road_pts = sim.apply(road_pts_model)
         levels = road_levels_under_track(road_pts, pano_centres, segments, gcfg)
-        road = road_level(levels, cfg.camera_height_m, sig_gps)
+        road = road_level(levels, cfg.camera_height_m, sig_gps, gcfg.road_yield_ratio)
         if road is not None:
             extra["road_level_points"] = "with single-run points"
     run_of_pano = np.array([runs[groups.index(g)] for g in pano_groups], np.int64)
@@ -1118,6 +1118,9 @@ def reconstruct_site(
             pairs=pair_report.pairs,
             removed_points=reg.enu_from_model.apply(cons.removed_xyz)
             if cons is not None and len(cons.removed_xyz)
+            else None,
+            single_run_points=reg.enu_from_model.apply(cons.single_date_xyz)
+            if cons is not None and len(cons.single_date_xyz)
             else None,
         )
         write_site_atomically(out_dir, doc, payload)

@@ -12,6 +12,7 @@ SITE_DIR::
     database.db      the pycolmap database (keypoints, matches, two-view geometries, rigs)
     pairs.txt        the matched pairs
     points_removed.ply  points the consistency filter dropped (dynamic objects, mostly)
+    points_single_run.ply  those of them seen from one capture run only (two or more panoramas)
     views/           the perspective views as JPEG (when the config writes them)
 
 Writes go to a temporary sibling folder renamed into place, so a half-written model never
@@ -41,6 +42,7 @@ from tasks.retrieval import RetrievalIndex
 log = get_logger(__name__)
 
 SITE_JSON = "site.json"
+SINGLE_RUN_PLY = "points_single_run.ply"
 
 
 @dataclass
@@ -55,6 +57,9 @@ class ModelPayload:
     pairs: list[tuple[str, str]] = field(default_factory=list)
     # Points the consistency filter removed (dynamic objects, mostly), ENU (N, 3).
     removed_points: FloatArray | None = None
+    # Of those, the ones seen from two or more panoramas of one capture run, ENU (K, 3):
+    # the road level falls back on them (benchmarks.road_level_replay reads them).
+    single_run_points: FloatArray | None = None
 
 
 def features_path(site_dir: Path, image_name: str) -> Path:
@@ -95,6 +100,23 @@ def write_ply(path: Path, xyz: FloatArray, rgb: np.ndarray) -> None:
     with path.open("wb") as fp:
         fp.write(header.encode("ascii"))
         fp.write(rec.tobytes())
+
+
+def read_ply_xyz(path: Path) -> FloatArray:
+    """The points (N, 3) of a PLY written by :func:`write_ply`."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    n = next(
+        int(line.split()[2])
+        for line in data[:end].decode("ascii").splitlines()
+        if line.startswith("element vertex")
+    )
+    rec = np.frombuffer(
+        data[end:],
+        dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", "u1"), ("b", "u1")],
+        count=n,
+    )
+    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
 
 
 def read_site_json(site_dir: Path) -> dict[str, Any] | None:
@@ -147,6 +169,9 @@ def write_site_atomically(
             if payload.removed_points is not None:
                 rp = payload.removed_points
                 write_ply(tmp / "points_removed.ply", rp, np.full((len(rp), 3), 255, np.uint8))
+            if payload.single_run_points is not None:
+                sr = payload.single_run_points
+                write_ply(tmp / SINGLE_RUN_PLY, sr, np.full((len(sr), 3), 255, np.uint8))
             (tmp / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in payload.pairs))
         # site.json last inside the temp folder: a folder without it is never valid.
         (tmp / SITE_JSON).write_text(json.dumps(doc, indent=1, default=_json_default))

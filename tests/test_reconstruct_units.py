@@ -607,3 +607,44 @@ def test_blended_scale_factor_weighs_the_cues_by_inverse_variance():
     assert blended_scale_factor(2.0, 2.5, 0.01, 0.01) == pytest.approx(1.125)
     assert blended_scale_factor(2.0, 2.5, 0.02, 0.01) == pytest.approx(1.0 + 0.8 * 0.25)
     assert blended_scale_factor(2.5, 2.5, 0.05, 0.01) == pytest.approx(1.0)
+
+
+def test_a_line_beside_the_track_does_not_outweigh_the_road():
+    # As on tiny-0 with the tilted ring: road points at 2.579 m, 3-8 m from the track, and
+    # points of one painted line 3.7-3.8 m from it, 6 cm higher (slid along the line in its
+    # epipolar plane). The GPS scale (1.5 %) prefers the line; the line's points share one
+    # weight, so the road's peak is the stronger and stands.
+    rng = np.random.default_rng(3)
+    centres = np.array([[0.0, 0.0, 0.0], [8.0, 0.0, 0.0], [16.0, 0.0, 0.0]])
+    n_road, n_line = 15, 20
+    road = np.c_[
+        rng.uniform(0, 16, n_road),
+        rng.choice([-1, 1], n_road) * rng.uniform(3, 8, n_road),
+        -2.579 + rng.normal(0, 0.006, n_road),
+    ]
+    line = np.c_[rng.uniform(0, 16, n_line), rng.uniform(3.7, 3.8, n_line), np.full(n_line, -2.519)]
+    line[:, 2] += rng.normal(0, 0.004, n_line)
+    pts = np.concatenate([road, line])
+    segs = [(0, 1), (1, 2)]
+    cfg = GroundPlaneConfig()
+    levels = road_levels_under_track(pts, centres, segs, cfg)
+    assert [round(lv.height, 2) for lv in levels] == [2.58, 2.52]
+    pick = road_level(levels, 2.5, 0.0148, cfg.road_yield_ratio)
+    assert pick is not None and pick.height == pytest.approx(2.579, abs=0.005)
+    # Counted point by point, the line is much the stronger peak and the GPS scale takes it.
+    import dataclasses
+
+    each = dataclasses.replace(cfg, road_line_tol_m=0.0)
+    pick_each = road_level(road_levels_under_track(pts, centres, segs, each), 2.5, 0.0148)
+    assert pick_each is not None and pick_each.height == pytest.approx(2.519, abs=0.005)
+
+
+def test_a_level_under_the_road_of_near_equal_strength_is_not_noise():
+    from tasks.ground_plane import TrackRoad
+
+    # Two levels 6 cm apart, both within 3 sigma of a GPS scale good to 1.5 %: the upper is
+    # closer to it and a little stronger (1.18x). Too little to call the deeper one noise.
+    deep = TrackRoad(2.579, 0.02, 15, 120, 0.01, strength=0.85)
+    upper = TrackRoad(2.519, 0.02, 12, 120, 0.01, strength=1.0)
+    assert road_level([deep, upper], 2.5, 0.0148) is deep
+    assert road_level([deep, upper], 2.5, 0.0148, yield_ratio=1.0) is upper
