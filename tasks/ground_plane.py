@@ -59,7 +59,7 @@ class GroundPlaneConfig:
     # A level under the road is taken for noise only when the level above it is this many
     # times the stronger peak (:func:`road_level`): between two levels of near-equal
     # strength the peaks say nothing, and the deepest stands.
-    road_yield_ratio: float = 1.25
+    road_yield_ratio: float = 1.4
     # Systematic error of the road height (triangulation bias, road camber), metres.
     road_systematic_m: float = 0.02
     # The road under the track may slope: the capture track's slope (a Gaussian prior on

@@ -122,7 +122,10 @@ PRESETS: dict[str, PanoramaCutConfig] = {
     # The paper's cuts: 12 yaws, 90 degrees horizontal FoV, 1920x1080.
     "paper": PanoramaCutConfig(width=1920, height=1080),
     # Matched to a 2048x1024 panorama's resolution (326 px/rad): for tests and small sites.
-    "small": PanoramaCutConfig(width=640, height=640),
+    # With the tilted ring, as the default: on the demo's world the level ring alone left
+    # s01-berlin-cam01 tilted by 1.5 deg (distances up to 11 % off, accepted); the road
+    # points near the camera that pin its tilt are seen from the tilted views.
+    "small": PanoramaCutConfig(width=640, height=640, down_views=4),
 }
 
 

@@ -100,7 +100,8 @@ def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
     assert "extraction" not in ours["stages"]  # not timed twice
     assert ours["total_s"] >= sum(v["wall_s"] for v in ours["stages"].values()) * 0.95
     assert 0 < ours["peak_rss_gib"] < 8
-    assert ours["pairs"]["pairs"] > 0 and ours["views_total"] == 3 * 8
+    # 8 level views a panorama and the small preset's 4 tilted ones.
+    assert ours["pairs"]["pairs"] > 0 and ours["views_total"] == 3 * (8 + 4)
     assert len(ours["cameras"]) == doc["n_cameras"] == 2
     assert ours["accuracy"]["num_cameras"] == 2
     # The re-run hits the site-model cache: the reconstruction is a small fraction.
@@ -114,7 +115,7 @@ def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
         assert peer["stages"][stage]["wall_s"] > 0, stage
     assert "speedup_vs_peer" in doc["summary"]["sift"]
     ps = doc["pair_selection"]["variants"]
-    assert ps["exhaustive"]["pairs"] == 3 * 2 // 2 * 8 * 8  # every cross-panorama pair
+    assert ps["exhaustive"]["pairs"] == 3 * 2 // 2 * 12 * 12  # every cross-panorama pair
     assert ps["geometry+retrieval"]["pairs"] <= ps["exhaustive"]["pairs"]
     assert ps["retrieval only"]["pairs"] <= ps["geometry+retrieval"]["pairs"]
     # Views and matches of the SIFT run were reused, not recomputed.
