@@ -648,3 +648,13 @@ def test_a_level_under_the_road_of_near_equal_strength_is_not_noise():
     upper = TrackRoad(2.519, 0.02, 12, 120, 0.01, strength=1.0)
     assert road_level([deep, upper], 2.5, 0.0148) is deep
     assert road_level([deep, upper], 2.5, 0.0148, yield_ratio=1.0) is upper
+
+
+def test_ply_points_round_trip(tmp_path):
+    from tasks.site_model import read_ply_xyz, write_ply
+
+    xyz = np.random.default_rng(0).normal(size=(7, 3)) * 100
+    write_ply(tmp_path / "p.ply", xyz, np.zeros((7, 3), np.uint8))
+    np.testing.assert_array_equal(read_ply_xyz(tmp_path / "p.ply"), xyz)
+    write_ply(tmp_path / "empty.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    assert read_ply_xyz(tmp_path / "empty.ply").shape == (0, 3)
