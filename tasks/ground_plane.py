@@ -40,8 +40,8 @@ class GroundPlaneConfig:
     # Road under the capture track (the scale cue): points within track_radius_m of the
     # path between panorama centres; the road is the lowest well-supported height level
     # (kerbs and pavements stand 15 cm above it). The kernel is narrow enough to part the
-    # road from a line feature 5 cm off it (tiny-0 with the tilted ring: 2.579 against
-    # 2.519; a 3 cm kernel merged them into one level between the two).
+    # road from a level 5-6 cm off it (tiny-0 with the tilted ring: 2.579 against 2.519;
+    # a 3 cm kernel merged them into one level between the two).
     track_radius_m: float = 8.0
     road_bandwidth_m: float = 0.015
     road_window_m: float = 0.025
@@ -50,7 +50,7 @@ class GroundPlaneConfig:
     # Points count less with horizontal distance from the track (the road is right under
     # it, pavements beside it): weight 1 / (1 + (distance / track_weight_m)^2).
     track_weight_m: float = 4.0
-    # Points on one line parallel to the track (a painted edge line) share one error: seen
+    # Points on one line parallel to the track (a painted line, a kerb) share one error: seen
     # from a run along it, the line lies in one epipolar plane, so a match slid along it
     # still triangulates, off the road within that plane. Points within road_line_tol_m of
     # each other in distance from the track and within road_bandwidth_m in depth share
@@ -58,7 +58,9 @@ class GroundPlaneConfig:
     road_line_tol_m: float = 0.10
     # A level under the road is taken for noise only when the level above it is this many
     # times the stronger peak (:func:`road_level`): between two levels of near-equal
-    # strength the peaks say nothing, and the deepest stands.
+    # strength the peaks say nothing, and the deepest stands. Measured: the held-out
+    # s02-mumbai's road is 1.5-1.6x stronger than the noise level 9 cm under it; on tiny-0's
+    # cube-map site a noise level 6 cm above the road is 1.26x stronger than the road.
     road_yield_ratio: float = 1.4
     # Systematic error of the road height (triangulation bias, road camber), metres.
     road_systematic_m: float = 0.02
