@@ -83,6 +83,12 @@ def load_features(path: Path) -> Features:
         return Features(z["keypoints"], z["descriptors"], z["scores"], (w, h))
 
 
+# One vertex of our PLY files: position (float64) and colour (uint8), little-endian.
+_PLY_VERTEX = np.dtype(
+    [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+)
+
+
 def write_ply(path: Path, xyz: FloatArray, rgb: np.ndarray) -> None:
     """Binary little-endian PLY of points (N, 3) float64 with colours (N, 3) uint8."""
     n = len(xyz)
@@ -91,9 +97,7 @@ def write_ply(path: Path, xyz: FloatArray, rgb: np.ndarray) -> None:
         f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    rec = np.zeros(
-        n, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-    )
+    rec = np.zeros(n, dtype=_PLY_VERTEX)
     if n:
         rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         rec["r"], rec["g"], rec["b"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
@@ -111,11 +115,7 @@ def read_ply_xyz(path: Path) -> FloatArray:
         for line in data[:end].decode("ascii").splitlines()
         if line.startswith("element vertex")
     )
-    rec = np.frombuffer(
-        data[end:],
-        dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", "u1"), ("b", "u1")],
-        count=n,
-    )
+    rec = np.frombuffer(data[end:], dtype=_PLY_VERTEX, count=n)
     return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
 
 
