@@ -89,9 +89,12 @@ _PLY_VERTEX = np.dtype(
 )
 
 
-def write_ply(path: Path, xyz: FloatArray, rgb: np.ndarray) -> None:
-    """Binary little-endian PLY of points (N, 3) float64 with colours (N, 3) uint8."""
+def write_ply(path: Path, xyz: FloatArray, rgb: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY of points (N, 3) float64 with colours (N, 3) uint8 (white
+    when None)."""
     n = len(xyz)
+    if rgb is None:
+        rgb = np.full((n, 3), 255, np.uint8)
     header = (
         "ply\nformat binary_little_endian 1.0\n"
         f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
@@ -167,11 +170,9 @@ def write_site_atomically(
             if payload.views_dir is not None and payload.views_dir.is_dir():
                 shutil.copytree(payload.views_dir, tmp / "views")
             if payload.removed_points is not None:
-                rp = payload.removed_points
-                write_ply(tmp / "points_removed.ply", rp, np.full((len(rp), 3), 255, np.uint8))
+                write_ply(tmp / "points_removed.ply", payload.removed_points)
             if payload.single_run_points is not None:
-                sr = payload.single_run_points
-                write_ply(tmp / SINGLE_RUN_PLY, sr, np.full((len(sr), 3), 255, np.uint8))
+                write_ply(tmp / SINGLE_RUN_PLY, payload.single_run_points)
             (tmp / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in payload.pairs))
         # site.json last inside the temp folder: a folder without it is never valid.
         (tmp / SITE_JSON).write_text(json.dumps(doc, indent=1, default=_json_default))

@@ -610,10 +610,11 @@ def test_blended_scale_factor_weighs_the_cues_by_inverse_variance():
 
 
 def test_a_line_beside_the_track_does_not_outweigh_the_road():
-    # As on tiny-0 with the tilted ring: road points at 2.579 m, 3-8 m from the track, and
-    # points of one painted line 3.7-3.8 m from it, 6 cm higher (slid along the line in its
-    # epipolar plane). The GPS scale (1.5 %) prefers the line; the line's points share one
-    # weight, so the road's peak is the stronger and stands.
+    # Road points at 2.579 m, 3-8 m from the track, and the points of one line 3.7-3.8 m
+    # from it, 6 cm higher (a painted line or kerb seen along the run, its matches slid
+    # along it in its epipolar plane; the levels are tiny-0's with the tilted ring). The
+    # GPS scale (1.5 %) prefers the line; the line's points share one weight, so the
+    # road's peak is the stronger and stands.
     rng = np.random.default_rng(3)
     centres = np.array([[0.0, 0.0, 0.0], [8.0, 0.0, 0.0], [16.0, 0.0, 0.0]])
     n_road, n_line = 15, 20
