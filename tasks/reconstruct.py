@@ -84,7 +84,8 @@ SITE_JSON = "site.json"
 # 4: a track slope the road points near the track do not show is vetoed.
 # 5: a fitted plane is the road only if its height passes the test a track level passes.
 # 6: a level below the road that is weaker and farther from the GPS scale is noise.
-SITE_VERSION = 6
+# 7: images are built in a canonical order (provider, id, capture time), not as listed.
+SITE_VERSION = 7
 Status = Literal["ok", "rejected"]
 
 
@@ -845,6 +846,12 @@ def _digest_of(path: str, size: int, mtime_ns: int) -> str:
     return h.hexdigest()
 
 
+def canonical_image_order(item: tuple[ImageryRecord, Path]) -> tuple[str, str, str, str]:
+    """Sort key of one (record, file) pair: provider, image id, capture time, file path."""
+    rec, path = item
+    return (rec.provider, rec.image_id, _iso(rec) or "", str(path))
+
+
 def site_cache_key(
     images: list[tuple[ImageryRecord, Path]], cfg: ReconstructionConfig, origin: EnuFrame | None
 ) -> str:
@@ -893,6 +900,10 @@ def reconstruct_site(
 
     cfg = cfg or ReconstructionConfig()
     out_dir = Path(out_dir)
+    # COLMAP's incremental mapping depends on the order of its images, and callers list
+    # them as they selected them (per camera, per provider page). One set of imagery must
+    # give one model whoever selected it, so build in a canonical order.
+    images = sorted(images, key=canonical_image_order)
     key = site_cache_key(images, cfg, origin)
     old = read_site_json(out_dir)
     if old is not None and old.get("cache_key") == key:

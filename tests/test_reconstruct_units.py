@@ -487,6 +487,23 @@ def test_bad_input_is_skipped_counted_and_the_site_rejected(tmp_path):
     assert again.cached and again.status == "rejected"
 
 
+def test_site_is_built_in_one_order_whatever_order_the_imagery_came_in(tmp_path):
+    # COLMAP's incremental mapping depends on image order; callers list imagery as they
+    # selected it. The build (here visible through what it records and skips) must not.
+    good = tmp_path / "good.jpg"
+    Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(good)
+    names = ["p3", "p1", "mapillary-9", "p2", "a0"]
+    images = [_rec(n, tmp_path / f"missing-{n}.jpg") for n in names] + [_rec("g", good)]
+    docs = []
+    for k, order in enumerate([images, images[::-1], images[2:] + images[:2]]):
+        res = reconstruct_site(order, tmp_path / f"site{k}", PRESETS["small"])
+        assert res.status == "rejected"
+        doc = json.loads((tmp_path / f"site{k}" / "site.json").read_text())
+        docs.append((doc["imagery"], doc["stats"]["skipped"], doc["cache_key"]))
+    assert docs[0] == docs[1] == docs[2]
+    assert [d["image_id"] for d in docs[0][0]] == sorted(names + ["g"])
+
+
 def test_site_model_load_names_a_missing_folder(tmp_path):
     with pytest.raises(SiteModelError, match="planetcal reconstruct"):
         SiteModel.load(tmp_path / "nothing")
