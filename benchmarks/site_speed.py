@@ -513,13 +513,14 @@ def pair_selection(
     cfg = recon_config(recon_preset, feature, tuning)
     work.mkdir(parents=True, exist_ok=True)
     images = site_images(world, site_id, work / "imagery")[:max_panoramas]
-    usable, _ = rc._check_inputs(images)
+    # In the order the build puts them (the retrieval vocabulary depends on it).
+    usable, _ = rc._check_inputs(sorted(images, key=rc.canonical_image_order))
     frame = rc.default_origin(usable, cfg.camera_height_m)
     t0 = time.perf_counter()
     reused = tap is not None and len(tap.views) > 0
     if tap is not None and reused:
         # The run made its images' views on several threads, finishing in any order: put
-        # them back in the input order, which the retrieval vocabulary depends on.
+        # them back in the build's order.
         rank = {img.group: k for k, img in enumerate(usable)}
         views = sorted(tap.views, key=lambda v: (rank.get(v.group, len(rank)), v.name))
     else:

@@ -63,6 +63,7 @@ _CACHEABLE_STATUSES = ("accepted", "rejected")
 _LOCALIZATION_SOURCES: tuple[str, ...] = (
     "calibrate.py", "localize.py", "joint_refinement.py", "gates.py", "evaluate.py",
     "geo.py", "camera.py", "site_model.py", "retrieval.py", "record.py", "features",
+    "vertical_lines.py",
 )  # fmt: skip
 # Libraries whose numerics decide the record (feature extraction, matching, RANSAC, the
 # refinement); a version change invalidates the cache.

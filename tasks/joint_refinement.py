@@ -37,6 +37,7 @@ from tasks.localize import (
     project_params,
 )
 from tasks.log import get_logger
+from tasks.vertical_lines import residuals_px
 
 log = get_logger(__name__)
 
@@ -129,6 +130,7 @@ def refine_with_site_points(
     rec: Any,
     cfg: LocalizationConfig = LocalizationConfig(),
     max_iterations: int = 50,
+    vertical_segments: FloatArray | None = None,
 ) -> tuple[PoseSolution, FloatArray]:
     """The frame's camera and its inlier points refined together, the site's views fixed.
 
@@ -143,6 +145,10 @@ def refine_with_site_points(
     eliminated, leaving a system in the camera's parameters alone, so an iteration costs
     about as much as the one-image adjustment (a generic sparse solver needed more than
     1,000 evaluations on a site of 190 points and 2,700 view observations).
+
+    ``vertical_segments`` (S, 2, 2): frame segments taken for images of vertical lines
+    (:mod:`tasks.vertical_lines`); each adds a residual on the camera alone, weighed
+    ``cfg.vertical_line_weight`` times a frame pixel.
 
     Returns the refined solution (its covariance the frame block, marginalised over the
     points) and the refined inlier points (K, 3), in the order of ``sol.inliers``'s
@@ -177,8 +183,15 @@ def refine_with_site_points(
     def view_res(pts: FloatArray) -> FloatArray:  # (M, 2)
         return (project_views(obs, pts) - obs.uv) * view_weight[:, None]
 
+    segs = np.zeros((0, 2, 2)) if vertical_segments is None else vertical_segments
+    line_sigma = 1.0 / max(cfg.vertical_line_weight, 1e-12)
+
     def prior_res(p: FloatArray) -> FloatArray:
-        return prior_residuals(full(p), free, width, height, cfg)
+        # The camera-only residuals: the priors, then the vertical segments.
+        q = full(p)
+        return np.concatenate(
+            [prior_residuals(q, free, width, height, cfg), residuals_px(q, segs, line_sigma)]
+        )
 
     def rho(r: FloatArray) -> float:
         """0.5 * sum of the robust loss, as scipy's least_squares counts its cost."""
@@ -194,15 +207,26 @@ def refine_with_site_points(
         a = np.abs(r)
         return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-12))
 
+    p = params_from_camera(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
+    n_priors = len(prior_residuals(full(p), free, width, height, cfg))
+
     def prior_rho(r: FloatArray) -> float:
-        return rho(r) if cfg.robust_priors else float(0.5 * np.sum(r**2))
+        # The segments always pass through the loss: one may be a slanted edge that the
+        # camera's error let through.
+        pri, lines = r[:n_priors], r[n_priors:]
+        return (rho(pri) if cfg.robust_priors else float(0.5 * np.sum(pri**2))) + rho(lines)
+
+    def prior_weights(r: FloatArray) -> FloatArray:
+        pri, lines = r[:n_priors], r[n_priors:]
+        return np.concatenate(
+            [weights(pri) if cfg.robust_priors else np.ones_like(pri), weights(lines)]
+        )
 
     def cost(p: FloatArray, pts: FloatArray) -> float:
         # The priors pass through the loss too unless cfg.robust_priors is off, as in the
         # one-image adjustment.
         return rho(frame_res(p, pts)) + rho(view_res(pts)) + prior_rho(prior_res(p))
 
-    p = params_from_camera(sol.intrinsics, sol.R_cam_from_enu, sol.t_cam_from_enu)
     pts = corr.xyz[inl].copy()
     xyz0 = pts.copy()
     c = cost(p, pts)
@@ -229,7 +253,7 @@ def refine_with_site_points(
             Jf[:, :, axis] = (frame_res(p, q) - rf) / hs[:, None]
             Jv[:, :, axis] = (view_res(q) - rv) / hs[obs.point, None]
         wf, wv = weights(rf), weights(rv)
-        wp = weights(rp) if cfg.robust_priors else np.ones_like(rp)
+        wp = prior_weights(rp)
         # Normal equations: U (camera), V (3x3 per point), W (camera x point), gradients.
         U = np.einsum("kia,ki,kib->ab", Jc, wf, Jc) + Jpc.T @ (wp[:, None] * Jpc)
         gc = -np.einsum("kia,ki,ki->a", Jc, wf, rf) - Jpc.T @ (wp * rp)

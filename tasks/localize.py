@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from tasks.camera import CameraIntrinsics
 from tasks.features.base import FeatureConfig, Features
 from tasks.log import get_logger
+from tasks.vertical_lines import detect_segments, select_vertical
 
 log = get_logger(__name__)
 
@@ -116,6 +117,13 @@ class LocalizationConfig:
     ransac_confidence: float = 0.99999
     ransac_max_trials: int = 20000
     ransac_seed: int = 0
+    # RANSAC runs from this many seeds (ransac_seed, +1, ...) and each camera is refined;
+    # the refined camera with the most inliers (then the lowest RMS) is kept. One seed
+    # can settle in the wrong basin: on a rebuilt synthcutc site, seed 0 gave
+    # s02-toronto-cam03 fx 9 % off (434 inliers, 2.3 px RMS) where seeds 1-3 gave 0.1 %
+    # (522 inliers, 1.2 px), and s05-tokyo-cam02 8 % off (226 inliers) against 0.25 %
+    # from seed 2 (243 inliers); both were accepted, with distances 7-15 % off.
+    ransac_restarts: int = 3
     initial_hfov_deg: float = 60.0  # only seeds the focal solver
     # Inlier thresholds for the successive refinement rounds (px at 1000 px width).
     refine_thresholds_px: tuple[float, ...] = (10.0, 6.0, 4.0, 4.0)
@@ -192,6 +200,16 @@ class LocalizationConfig:
     # distances the same. Each synthcutc point is held by ~14 views and moves a few mm:
     # the principal point is weakly observed, and that much moves it by pixels.
     joint_refinement: bool = True
+    # Vertical lines (poles, building edges) in the frame join the joint refinement: their
+    # images pass through the vanishing point of up, a cue to tilt, roll and principal
+    # point that the road's points barely give (tasks.vertical_lines). Segments at least
+    # this share of the width long; taken for vertical within these angles of the
+    # current camera's vanishing point (one refinement per angle, narrowing); each
+    # segment's residual weighs this many times a frame pixel (LSD end points are good to
+    # about 0.2 px, a point's reprojection to about 1 px). 0 turns them off.
+    vertical_line_min_length_frac: float = 0.04
+    vertical_line_select_deg: tuple[float, ...] = (1.0, 0.5)
+    vertical_line_weight: float = 5.0
 
 
 @dataclass
@@ -509,6 +527,8 @@ def solve_camera(
             f"only {len(uv)} 2D-3D correspondences (need {cfg.min_correspondences})"
         )
     scale = width / 1000.0
+    if init is None and cfg.ransac_restarts > 1:
+        return _best_of_restarts(uv, xyz, width, height, cfg)
     if init is None:
         cam, R, t, inl = _ransac_pose_focal(uv, xyz, width, height, cfg)
     else:
@@ -604,6 +624,32 @@ def solve_camera(
         covariance=cov,
         free=free,
     )
+
+
+def _best_of_restarts(
+    uv: FloatArray, xyz: FloatArray, width: int, height: int, cfg: LocalizationConfig
+) -> PoseSolution:
+    """:func:`solve_camera` from ``cfg.ransac_restarts`` RANSAC seeds; the refined camera
+    with the most inliers, then the lowest RMS. Raises the first seed's error when none
+    gives a camera."""
+    best: PoseSolution | None = None
+    first_error: LocalizationError | None = None
+    for k in range(cfg.ransac_restarts):
+        one = dataclasses.replace(cfg, ransac_seed=cfg.ransac_seed + k, ransac_restarts=1)
+        try:
+            sol = solve_camera(uv, xyz, width, height, one)
+        except LocalizationError as e:
+            first_error = first_error or e
+            continue
+        if best is None or (int(sol.inliers.sum()), -sol.rms_px) > (
+            int(best.inliers.sum()),
+            -best.rms_px,
+        ):
+            best = sol
+    if best is None:
+        assert first_error is not None
+        raise first_error
+    return best
 
 
 def _lens_plausible(params: FloatArray, width: int, height: int, cfg: LocalizationConfig) -> bool:
@@ -1074,7 +1120,12 @@ def _localize_once(
     timings["guided"] = time.perf_counter() - t3
     if cfg.joint_refinement:
         t5 = time.perf_counter()
-        sol = _jointly_refined(sol, corr, site, cfg, plausible)
+        segments = (
+            detect_segments(image, cfg.vertical_line_min_length_frac)
+            if cfg.vertical_line_weight > 0 and cfg.vertical_line_select_deg
+            else None
+        )
+        sol = _jointly_refined(sol, corr, site, cfg, plausible, segments)
         timings["joint"] = time.perf_counter() - t5
     fill_result(res, sol, corr.views, cfg)
     if cfg.jackknife_focal:
@@ -1154,13 +1205,29 @@ def _jointly_refined(
     site: SiteLike,
     cfg: LocalizationConfig,
     plausible: Callable[[PoseSolution], str | None] | None,
+    segments: FloatArray | None = None,
 ) -> PoseSolution:
     """``sol`` refined with its points freed (:mod:`tasks.joint_refinement`), or ``sol``
-    itself where that fails or gives an implausible camera."""
+    itself where that fails or gives an implausible camera. ``segments`` (S, 2, 2): the
+    frame's line segments, of which those the camera takes for vertical (chosen again at
+    each angle of ``cfg.vertical_line_select_deg``) join the refinement."""
     from tasks.joint_refinement import refine_with_site_points
 
     try:
         refined, _ = refine_with_site_points(sol, corr, site.reconstruction, cfg)
+        if segments is not None and len(segments):
+            for max_angle in cfg.vertical_line_select_deg:
+                current = params_from_camera(
+                    refined.intrinsics, refined.R_cam_from_enu, refined.t_cam_from_enu
+                )
+                vertical = select_vertical(current, segments, max_angle)
+                # From the camera before the refinement, so that each angle's segments
+                # decide the camera from one start.
+                refined, _ = refine_with_site_points(
+                    sol, corr, site.reconstruction, cfg, vertical_segments=vertical
+                )
+            log.debug("joint refinement with %d vertical segments of %d", len(vertical),
+                      len(segments))  # fmt: skip
     except (LocalizationError, ValueError) as e:
         log.info("joint refinement skipped: %s", e)
         return sol

@@ -96,7 +96,9 @@ def test_joint_refinement_recovers_what_wrong_points_bent(seed):
     rec, truth, stored, ids = _site(seed)
     corr, inside = _frame_correspondences(truth, stored, ids, seed)
     assert len(corr.uv) > 300
-    cfg = LocalizationConfig()
+    # One RANSAC seed: the camera the measured figures below start from. (With three,
+    # seed 0's start is already good: focal 0.52 %, centre 0.06 m.)
+    cfg = LocalizationConfig(ransac_restarts=1)
     sol = solve_camera(corr.uv, corr.xyz, 960, 540, cfg)
     joint, points = refine_with_site_points(sol, corr, rec, cfg)
 

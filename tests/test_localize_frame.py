@@ -452,9 +452,12 @@ def test_fallbacks_match_each_frame_part_to_each_view_once(site, frame_image, mo
 def test_joint_refinement_holds_points_of_one_view_and_not_the_jackknife(site, frame_image):
     """The joint refinement (on by default) runs last; every point of this site is seen by
     one view, so none is freed and the camera stays the one-image adjustment's. The view
-    jackknife refits from that camera either way."""
-    on = localize_frame(frame_image, site, LocalizationConfig())
-    off = localize_frame(frame_image, site, LocalizationConfig(joint_refinement=False))
+    jackknife refits from that camera either way. (The frame's vertical lines are left
+    out here: they join the joint refinement and move the camera by themselves.)"""
+    on = localize_frame(frame_image, site, LocalizationConfig(vertical_line_weight=0.0))
+    off = localize_frame(
+        frame_image, site, LocalizationConfig(joint_refinement=False, vertical_line_weight=0.0)
+    )
     assert on.ok and off.ok
     assert "joint" in on.timings_s and "joint" not in off.timings_s
     assert on.focal_sigma_jackknife_px == pytest.approx(off.focal_sigma_jackknife_px)

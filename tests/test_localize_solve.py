@@ -207,3 +207,39 @@ def test_huber_on_the_data_and_squares_on_the_priors():
         abs(a.intrinsics.fx - b.intrinsics.fx) < 0.1
         and abs(a.intrinsics.cx - b.intrinsics.cx) < 0.1
     )
+
+
+def test_restarts_keep_the_seed_whose_camera_has_the_most_inliers(monkeypatch):
+    import dataclasses
+
+    import tasks.localize as loc
+
+    uv, p, *_ = synthetic_scene(3, n=300, outlier_frac=0.5)
+    cfg = LocalizationConfig()
+    assert cfg.ransac_restarts > 1
+    single = [
+        solve_camera(uv, p, 960, 540, dataclasses.replace(cfg, ransac_seed=k, ransac_restarts=1))
+        for k in range(cfg.ransac_restarts)
+    ]
+    best = solve_camera(uv, p, 960, 540, cfg)
+    assert int(best.inliers.sum()) == max(int(s.inliers.sum()) for s in single)
+    # Each seed's camera is refined and compared: here the second seed is made the best.
+    seen: list[int] = []
+    real = loc._ransac_pose_focal
+
+    def ransac(uv_, xyz_, w, h, c):
+        seen.append(c.ransac_seed)
+        cam, R, t, inl = real(uv_, xyz_, w, h, c)
+        if c.ransac_seed != 1:
+            inl = inl & (np.arange(len(inl)) % 3 == 0)  # a weak start: fewer inliers to refine
+            cam = dataclasses.replace(cam, fx=cam.fx * 1.3, fy=cam.fy * 1.3)
+        return cam, R, t, inl
+
+    monkeypatch.setattr(loc, "_ransac_pose_focal", ransac)
+    chosen = solve_camera(uv, p, 960, 540, cfg)
+    assert seen == [0, 1, 2]
+    assert abs(chosen.intrinsics.fx - TRUE_CAM.fx) / TRUE_CAM.fx < 0.002
+    # One seed only: no restart.
+    seen.clear()
+    solve_camera(uv, p, 960, 540, dataclasses.replace(cfg, ransac_restarts=1))
+    assert seen == [0]
