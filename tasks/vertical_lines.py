@@ -25,9 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from tasks.log import get_logger
-
-log = get_logger(__name__)
+from tasks.camera import CameraIntrinsics
 
 FloatArray = NDArray[np.float64]
 
@@ -48,35 +46,13 @@ def detect_segments(image: NDArray[np.uint8], min_length_frac: float) -> FloatAr
     return segs[length >= min_length_frac * grey.shape[1]]
 
 
-def _undistorted_normalized(params: FloatArray, uv: FloatArray, iterations: int = 8) -> FloatArray:
-    """Distorted pixels (N, 2) -> undistorted normalized coordinates (N, 2) under the
-    camera of ``params`` (Newton steps from the distorted point; a lens the gates accept
-    converges in a few)."""
-    fx, fy, cx, cy, k1, k2, p1, p2 = params[:8]
-    xd = (uv[:, 0] - cx) / fx
-    yd = (uv[:, 1] - cy) / fy
-    x, y = xd.copy(), yd.copy()
-    for _ in range(iterations):
-        r2 = x * x + y * y
-        radial = 1.0 + k1 * r2 + k2 * r2 * r2
-        dradial = k1 + 2.0 * k2 * r2
-        fx_ = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-        fy_ = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-        j00 = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-        j01 = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        j10 = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        j11 = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
-        det = j00 * j11 - j01 * j10
-        det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-        x = x - (j11 * fx_ - j01 * fy_) / det
-        y = y - (-j10 * fx_ + j00 * fy_) / det
-    return np.stack([x, y], axis=-1)
-
-
 def _offsets(params: FloatArray, segments: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Per segment: the signed distance (normalized units) of its first end point from the
-    line through its midpoint and the vertical vanishing point, and its half length."""
-    ends = _undistorted_normalized(params, segments.reshape(-1, 2)).reshape(-1, 2, 2)
+    line through its midpoint and the vertical vanishing point, and its half length (NaN
+    for a segment with an end point beyond the lens's monotonic radius)."""
+    # The frame's size does not enter the undistortion; NaN where the lens folds over.
+    cam = CameraIntrinsics(1, 1, *(float(x) for x in params[:8]))
+    ends = cam.undistort(cam.normalized_from_pixel(segments.reshape(-1, 2))).reshape(-1, 2, 2)
     a, b = ends[:, 0], ends[:, 1]
     m = 0.5 * (a + b)
     v = Rotation.from_rotvec(params[8:11]).as_matrix() @ _UP_ENU  # homogeneous VP
@@ -107,7 +83,8 @@ def residuals_px(params: FloatArray, segments: FloatArray, sigma_px: float) -> F
         return np.zeros(0)
     dist, _ = _offsets(params, segments)
     f = 0.5 * (params[0] + params[1])
-    return np.asarray(f * dist / sigma_px, dtype=np.float64)
+    # A segment the lens cannot undistort (a trial step past the fold-over) weighs nothing.
+    return np.nan_to_num(f * dist / sigma_px, nan=0.0)
 
 
 def select_vertical(params: FloatArray, segments: FloatArray, max_angle_deg: float) -> FloatArray:
