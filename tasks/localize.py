@@ -1226,8 +1226,8 @@ def _jointly_refined(
                 refined, _ = refine_with_site_points(
                     sol, corr, site.reconstruction, cfg, vertical_segments=vertical
                 )
-            log.debug("joint refinement with %d vertical segments of %d", len(vertical),
-                      len(segments))  # fmt: skip
+                log.debug("joint refinement within %.1f deg: %d vertical segments of %d",
+                          max_angle, len(vertical), len(segments))  # fmt: skip
     except (LocalizationError, ValueError) as e:
         log.info("joint refinement skipped: %s", e)
         return sol
