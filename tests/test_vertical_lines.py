@@ -116,7 +116,7 @@ def test_vertical_lines_pull_a_camera_that_biased_points_tilted_back():
     )
     lined, _ = refine_with_site_points(sol, corr, rec, cfg, vertical_segments=chosen)
     assert rot_err(plain) > 1.0, rot_err(plain)
-    # Measured: 1.51 -> 0.91 deg. Here 1,000 points agree on the wrong camera exactly, so
+    # Measured: 1.51 -> 0.91 deg. Here about 1,500 points agree on the wrong camera exactly, so
     # the lines (weight 5 each) only pull it part of the way.
     assert rot_err(lined) < 0.75 * rot_err(plain), (rot_err(plain), rot_err(lined))
     assert len(chosen) > 0.8 * len(segs)
