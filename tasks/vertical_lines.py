@@ -50,9 +50,12 @@ def _offsets(params: FloatArray, segments: FloatArray) -> tuple[FloatArray, Floa
     """Per segment: the signed distance (normalized units) of its first end point from the
     line through its midpoint and the vertical vanishing point, and its half length (NaN
     for a segment with an end point beyond the lens's monotonic radius)."""
-    # The frame's size does not enter the undistortion; NaN where the lens folds over.
+    # The frame's size does not enter the undistortion; NaN where the lens folds over or
+    # 8 Newton steps do not converge (they do within 5 for synthcutc's k1 -0.34 lens; the
+    # joint refinement evaluates this some 1,000 times, and 30 steps took 4x as long).
     cam = CameraIntrinsics(1, 1, *(float(x) for x in params[:8]))
-    ends = cam.undistort(cam.normalized_from_pixel(segments.reshape(-1, 2))).reshape(-1, 2, 2)
+    xy = cam.normalized_from_pixel(segments.reshape(-1, 2))
+    ends = cam.undistort(xy, iterations=8).reshape(-1, 2, 2)
     a, b = ends[:, 0], ends[:, 1]
     m = 0.5 * (a + b)
     v = Rotation.from_rotvec(params[8:11]).as_matrix() @ _UP_ENU  # homogeneous VP
