@@ -115,6 +115,12 @@ class ReconstructionConfig:
     # localization then went astray (a false accept, caught now by the aspect gate).
     verification_max_trials: int = 10_000
     num_threads: int = 2
+    # Threads of COLMAP's incremental mapping. With 2 it is not bit-reproducible: two runs
+    # on one verified database gave 12,434 points each but camera centres apart in the
+    # fourth decimal (and 12,433 under load), so one set of imagery gave different models
+    # (the demo's Nairobi site: 3,695 or 3,675 points). With 1 the runs agree to the bit,
+    # and took 11.3 s against 9.3-10.2 s with 2 on that database.
+    mapping_threads: int = 1
     seed: int = 0
     max_mapping_seconds: float = 1800.0
     # Iterations of each local bundle adjustment while mapping (COLMAP's default: 100). A
@@ -489,7 +495,7 @@ def verify_and_map(
     tv.ransac.max_num_trials = cfg.verification_max_trials
     pycolmap.verify_matches(db_path, pairs_path, tv)
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = cfg.mapping_threads
     opts.random_seed = cfg.seed
     opts.min_model_size = 3
     opts.multiple_models = True
