@@ -980,7 +980,14 @@ def localize_frame(
     # Matches of a frame part to a view, shared by the attempts: the fallbacks match the
     # views retrieval already matched, and the tilts' first part is the untilted frame.
     match_memo: dict[tuple[int, str], NDArray[np.int64]] = {}
-    res = _localize_once(image, site, cfg, prior_latlon, plausible, parts_memo, match_memo)
+    # The frame's line segments, found once for every attempt (they depend on the pixels).
+    segments = (
+        detect_segments(image, cfg.vertical_line_min_length_frac)
+        if cfg.joint_refinement and cfg.vertical_line_weight > 0 and cfg.vertical_line_select_deg
+        else None
+    )
+    res = _localize_once(image, site, cfg, prior_latlon, plausible, parts_memo, match_memo,
+                         segments)  # fmt: skip
     res.timings_s["read"] = time.perf_counter() - t0 - sum(res.timings_s.values())
     n_views = len(getattr(site, "view_names", []))
     tilts = fallback_tilts_for(cfg, resolve_feature_config(frame_feature_config(
@@ -1009,7 +1016,8 @@ def localize_frame(
             break
         log.info("localization: %d inliers (%s); retrying with %s",
                  _support(best)[0], best.reason or "weak", label)  # fmt: skip
-        alt = _localize_once(image, site, acfg, prior_latlon, plausible, parts_memo, match_memo)
+        alt = _localize_once(image, site, acfg, prior_latlon, plausible, parts_memo, match_memo,
+                             segments)  # fmt: skip
         tried.append(label)
         for k, v in alt.timings_s.items():
             best.timings_s[f"{label}: {k}"] = v
@@ -1055,8 +1063,10 @@ def _localize_once(
     plausible: Callable[[PoseSolution], str | None] | None,
     parts_memo: dict[tuple[float, float], Features],
     match_memo: dict[tuple[int, str], NDArray[np.int64]] | None = None,
+    segments: FloatArray | None = None,
 ) -> LocalizationResult:
-    """One localization attempt of the decoded frame (see :func:`localize_frame`)."""
+    """One localization attempt of the decoded frame (see :func:`localize_frame`);
+    ``segments`` (S, 2, 2) the frame's line segments for the joint refinement."""
     from tasks.features import get_matcher
 
     timings: dict[str, float] = {}
@@ -1120,11 +1130,6 @@ def _localize_once(
     timings["guided"] = time.perf_counter() - t3
     if cfg.joint_refinement:
         t5 = time.perf_counter()
-        segments = (
-            detect_segments(image, cfg.vertical_line_min_length_frac)
-            if cfg.vertical_line_weight > 0 and cfg.vertical_line_select_deg
-            else None
-        )
         sol = _jointly_refined(sol, corr, site, cfg, plausible, segments)
         timings["joint"] = time.perf_counter() - t5
     fill_result(res, sol, corr.views, cfg)
