@@ -119,23 +119,27 @@ class CameraIntrinsics:
         pd = np.asarray(xy_distorted, dtype=np.float64).reshape(-1, 2)
         if not self.has_distortion:
             return pd.copy()
-        p = pd.copy()
+        k1, k2, p1, p2 = self.k1, self.k2, self.p1, self.p2
+        xd, yd = pd[:, 0], pd[:, 1]
+        x, y = xd.copy(), yd.copy()
         for _ in range(iterations):
-            x, y = p[:, 0], p[:, 1]
+            # distort() inline, on the coordinates apart: the same arithmetic, without the
+            # (N, 2) stacks that took half of each step's time.
             r2 = x * x + y * y
-            radial = 1.0 + self.k1 * r2 + self.k2 * r2 * r2
-            dradial = self.k1 + 2.0 * self.k2 * r2  # d radial / d r2
-            f = self.distort(p) - pd
-            # Jacobian of distort at p.
-            j00 = radial + x * dradial * 2 * x + 2 * self.p1 * y + self.p2 * 6 * x
-            j01 = x * dradial * 2 * y + 2 * self.p1 * x + self.p2 * 2 * y
-            j10 = y * dradial * 2 * x + self.p1 * 2 * x + 2 * self.p2 * y
-            j11 = radial + y * dradial * 2 * y + self.p1 * 6 * y + 2 * self.p2 * x
+            radial = 1.0 + k1 * r2 + k2 * r2 * r2
+            dradial = k1 + 2.0 * k2 * r2  # d radial / d r2
+            fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+            fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            # Jacobian of distort at (x, y).
+            j00 = radial + x * dradial * 2 * x + 2 * p1 * y + p2 * 6 * x
+            j01 = x * dradial * 2 * y + 2 * p1 * x + p2 * 2 * y
+            j10 = y * dradial * 2 * x + p1 * 2 * x + 2 * p2 * y
+            j11 = radial + y * dradial * 2 * y + p1 * 6 * y + 2 * p2 * x
             det = j00 * j11 - j01 * j10
             det = np.where(np.abs(det) < 1e-12, np.nan, det)
-            dx = (j11 * f[:, 0] - j01 * f[:, 1]) / det
-            dy = (-j10 * f[:, 0] + j00 * f[:, 1]) / det
-            p = p - np.stack([dx, dy], axis=-1)
+            x = x - (j11 * fx - j01 * fy) / det
+            y = y - (-j10 * fx + j00 * fy) / det
+        p = np.stack([x, y], axis=-1)
         ok = np.linalg.norm(self.distort(p) - pd, axis=1) < 1e-9
         ok &= self._radial_increasing(np.sum(p * p, axis=1))
         p[~ok] = np.nan

@@ -37,7 +37,7 @@ from tasks.localize import (
     project_params,
 )
 from tasks.log import get_logger
-from tasks.vertical_lines import residuals_px
+from tasks.vertical_lines import SegmentResiduals
 
 log = get_logger(__name__)
 
@@ -184,13 +184,13 @@ def refine_with_site_points(
         return (project_views(obs, pts) - obs.uv) * view_weight[:, None]
 
     segs = np.zeros((0, 2, 2)) if vertical_segments is None else vertical_segments
-    line_sigma = 1.0 / max(cfg.vertical_line_weight, 1e-12)
+    lines = SegmentResiduals(segs, 1.0 / max(cfg.vertical_line_weight, 1e-12))
 
     def prior_res(p: FloatArray) -> FloatArray:
         # The camera-only residuals: the priors, then the vertical segments.
         q = full(p)
         return np.concatenate(
-            [prior_residuals(q, free, width, height, cfg), residuals_px(q, segs, line_sigma)]
+            [prior_residuals(q, free, width, height, cfg), lines(q)]
         )
 
     def rho(r: FloatArray) -> float:

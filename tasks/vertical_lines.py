@@ -46,16 +46,26 @@ def detect_segments(image: NDArray[np.uint8], min_length_frac: float) -> FloatAr
     return segs[length >= min_length_frac * grey.shape[1]]
 
 
-def _offsets(params: FloatArray, segments: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Per segment: the signed distance (normalized units) of its first end point from the
-    line through its midpoint and the vertical vanishing point, and its half length (NaN
-    for a segment with an end point beyond the lens's monotonic radius)."""
+def _undistorted_ends(params: FloatArray, segments: FloatArray) -> FloatArray:
+    """End points (S, 2, 2) in normalized undistorted coordinates (NaN beyond the lens's
+    monotonic radius); they depend on ``params[:8]``, the intrinsics, alone."""
     # The frame's size does not enter the undistortion; NaN where the lens folds over or
     # 8 Newton steps do not converge (they do within 5 for synthcutc's k1 -0.34 lens; the
     # joint refinement evaluates this some 1,000 times, and 30 steps took 4x as long).
     cam = CameraIntrinsics(1, 1, *(float(x) for x in params[:8]))
     xy = cam.normalized_from_pixel(segments.reshape(-1, 2))
-    ends = cam.undistort(xy, iterations=8).reshape(-1, 2, 2)
+    return cam.undistort(xy, iterations=8).reshape(-1, 2, 2)
+
+
+def _offsets(
+    params: FloatArray, segments: FloatArray, ends: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Per segment: the signed distance (normalized units) of its first end point from the
+    line through its midpoint and the vertical vanishing point, and its half length (NaN
+    for a segment with an end point beyond the lens's monotonic radius). ``ends``: the
+    segments' :func:`_undistorted_ends` under ``params``, when known."""
+    if ends is None:
+        ends = _undistorted_ends(params, segments)
     a, b = ends[:, 0], ends[:, 1]
     m = 0.5 * (a + b)
     v = Rotation.from_rotvec(params[8:11]).as_matrix() @ _UP_ENU  # homogeneous VP
@@ -82,12 +92,39 @@ def residuals_px(params: FloatArray, segments: FloatArray, sigma_px: float) -> F
     """One residual (S,) per segment: its end points' distance in pixels (at the frame's
     focal length) from the line through its midpoint and the vertical vanishing point,
     over ``sigma_px``."""
-    if len(segments) == 0:
-        return np.zeros(0)
-    dist, _ = _offsets(params, segments)
-    f = 0.5 * (params[0] + params[1])
-    # A segment the lens cannot undistort (a trial step past the fold-over) weighs nothing.
-    return np.nan_to_num(f * dist / sigma_px, nan=0.0)
+    return SegmentResiduals(segments, sigma_px)(params)
+
+
+class SegmentResiduals:
+    """:func:`residuals_px` of one set of segments, for a solver that evaluates it many
+    times: the undistorted end points are kept for the last few intrinsics.
+
+    The joint refinement's finite differences move the pose in 6 of every 14 evaluations,
+    and those leave the undistortion (80 % of an evaluation's time) as it was.
+    """
+
+    _KEEP = 16  # more than one pass of finite differences asks for
+
+    def __init__(self, segments: FloatArray, sigma_px: float) -> None:
+        self.segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
+        self.sigma_px = sigma_px
+        self._ends: dict[bytes, FloatArray] = {}
+
+    def __call__(self, params: FloatArray) -> FloatArray:
+        if len(self.segments) == 0:
+            return np.zeros(0)
+        key = np.asarray(params[:8], dtype=np.float64).tobytes()
+        ends = self._ends.get(key)
+        if ends is None:
+            ends = _undistorted_ends(params, self.segments)
+            if len(self._ends) >= self._KEEP:
+                del self._ends[next(iter(self._ends))]
+            self._ends[key] = ends
+        dist, _ = _offsets(params, self.segments, ends)
+        f = 0.5 * (params[0] + params[1])
+        # A segment the lens cannot undistort (a trial step past the fold-over) weighs
+        # nothing.
+        return np.nan_to_num(f * dist / self.sigma_px, nan=0.0)
 
 
 def select_vertical(params: FloatArray, segments: FloatArray, max_angle_deg: float) -> FloatArray:
