@@ -360,13 +360,39 @@ def _stage_table(prof_dict: dict[str, Any]) -> dict[str, dict[str, float]]:
     return out
 
 
+FEATURE_NAMES = ("sift", "xfeat", "aliked")
+PAIR_MATCHERS = ("features", "mnn")
+
+
+def parse_feature_spec(spec: str) -> tuple[str, str | None]:
+    """``"aliked"`` or ``"aliked:mnn"`` -> (features, pair matcher or None: the preset's).
+    Raises ValueError for an unknown name or matcher."""
+    name, _, matcher = spec.strip().partition(":")
+    if name not in FEATURE_NAMES:
+        raise ValueError(f"unknown features {name!r}: choose from {', '.join(FEATURE_NAMES)}")
+    if matcher and matcher not in PAIR_MATCHERS:
+        raise ValueError(
+            f"unknown pair matcher {matcher!r} in {spec!r}: choose from {', '.join(PAIR_MATCHERS)}"
+        )
+    return name, matcher or None
+
+
+def _dir_name(spec: str) -> str:
+    return spec.replace(":", "-")
+
+
 def recon_config(recon_preset: str, feature: str, tuning: dict[str, Any] | None = None) -> Any:
-    """D's reconstruction preset with ``feature`` and optional smaller cuts/keypoints
-    (``views``, ``view_px``, ``max_keypoints``: for smoke runs) or pair budgets (``top_k``,
-    ``gps_pairs``); see :func:`benchmarks.common.tuned_recon_config`."""
+    """D's reconstruction preset with ``feature`` (a name, or ``name:pair_matcher``, e.g.
+    ``aliked:mnn``) and optional smaller cuts/keypoints (``views``, ``view_px``,
+    ``max_keypoints``: for smoke runs) or pair budgets (``top_k``, ``gps_pairs``); see
+    :func:`benchmarks.common.tuned_recon_config`."""
     from benchmarks.common import tuned_recon_config
 
-    return tuned_recon_config(recon_preset, {**(tuning or {}), "features": feature})
+    name, matcher = parse_feature_spec(feature)
+    changes = {**(tuning or {}), "features": name}
+    if matcher is not None:
+        changes["pair_matcher"] = matcher
+    return tuned_recon_config(recon_preset, changes)
 
 
 def run_ours(
@@ -925,7 +951,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
     def ours(f: str) -> None:
         log.info("=== ours, features %s ===", f)
         t = tap if f == args.pairs_features else None
-        doc["ours"][f] = run_ours(world, sid, f, args.recon_preset, work / f, f"speed-{f}",
+        doc["ours"][f] = run_ours(world, sid, f, args.recon_preset, work / _dir_name(f), f"speed-{f}",
                                   tuning, npano, t)  # fmt: skip
 
     def rerun() -> None:
@@ -934,7 +960,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
             return
         log.info("=== re-run, features %s ===", f)
         first = doc["ours"][f]
-        again = run_ours(world, sid, f, args.recon_preset, work / f, f"speed-{f}-rerun",
+        again = run_ours(world, sid, f, args.recon_preset, work / _dir_name(f), f"speed-{f}-rerun",
                          tuning, npano)  # fmt: skip
         doc["rerun"] = {
             "features": f,
@@ -1016,7 +1042,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=None, help="world seed (default: the preset's)")
     ap.add_argument("--world", type=Path, default=None, help="use this world folder instead")
     ap.add_argument("--site", default=None, help="site id (default: the world's first)")
-    ap.add_argument("--features", default="sift,xfeat,aliked", help="comma list")
+    ap.add_argument(
+        "--features",
+        default="sift,xfeat,aliked",
+        help="comma list of sift, xfeat, aliked; NAME:mnn matches the site's view pairs by "
+        "mutual nearest neighbours (NAME:features, the features' own matcher)",
+    )
     ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     ap.add_argument("--cache", type=Path, default=REPO / "build" / "bench" / "worlds")
@@ -1047,14 +1078,13 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(argv)
     configure(logging.INFO)
-    bad = [
-        f
-        for f in args.features.split(",")
-        if f.strip() and f.strip() not in ("sift", "xfeat", "aliked")
-    ]
-    if bad:
-        log.error("unknown features %s: choose from sift, xfeat, aliked", bad)
-        return 2
+    for f in args.features.split(","):
+        if f.strip():
+            try:
+                parse_feature_spec(f)
+            except ValueError as exc:
+                log.error("--features: %s", exc)
+                return 2
     out = Path(args.out)
     doc = run_benchmark(args, out)
     write_results(doc, out)

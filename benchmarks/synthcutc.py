@@ -268,6 +268,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
     ap.add_argument("--views", type=int, default=None, help="level views per panorama")
     ap.add_argument(
+        "--pair-matcher",
+        choices=("features", "mnn"),
+        default=None,
+        help="how the site's view pairs are matched (ReconstructionConfig.pair_matcher)",
+    )
+    ap.add_argument(
         "--view-pitch", type=float, default=None, help="pitch of the cut views, degrees up +"
     )
     ap.add_argument(
@@ -311,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.features and "features" not in changes:
             changes["features"] = args.features
         knobs = ("max_keypoints", "resize_max", "top_k", "gps_pairs", "views", "view_pitch",
-                 "down_views", "down_pitch")  # fmt: skip
+                 "down_views", "down_pitch", "pair_matcher")  # fmt: skip
         for key in knobs:
             if getattr(args, key) is not None:
                 changes[key] = getattr(args, key)

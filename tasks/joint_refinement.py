@@ -189,9 +189,7 @@ def refine_with_site_points(
     def prior_res(p: FloatArray) -> FloatArray:
         # The camera-only residuals: the priors, then the vertical segments.
         q = full(p)
-        return np.concatenate(
-            [prior_residuals(q, free, width, height, cfg), lines(q)]
-        )
+        return np.concatenate([prior_residuals(q, free, width, height, cfg), lines(q)])
 
     def rho(r: FloatArray) -> float:
         """0.5 * sum of the robust loss, as scipy's least_squares counts its cost."""

@@ -39,6 +39,8 @@ from tasks.features import (
     get_matcher,
     resolve_feature_config,
 )
+from tasks.features.base import Matcher
+from tasks.features.sift import MutualNNMatcher
 from tasks.geo import EnuFrame, FloatArray, world_from_cam_rotation
 from tasks.georegister import (
     GeoRegistrationConfig,
@@ -109,6 +111,14 @@ class ReconstructionConfig:
     use_height_scale: bool = True
     consistency_filter: bool = True
     min_matches: int = 15
+    # How the site's view pairs are matched: "features", the features' own matcher
+    # (LightGlue for ALIKED, LighterGlue for XFeat, mutual nearest neighbours for SIFT);
+    # "mnn", mutual nearest neighbours with Lowe's ratio ``pair_mnn_ratio`` for learned
+    # features too. Neighbouring street-level views differ little in viewpoint, where
+    # nearest neighbours of ALIKED's descriptors find most of what LightGlue finds at a
+    # fiftieth of its cost; the frame, seen from a pole, is matched by LightGlue either way.
+    pair_matcher: Literal["features", "mnn"] = "features"
+    pair_mnn_ratio: float = 0.95
     # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not
     # overlap run them all: on the standard site 2,000 halved the verification's CPU
     # (13.3 -> 7.4 s) and kept 700 of 706 verified pairs, but on synthcutc one camera's
@@ -852,6 +862,22 @@ def _digest_of(path: str, size: int, mtime_ns: int) -> str:
     return h.hexdigest()
 
 
+def pair_matcher_for(cfg: ReconstructionConfig) -> Matcher:
+    """The matcher of the site's view pairs (``cfg.pair_matcher``)."""
+    if cfg.pair_matcher not in ("features", "mnn"):
+        raise ValueError(
+            f"ReconstructionConfig.pair_matcher={cfg.pair_matcher!r}: choose features or mnn"
+        )
+    used = resolve_feature_config(cfg.features)
+    if cfg.pair_matcher == "features" or used.name == "sift":
+        return get_matcher(cfg.features)
+    if not 0.0 < cfg.pair_mnn_ratio <= 1.0:
+        raise ValueError(
+            f"ReconstructionConfig.pair_mnn_ratio={cfg.pair_mnn_ratio} must be in (0, 1]"
+        )
+    return MutualNNMatcher(dataclasses.replace(used, ratio=cfg.pair_mnn_ratio))
+
+
 def canonical_image_order(item: tuple[ImageryRecord, Path]) -> tuple[str, str, str, str]:
     """Sort key of one (record, file) pair: provider, image id, capture time, file path."""
     rec, path = item
@@ -1011,7 +1037,7 @@ def reconstruct_site(
         timings["retrieval_s"] = time.perf_counter() - t
         # Matching.
         t = time.perf_counter()
-        matcher = get_matcher(cfg.features)
+        matcher = pair_matcher_for(cfg)
         by_name = {v.name: v for v in views}
         with stage("matching"):
             found = _in_threads(

@@ -329,6 +329,42 @@ def test_lund_pair_matches_fit_a_fundamental_matrix(
     assert inliers.mean() >= min_inlier_ratio
 
 
+# Measured on 05/06.jpg: ALIKED 220 inliers by nearest neighbours against LightGlue's 302,
+# XFeat 55 against LighterGlue's 103.
+@pytest.mark.parametrize(("kind", "share", "least"), [("aliked", 0.6, 150), ("xfeat", 0.4, 40)])
+def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
+    kind: str, share: float, least: int, models_root: Path, shared_data: Path
+) -> None:
+    from tasks.features import learned
+    from tasks.features.sift import MutualNNMatcher
+    from tasks.reconstruct import ReconstructionConfig, pair_matcher_for
+
+    fc = FeatureConfig(name=kind, max_keypoints=1024, resize_max=640)
+    own = pair_matcher_for(ReconstructionConfig(features=fc))
+    assert isinstance(own, learned._OnnxMatcher)
+    mnn = pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="mnn"))
+    assert isinstance(mnn, MutualNNMatcher) and mnn.cfg.ratio == 0.95
+    ex = learned.AlikedExtractor(fc) if kind == "aliked" else learned.XFeatExtractor(fc)
+    f0 = ex.extract(_rgb(shared_data, "05.jpg"))
+    f1 = ex.extract(_rgb(shared_data, "06.jpg"))
+
+    def inliers(m: np.ndarray) -> int:
+        p0 = f0.keypoints[m[:, 0]].astype(np.float64)
+        p1 = f1.keypoints[m[:, 1]].astype(np.float64)
+        _, mask = cv2.findFundamentalMat(p0, p1, cv2.FM_RANSAC, 1.5, 0.999)
+        return 0 if mask is None else int(mask.sum())
+
+    by_own, by_mnn = own.match(f0, f1), mnn.match(f0, f1)
+    assert len(set(by_mnn[:, 0].tolist())) == len(by_mnn)  # mutual: one match a keypoint
+    # Neighbouring street photos: nearest neighbours find most of what the matcher finds.
+    assert inliers(by_mnn) >= share * inliers(by_own)
+    assert inliers(by_mnn) >= least
+    with pytest.raises(ValueError, match="pair_matcher"):
+        pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="knn"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="pair_mnn_ratio"):
+        pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="mnn", pair_mnn_ratio=0))
+
+
 def test_keypoints_use_pixel_centre_convention(models_root: Path, shared_data: Path) -> None:
     """A 2x nearest upscale, resized back by the extractor, gives keypoints at exactly 2x."""
     from tasks.features.learned import AlikedExtractor
