@@ -124,6 +124,13 @@ class LocalizationConfig:
     # (522 inliers, 1.2 px), and s05-tokyo-cam02 8 % off (226 inliers) against 0.25 %
     # from seed 2 (243 inliers); both were accepted, with distances 7-15 % off.
     ransac_restarts: int = 3
+    # Compare the seeds' cameras after the guided rounds over the retrieved views, not at
+    # the solve: the camera with the most inliers at the solve is not always the one that
+    # the guided matching grows most. On a synthcutc rebuild, s05-tokyo-cam02's seed 0
+    # led at the solve and ended with 230 inliers and fx 6.9 % off (accepted; distances up
+    # to 7.3 % off), seed 1 with 257 and fx 0.8 %. Seeds that keep one inlier set are
+    # guided once.
+    seeds_through_guided: bool = True
     initial_hfov_deg: float = 60.0  # only seeds the focal solver
     # Inlier thresholds for the successive refinement rounds (px at 1000 px width).
     refine_thresholds_px: tuple[float, ...] = (10.0, 6.0, 4.0, 4.0)
@@ -1100,22 +1107,38 @@ def _localize_once(
     res.num_correspondences = len(corr.uv)
     t2 = time.perf_counter()
     try:
-        sol, corr = _plausible_solution(corr, width, height, cfg, plausible)
+        candidates = _seed_solutions(corr, width, height, cfg, plausible)
     except LocalizationError as e:
         res.reason = str(e)
         res.timings_s = timings
         return res
     timings["solve"] = time.perf_counter() - t2
     t3 = time.perf_counter()
-    for radius in cfg.guided_radii_px:
-        # Guided matching: project the retrieved views' 3D points with the current camera
-        # and match each only to frame keypoints near its projection. Far more true matches
-        # survive than in unguided image-to-image matching across the pole-to-street
-        # change of viewpoint.
-        sol, corr, grown = _guided_round(feats, site, list(views), sol, corr, radius, cfg,
-                                         plausible)  # fmt: skip
-        if not grown:
-            break
+    guided: list[tuple[PoseSolution, Correspondences]] = []
+    for sol, corr in candidates:
+        for radius in cfg.guided_radii_px:
+            # Guided matching: project the retrieved views' 3D points with the current
+            # camera and match each only to frame keypoints near its projection. Far more
+            # true matches survive than in unguided image-to-image matching across the
+            # pole-to-street change of viewpoint.
+            sol, corr, grown = _guided_round(feats, site, list(views), sol, corr, radius, cfg,
+                                             plausible)  # fmt: skip
+            if not grown:
+                break
+        guided.append((sol, corr))
+    # The plausible camera with the most inliers, then the lowest RMS (the order of
+    # _best_of_restarts, after the guided rounds).
+    sol, corr = max(
+        guided,
+        key=lambda sc: (
+            plausible is None or plausible(sc[0]) is None,
+            int(sc[0].inliers.sum()),
+            -sc[0].rms_px,
+        ),
+    )
+    if len(guided) > 1:
+        log.debug("seeds after guided matching: %s inliers",
+                  [int(g[0].inliers.sum()) for g in guided])  # fmt: skip
     # What the matched views support decides the fallbacks and which attempt wins, and the
     # jackknife refits over them: the extension below finds points near any camera's
     # projections, a wrong one's too.
@@ -1289,6 +1312,40 @@ def _subset(corr: Correspondences, keep: NDArray[np.bool_]) -> Correspondences:
     return Correspondences(
         corr.uv[idx], corr.xyz[idx], corr.point3D_ids[idx], [corr.views[i] for i in idx]
     )
+
+
+def _seed_solutions(
+    corr: Correspondences,
+    width: int,
+    height: int,
+    cfg: LocalizationConfig,
+    plausible: Callable[[PoseSolution], str | None] | None,
+) -> list[tuple[PoseSolution, Correspondences]]:
+    """:func:`_plausible_solution` from each RANSAC seed when ``cfg.seeds_through_guided``
+    (one per distinct inlier set, in seed order), else from the best of the seeds.
+    Raises the first seed's LocalizationError when no seed gives a camera."""
+    if not cfg.seeds_through_guided or cfg.ransac_restarts <= 1:
+        return [_plausible_solution(corr, width, height, cfg, plausible)]
+    out: list[tuple[PoseSolution, Correspondences]] = []
+    seen: set[bytes] = set()
+    first_error: LocalizationError | None = None
+    for k in range(cfg.ransac_restarts):
+        one = dataclasses.replace(cfg, ransac_seed=cfg.ransac_seed + k, ransac_restarts=1)
+        try:
+            sol, sub = _plausible_solution(corr, width, height, one, plausible)
+        except LocalizationError as e:
+            first_error = first_error or e
+            continue
+        # The inlier pairs themselves: sequential RANSAC may have solved from a subset.
+        key = sub.point3D_ids[sol.inliers].tobytes() + sub.uv[sol.inliers].tobytes()
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append((sol, sub))
+    if not out:
+        assert first_error is not None
+        raise first_error
+    return out
 
 
 def _plausible_solution(
