@@ -497,3 +497,50 @@ def test_fallback_tilts_are_for_sift_unless_asked():
     assert fallback_tilts_for(asked, "aliked") == (1.0, 2.0, 3.0)
     same = dataclasses.replace(cfg, frame_tilts=(1.0, 2.0, 3.0))
     assert fallback_tilts_for(same, "sift") == ()
+
+
+def test_seeds_are_compared_after_the_guided_rounds(site, frame_image, monkeypatch):
+    """The seed whose camera leads at the solve is not kept when another seed's camera
+    ends the guided rounds with more inliers; seeds with one inlier set are guided once."""
+    import dataclasses
+
+    import tasks.localize as loc
+
+    real_seeds, real_round = loc._seed_solutions, loc._guided_round
+    calls: list[float] = []
+
+    def seeds(corr, w, h, cfg, plausible):
+        (sol, sub), *_ = real_seeds(corr, w, h, cfg, plausible)
+        wrong = dataclasses.replace(
+            sol, intrinsics=dataclasses.replace(sol.intrinsics, fx=sol.intrinsics.fx * 1.05)
+        )
+        fewer = dataclasses.replace(
+            sol, inliers=sol.inliers & (np.arange(len(sol.inliers)) % 2 == 0)
+        )
+        return [(wrong, sub), (fewer, sub)]
+
+    def guided_round(feats, site_, views, sol, corr, radius, cfg, plausible):
+        calls.append(sol.intrinsics.fx)
+        if sol.intrinsics.fx > TRAFFIC_CAM.fx * 1.03:
+            return sol, corr, False  # the wrong camera grows nothing
+        return real_round(feats, site_, views, sol, corr, radius, cfg, plausible)
+
+    monkeypatch.setattr(loc, "_seed_solutions", seeds)
+    monkeypatch.setattr(loc, "_guided_round", guided_round)
+    cfg = LocalizationConfig(guided_all_views=False, joint_refinement=False, fallback_tilts=())
+    res = localize_frame(frame_image, site, cfg)
+    assert res.ok
+    assert abs(res.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.01
+    assert len(calls) >= 2  # both candidates went through the guided rounds
+    monkeypatch.undo()
+    # On this site every seed finds one inlier set: one candidate.
+    corr_seen: list[int] = []
+
+    def count(corr, w, h, cfg, plausible):
+        out = real_seeds(corr, w, h, cfg, plausible)
+        corr_seen.append(len(out))
+        return out
+
+    monkeypatch.setattr(loc, "_seed_solutions", count)
+    assert localize_frame(frame_image, site, LocalizationConfig(fallback_tilts=())).ok
+    assert corr_seen and corr_seen[0] == 1
