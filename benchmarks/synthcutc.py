@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import hashlib
 import json
 import logging
 import sys
@@ -194,6 +195,19 @@ def run_variant(
     return summary
 
 
+def world_digest(world: Path) -> str:
+    """sha256 (16 hex) over the names and bytes of the world's imagery and camera frames:
+    two runs that report different models can tell a different world from a different
+    build of one world (a world rendered on another machine need not match to the byte)."""
+    h = hashlib.sha256()
+    for sub in ("imagery", "cameras"):
+        for f in sorted((world / sub).rglob("*")):
+            if f.is_file():
+                h.update(str(f.relative_to(world)).encode())
+                h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()[:16]
+
+
 def _write_eval(
     name: str, gt: dict[str, Any], records: list[CalibrationRecord], site_info: dict[str, Any],
     world: Path, out: Path, t0: float, offsets: dict[str, Any] | None = None,
@@ -206,6 +220,7 @@ def _write_eval(
     summary["seconds"] = time.perf_counter() - t0
     summary["sites"] = site_info
     summary["world"] = str(world)
+    summary["world_digest"] = world_digest(world)
     summary["cameras"] = [
         {"camera_id": r.camera_id, "status": r.status, "reason": r.reason} for r in records
     ]
