@@ -123,3 +123,28 @@ def test_vertical_lines_pull_a_camera_that_biased_points_tilted_back():
     # Without segments it is the plain refinement, to the bit.
     same, _ = refine_with_site_points(sol, corr, rec, cfg, vertical_segments=np.zeros((0, 2, 2)))
     np.testing.assert_array_equal(same.R_cam_from_enu, plain.R_cam_from_enu)
+
+
+def test_segment_residuals_keep_the_undistortion_only_for_the_same_intrinsics(monkeypatch):
+    import tasks.vertical_lines as vl
+
+    p = params_from_camera(FRAME_CAM, R_FRAME, T_FRAME)
+    segs = _vertical_segments(p, 100, 2)
+    lines = vl.SegmentResiduals(segs, 0.2)
+    calls: list[int] = []
+    real = vl._undistorted_ends
+
+    def counted(params, segments):
+        calls.append(1)
+        return real(params, segments)
+
+    monkeypatch.setattr(vl, "_undistorted_ends", counted)
+    rng = np.random.default_rng(0)
+    for k in range(14):  # one pass of finite differences, as the joint refinement takes
+        q = p.copy()
+        q[k] += 1e-3 * max(1.0, abs(q[k]))
+        q[8:11] += rng.normal(0.0, 0.01, 3)
+        # The same figures as the function without a memory, bit for bit.
+        assert np.array_equal(lines(q), vl.residuals_px(q, segs, 0.2))
+    # Two calls per step above; the pose steps (8-13) reuse the base intrinsics.
+    assert len(calls) == 14 + 8 + 1
