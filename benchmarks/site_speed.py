@@ -928,6 +928,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
         "resize_max": args.resize_max,
         "top_k": args.top_k,
         "gps_pairs": args.gps_pairs,
+        "pair_mnn_ratio": args.pair_mnn_ratio,
     }
     npano = args.max_panoramas
     features = [f.strip() for f in args.features.split(",") if f.strip()]
@@ -1062,6 +1063,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--resize-max", type=int, default=None, help="longest side SIFT/learned sees")
     ap.add_argument("--top-k", type=int, default=None, help="retrieval neighbours per view")
     ap.add_argument("--gps-pairs", type=int, default=None, help="frustum neighbours per view")
+    ap.add_argument(
+        "--pair-mnn-ratio",
+        type=float,
+        default=None,
+        help="Lowe ratio of NAME:mnn pair matching (ReconstructionConfig.pair_mnn_ratio)",
+    )
     ap.add_argument("--peer-yaws", type=int, default=12, help="peer's yaw views per panorama")
     ap.add_argument("--deadline", default=None, help="UTC HH:MM: start no part after it")
     ap.add_argument("--no-peer", action="store_true")
