@@ -117,8 +117,11 @@ class ReconstructionConfig:
     # features too. Neighbouring street-level views differ little in viewpoint, where
     # nearest neighbours of ALIKED's descriptors find most of what LightGlue finds at a
     # fiftieth of its cost; the frame, seen from a pole, is matched by LightGlue either way.
+    # The ratio: at 0.95 ALIKED's pairs kept 77 % inliers (XFeat's 57 %), and verifying
+    # them took the standard site's mapping from 62 CPU-s (LightGlue's matches) to 92; at
+    # 0.9 it took 40, with 2/3 cameras accepted either way and distances 0.25 % RMSE.
     pair_matcher: Literal["features", "mnn"] = "features"
-    pair_mnn_ratio: float = 0.95
+    pair_mnn_ratio: float = 0.9
     # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not
     # overlap run them all: on the standard site 2,000 halved the verification's CPU
     # (13.3 -> 7.4 s) and kept 700 of 706 verified pairs, but on synthcutc one camera's

@@ -329,9 +329,9 @@ def test_lund_pair_matches_fit_a_fundamental_matrix(
     assert inliers.mean() >= min_inlier_ratio
 
 
-# Measured on 05/06.jpg: ALIKED 220 inliers by nearest neighbours against LightGlue's 302,
-# XFeat 55 against LighterGlue's 103.
-@pytest.mark.parametrize(("kind", "share", "least"), [("aliked", 0.6, 150), ("xfeat", 0.4, 40)])
+# Measured on 05/06.jpg at ratio 0.9: ALIKED 166 inliers by nearest neighbours against
+# LightGlue's 302, XFeat 42 against LighterGlue's 103.
+@pytest.mark.parametrize(("kind", "share", "least"), [("aliked", 0.45, 120), ("xfeat", 0.3, 30)])
 def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
     kind: str, share: float, least: int, models_root: Path, shared_data: Path
 ) -> None:
@@ -343,7 +343,7 @@ def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
     own = pair_matcher_for(ReconstructionConfig(features=fc))
     assert isinstance(own, learned._OnnxMatcher)
     mnn = pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="mnn"))
-    assert isinstance(mnn, MutualNNMatcher) and mnn.cfg.ratio == 0.95
+    assert isinstance(mnn, MutualNNMatcher) and mnn.cfg.ratio == 0.9
     ex = learned.AlikedExtractor(fc) if kind == "aliked" else learned.XFeatExtractor(fc)
     f0 = ex.extract(_rgb(shared_data, "05.jpg"))
     f1 = ex.extract(_rgb(shared_data, "06.jpg"))
