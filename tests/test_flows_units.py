@@ -347,3 +347,23 @@ def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
     with pytest.raises(ChildCrashed, match="killed by signal 9"):
         _run_child("reconstruct", {"images": [], "out_dir": str(tmp_path), "cfg": None}, 120, work)
     t.join(timeout=5)
+
+
+def test_the_ephemeral_prefect_server_gets_time_to_start_unless_the_user_says_otherwise():
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import flows.recalibrate\n"
+        "from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS as S\n"
+        "print(S.value())\n"
+    )
+    key = "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"
+    env = {k: v for k, v in os.environ.items() if k != key}
+    for extra, want in (({}, "180"), ({key: "33"}, "33")):
+        out = subprocess.run(
+            [sys.executable, "-c", code], env={**env, **extra}, capture_output=True, text=True
+        )
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip().splitlines()[-1] == want
