@@ -361,12 +361,13 @@ def _stage_table(prof_dict: dict[str, Any]) -> dict[str, dict[str, float]]:
 
 
 FEATURE_NAMES = ("sift", "xfeat", "aliked")
-PAIR_MATCHERS = ("features", "mnn")
 
 
 def parse_feature_spec(spec: str) -> tuple[str, str | None]:
     """``"aliked"`` or ``"aliked:mnn"`` -> (features, pair matcher or None: the preset's).
     Raises ValueError for an unknown name or matcher."""
+    from tasks.reconstruct import PAIR_MATCHERS
+
     name, _, matcher = spec.strip().partition(":")
     if name not in FEATURE_NAMES:
         raise ValueError(f"unknown features {name!r}: choose from {', '.join(FEATURE_NAMES)}")

@@ -42,6 +42,7 @@ from tasks.evaluate import (  # noqa: E402
     site_offset_ecef,
 )
 from tasks.log import configure, get_logger  # noqa: E402
+from tasks.reconstruct import PAIR_MATCHERS  # noqa: E402
 from tasks.record import CalibrationRecord  # noqa: E402
 
 log = get_logger("benchmarks.synthcutc")
@@ -284,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--views", type=int, default=None, help="level views per panorama")
     ap.add_argument(
         "--pair-matcher",
-        choices=("features", "mnn"),
+        choices=PAIR_MATCHERS,
         default=None,
         help="how the site's view pairs are matched (ReconstructionConfig.pair_matcher)",
     )

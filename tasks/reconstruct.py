@@ -24,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -91,6 +91,10 @@ SITE_VERSION = 7
 Status = Literal["ok", "rejected"]
 
 
+PairMatcher = Literal["features", "mnn"]
+PAIR_MATCHERS: tuple[PairMatcher, ...] = get_args(PairMatcher)
+
+
 @dataclass(frozen=True)
 class ReconstructionConfig:
     """Everything that shapes a site model; its hash is part of the cache key."""
@@ -120,7 +124,7 @@ class ReconstructionConfig:
     # The ratio: at 0.95 ALIKED's pairs kept 77 % inliers (XFeat's 57 %), and verifying
     # them took the standard site's mapping from 62 CPU-s (LightGlue's matches) to 92; at
     # 0.9 it took 40, with 2/3 cameras accepted either way and distances 0.25 % RMSE.
-    pair_matcher: Literal["features", "mnn"] = "features"
+    pair_matcher: PairMatcher = "features"
     pair_mnn_ratio: float = 0.9
     # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not
     # overlap run them all: on the standard site 2,000 halved the verification's CPU
@@ -867,9 +871,10 @@ def _digest_of(path: str, size: int, mtime_ns: int) -> str:
 
 def pair_matcher_for(cfg: ReconstructionConfig) -> Matcher:
     """The matcher of the site's view pairs (``cfg.pair_matcher``)."""
-    if cfg.pair_matcher not in ("features", "mnn"):
+    if cfg.pair_matcher not in PAIR_MATCHERS:
         raise ValueError(
-            f"ReconstructionConfig.pair_matcher={cfg.pair_matcher!r}: choose features or mnn"
+            f"ReconstructionConfig.pair_matcher={cfg.pair_matcher!r}: choose "
+            f"{' or '.join(PAIR_MATCHERS)}"
         )
     used = resolve_feature_config(cfg.features)
     if cfg.pair_matcher == "features" or used.name == "sift":
