@@ -99,6 +99,16 @@ class LocalizationConfig:
     retry_below_inlier_ratio: float = 0.4
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
+    # With a learned matcher the all-views fallback first ranks the views retrieval left
+    # out by the frame's mutual nearest neighbours (ratio ``fallback_prescreen_ratio``)
+    # among the 3D points each view observes, a few milliseconds a view, and matches only
+    # the best ``fallback_prescreen_views`` of them; 0 matches every view. LightGlue takes
+    # about 0.75 s a view for a 4,096-keypoint frame on this CPU: the speed site's
+    # hopeless camera spent 85 s of ALIKED's 375 s matching the 113 views retrieval had
+    # left out. Nearest-neighbour matchers (SIFT's) match every view: the match is the
+    # ranking's price.
+    fallback_prescreen_views: int = 24
+    fallback_prescreen_ratio: float = 0.95
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
     # The tilts make up for SIFT's limited affine invariance; the learned matchers are
     # trained across such changes of view. Measured with the tilted ring: the tilts ran for
@@ -869,6 +879,27 @@ def guided_correspondences(
     )
 
 
+def prescreened_views(
+    feats: Features, site: SiteLike, view_names: list[str], keep: int, ratio: float
+) -> list[str]:
+    """The ``keep`` of ``view_names`` whose observed 3D points' descriptors have the most
+    mutual nearest neighbours (Lowe's ``ratio``) among the frame's keypoints; most first,
+    ties in the given order."""
+    from tasks.features.sift import MutualNNMatcher
+
+    mnn = MutualNNMatcher(FeatureConfig(name="sift", ratio=ratio))
+    counts = []
+    for name in view_names:
+        _, vdesc = _observed_points(site, name)
+        view = Features(np.zeros((len(vdesc), 2), np.float32), vdesc,
+                        np.zeros(len(vdesc), np.float32), (1, 1))  # fmt: skip
+        counts.append(len(mnn.match(feats, view)))
+    order = sorted(range(len(view_names)), key=lambda i: -counts[i])[:keep]
+    log.debug("fallback prescreen: %d of %d views, mutual neighbours %s", keep,
+              len(view_names), [counts[i] for i in order])  # fmt: skip
+    return [view_names[i] for i in order]
+
+
 def _observed_points(site: SiteLike, name: str) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
     """3D point ids (K,) a view observes and its descriptors of them (K, D): the site's
     memo where it keeps one (:meth:`tasks.site_model.SiteModel.observed_points`)."""
@@ -1098,7 +1129,11 @@ def _localize_once(
         # Retrieval order first (for the record), then the rest.
         ranked = site.retrieve(feats, cfg.top_k, skip)
         in_ranked = set(ranked)
-        views = ranked + [v for v in all_views if v not in in_ranked]
+        rest = [v for v in all_views if v not in in_ranked]
+        if 0 < cfg.fallback_prescreen_views < len(rest) and get_matcher(fcfg).name != "mnn":
+            rest = prescreened_views(feats, site, rest, cfg.fallback_prescreen_views,
+                                     cfg.fallback_prescreen_ratio)  # fmt: skip
+        views = ranked + rest
     else:
         views = site.retrieve(feats, cfg.top_k, skip)
     res.retrieved_views = list(views)

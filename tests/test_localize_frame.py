@@ -544,3 +544,61 @@ def test_seeds_are_compared_after_the_guided_rounds(site, frame_image, monkeypat
     monkeypatch.setattr(loc, "_seed_solutions", count)
     assert localize_frame(frame_image, site, LocalizationConfig(fallback_tilts=())).ok
     assert corr_seen and corr_seen[0] == 1
+
+
+def test_prescreen_ranks_views_by_mutual_neighbours_of_their_points():
+    """The views whose observed points share the most descriptors with the frame come
+    first; a view with none is left out."""
+    from types import SimpleNamespace
+
+    import tasks.localize as loc
+
+    rng = np.random.default_rng(3)
+    desc = rng.normal(size=(300, 64)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    frame = Features(np.zeros((300, 2), np.float32), desc, np.zeros(300, np.float32), (1, 1))
+    other = rng.normal(size=(200, 64)).astype(np.float32)
+    other /= np.linalg.norm(other, axis=1, keepdims=True)
+    observed = {"none": other[:100], "few": np.r_[desc[:10], other[100:190]],
+                "many": np.r_[desc[50:130], other[:20]]}  # fmt: skip
+    site = SimpleNamespace(
+        observed_points=lambda name: (np.arange(len(observed[name])), observed[name])
+    )
+    assert loc.prescreened_views(frame, site, ["none", "few", "many"], 2, 0.95) == [
+        "many",
+        "few",
+    ]
+
+
+def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
+    site, frame_image, monkeypatch
+):
+    """With a matcher that is not nearest neighbours, the all-views attempt matches the
+    retrieved views and ``fallback_prescreen_views`` more, not every view."""
+    import dataclasses
+
+    from tasks.features import get_matcher
+    from tasks.localize import frame_feature_config
+
+    cfg = dataclasses.replace(LocalizationConfig(), retry_below_inliers=10**9,
+                              fallback_tilts=(), fallback_prescreen_views=5)  # fmt: skip
+    matcher = get_matcher(frame_feature_config(site.feature_config, cfg))
+    calls: list[int] = []
+    original = matcher.match
+
+    def counting(f0, f1):
+        calls.append(id(f1))
+        return original(f0, f1)
+
+    monkeypatch.setattr(matcher, "match", counting)
+    monkeypatch.setattr(matcher, "name", "lightglue")
+    monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
+    res = localize_frame(frame_image, site, cfg)
+    assert res.attempts == ["retrieval", "all views"]
+    assert len(site.view_names) > cfg.top_k + 5
+    assert len(calls) == cfg.top_k + 5
+    assert res.ok
+    monkeypatch.setattr(matcher, "name", "mnn")  # nearest neighbours: every view
+    calls.clear()
+    localize_frame(frame_image, site, cfg)
+    assert len(calls) == len(site.view_names)
