@@ -40,6 +40,7 @@ from tasks.features import (
     resolve_feature_config,
 )
 from tasks.features.base import Matcher
+from tasks.features.models import ort_threads_shared_by
 from tasks.features.sift import MutualNNMatcher
 from tasks.geo import EnuFrame, FloatArray, world_from_cam_rotation
 from tasks.georegister import (
@@ -1000,15 +1001,18 @@ def reconstruct_site(
         views: list[_View] = []
         t = time.perf_counter()
 
+        todo = list(usable)
+        workers = cfg.num_threads if len(todo) > 1 else 1
+
         def views_of(img: _Image) -> list[_View] | ValueError:
             try:
-                return make_views(img, cfg, views_dir)
+                with ort_threads_shared_by(workers):
+                    return make_views(img, cfg, views_dir)
             except ValueError as exc:
                 return exc
 
         # Images in parallel threads (decoding, remapping, SIFT and onnxruntime release
         # the GIL); results in input order, so the site is the same for any thread count.
-        todo = list(usable)
         with stage("views"):
             made = _in_threads(views_of, todo, cfg.num_threads)
         for img, got in zip(todo, made, strict=True):

@@ -293,6 +293,34 @@ def test_sessions_are_created_once_per_process(models_root: Path) -> None:
     assert get_matcher(FeatureConfig(name="aliked")) is get_matcher(FeatureConfig(name="aliked"))
 
 
+def test_extractors_side_by_side_share_the_cores(
+    models_root: Path, shared_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Inside ``ort_threads_shared_by(2)`` an extractor runs a session with half the
+    intra-op threads, and gives the same features; outside, the default session."""
+    from tasks.features import learned
+
+    monkeypatch.setenv(models_mod.ENV_THREADS, "2")
+    ex = learned.AlikedExtractor(FeatureConfig(name="aliked", max_keypoints=256, resize_max=320))
+    used: list[int] = []
+    real_get = learned.get_session
+
+    def spying(file_name: str, root: Path | None = None, settings=None):  # type: ignore[no-untyped-def]
+        used.append(settings.threads if settings is not None else models_mod.ort_threads())
+        return real_get(file_name, root, settings)
+
+    monkeypatch.setattr(learned, "get_session", spying)
+    image = _rgb(shared_data, "05.jpg")
+    alone = ex.extract(image)
+    assert used == []  # the extractor's own session, made with the default settings
+    with models_mod.ort_threads_shared_by(2):
+        shared = ex.extract(image)
+    assert used == [1]
+    assert models_mod.extractor_settings() == models_mod.ort_settings()
+    np.testing.assert_array_equal(alone.keypoints, shared.keypoints)
+    np.testing.assert_allclose(alone.descriptors, shared.descriptors, atol=1e-5)
+
+
 # ----------------------------------------------------------------------------- real photos
 
 
@@ -340,10 +368,13 @@ def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
     from tasks.reconstruct import ReconstructionConfig, pair_matcher_for
 
     fc = FeatureConfig(name=kind, max_keypoints=1024, resize_max=640)
-    own = pair_matcher_for(ReconstructionConfig(features=fc))
+    own = pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="features"))
     assert isinstance(own, learned._OnnxMatcher)
     mnn = pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="mnn"))
     assert isinstance(mnn, MutualNNMatcher) and mnn.cfg.ratio == 0.9
+    # The default: nearest neighbours for ALIKED, LighterGlue for XFeat.
+    auto = pair_matcher_for(ReconstructionConfig(features=fc))
+    assert isinstance(auto, MutualNNMatcher if kind == "aliked" else learned._OnnxMatcher)
     ex = learned.AlikedExtractor(fc) if kind == "aliked" else learned.XFeatExtractor(fc)
     f0 = ex.extract(_rgb(shared_data, "05.jpg"))
     f1 = ex.extract(_rgb(shared_data, "06.jpg"))

@@ -33,8 +33,10 @@ from tasks.features.models import (
     SPLIT_LAYER_MODELS,
     ModelsNotBuiltError,
     OrtSettings,
+    extractor_settings,
     get_session,
     models_available,
+    ort_settings,
     split_layers_available,
 )
 from tasks.log import get_logger
@@ -142,7 +144,15 @@ class _OnnxExtractor:
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
         """Raw graph outputs: keypoints (N,2) in network pixels (centres at integers),
         scores (N,), descriptors (N,D); best score first."""
-        kpts, scores, desc = self.session.run(
+        # The session of this thread's share of the cores (tasks.features.models.
+        # ort_threads_shared_by): the default one unless views are extracted side by side.
+        settings = extractor_settings()
+        session = (
+            self.session
+            if settings == ort_settings()
+            else get_session(MODEL_SETS[self.model_set][0], settings=settings)
+        )
+        kpts, scores, desc = session.run(
             None,
             {
                 "image": tensor,

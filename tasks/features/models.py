@@ -7,10 +7,13 @@ reads them without torch. Sessions are created once per process and file.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -217,6 +220,33 @@ def ort_threads() -> int:
             return value
         raise ValueError(f"{ENV_THREADS}={env!r} must be >= 1")
     return os.cpu_count() or 1
+
+
+_worker_share = threading.local()
+
+
+@contextmanager
+def ort_threads_shared_by(workers: int) -> Iterator[None]:
+    """Within, the extractor sessions this thread runs use :func:`ort_threads` divided by
+    ``workers`` intra-op threads (at least 1): for ``workers`` threads that extract side
+    by side. Two views on two threads with one intra-op thread each took 0.90-0.94x the
+    wall time and 0.88-0.90x the CPU time of two threads with two each (ALIKED at 1,024 px,
+    8 views, the 2-core box): the pool's hand-offs cost more than they share."""
+    before = getattr(_worker_share, "workers", 1)
+    _worker_share.workers = max(1, workers)
+    try:
+        yield
+    finally:
+        _worker_share.workers = before
+
+
+def extractor_settings() -> OrtSettings:
+    """:func:`ort_settings`, with the threads shared as :func:`ort_threads_shared_by` says."""
+    settings = ort_settings()
+    workers = getattr(_worker_share, "workers", 1)
+    if workers <= 1:
+        return settings
+    return dataclasses.replace(settings, threads=max(1, settings.threads // workers))
 
 
 def ort_settings() -> OrtSettings:
