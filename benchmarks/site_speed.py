@@ -1048,7 +1048,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--features",
         default="sift,xfeat,aliked",
         help="comma list of sift, xfeat, aliked; NAME:mnn matches the site's view pairs by "
-        "mutual nearest neighbours (NAME:features, the features' own matcher)",
+        "mutual nearest neighbours, NAME:features by the features' own matcher (NAME alone: "
+        "ReconstructionConfig.pair_matcher's default, nearest neighbours for ALIKED)",
     )
     ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)

@@ -92,7 +92,7 @@ SITE_VERSION = 7
 Status = Literal["ok", "rejected"]
 
 
-PairMatcher = Literal["features", "mnn"]
+PairMatcher = Literal["auto", "features", "mnn"]
 PAIR_MATCHERS: tuple[PairMatcher, ...] = get_args(PairMatcher)
 
 
@@ -119,13 +119,17 @@ class ReconstructionConfig:
     # How the site's view pairs are matched: "features", the features' own matcher
     # (LightGlue for ALIKED, LighterGlue for XFeat, mutual nearest neighbours for SIFT);
     # "mnn", mutual nearest neighbours with Lowe's ratio ``pair_mnn_ratio`` for learned
-    # features too. Neighbouring street-level views differ little in viewpoint, where
-    # nearest neighbours of ALIKED's descriptors find most of what LightGlue finds at a
-    # fiftieth of its cost; the frame, seen from a pole, is matched by LightGlue either way.
-    # The ratio: at 0.95 ALIKED's pairs kept 77 % inliers (XFeat's 57 %), and verifying
-    # them took the standard site's mapping from 62 CPU-s (LightGlue's matches) to 92; at
-    # 0.9 it took 40, with 2/3 cameras accepted either way and distances 0.25 % RMSE.
-    pair_matcher: PairMatcher = "features"
+    # features too; "auto", "mnn" for ALIKED and "features" for the rest. Neighbouring
+    # street-level views differ little in viewpoint, where nearest neighbours of ALIKED's
+    # descriptors find most of what LightGlue finds at a fiftieth of its cost; the frame,
+    # seen from a pole, is matched by LightGlue either way. The ratio: at 0.95 ALIKED's
+    # pairs kept 77 % inliers (XFeat's 57 %), and verifying them took the standard site's
+    # mapping from 62 CPU-s (LightGlue's matches) to 92; at 0.9 it took 40, with 2/3
+    # cameras accepted either way and distances 0.25 % RMSE. On all of synthcutc ALIKED
+    # with "mnn" pairs accepted 18/20, distances 0.41 / 0.62 / 3.13 % (median / RMSE /
+    # max), against session 8's LightGlue pairs' 18/20, 0.44 / 0.59 / 2.27 %, at 2.5x less
+    # time a site; XFeat's nearest-neighbour pairs are not measured there.
+    pair_matcher: PairMatcher = "auto"
     pair_mnn_ratio: float = 0.9
     # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not
     # overlap run them all: on the standard site 2,000 halved the verification's CPU
@@ -878,7 +882,8 @@ def pair_matcher_for(cfg: ReconstructionConfig) -> Matcher:
             f"{' or '.join(PAIR_MATCHERS)}"
         )
     used = resolve_feature_config(cfg.features)
-    if cfg.pair_matcher == "features" or used.name == "sift":
+    own = cfg.pair_matcher == "features" or (cfg.pair_matcher == "auto" and used.name != "aliked")
+    if own or used.name == "sift":
         return get_matcher(cfg.features)
     if not 0.0 < cfg.pair_mnn_ratio <= 1.0:
         raise ValueError(
