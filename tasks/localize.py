@@ -99,14 +99,15 @@ class LocalizationConfig:
     retry_below_inlier_ratio: float = 0.4
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
-    # With a learned matcher the all-views fallback first ranks the views retrieval left
-    # out by the frame's mutual nearest neighbours (ratio ``fallback_prescreen_ratio``)
-    # among the 3D points each view observes, a few milliseconds a view, and matches only
-    # the best ``fallback_prescreen_views`` of them; 0 matches every view. LightGlue takes
-    # about 0.75 s a view for a 4,096-keypoint frame on this CPU: the speed site's
-    # hopeless camera spent 85 s of ALIKED's 375 s matching the 113 views retrieval had
-    # left out. Nearest-neighbour matchers (SIFT's) match every view: the match is the
-    # ranking's price.
+    # With features in ``PRESCREENED_FEATURES`` the all-views fallback first ranks the
+    # views retrieval left out by the frame's mutual nearest neighbours (ratio
+    # ``fallback_prescreen_ratio``) among the 3D points each view observes, a few
+    # milliseconds a view, and matches only the best ``fallback_prescreen_views`` of them
+    # with the features' matcher; 0 matches every view. LightGlue takes about 0.75 s a view
+    # for ALIKED's 4,096-keypoint frame on the 2-core box: the speed site's hopeless camera
+    # spent 85 s of 375 matching the 113 views retrieval had left out (36 s in all now).
+    # On synthcutc the five ALIKED cameras that reach the fallback keep their outcome (three
+    # rescued, two rejected; `synthcutc_aliked_mnn_s12/`).
     fallback_prescreen_views: int = 24
     fallback_prescreen_ratio: float = 0.95
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -879,6 +880,22 @@ def guided_correspondences(
     )
 
 
+# Features whose all-views fallback is prescreened (LocalizationConfig.
+# fallback_prescreen_views). Not XFeat: a budget of 24 views ranked this way (without the
+# ratio) lost it two cameras on the standard site in session 8 (one fell from 338 inliers
+# over 39 views to 58, distance RMSE 0.37 -> 3.40 %; `xfeat_fallback_budget/`). Not SIFT:
+# its matcher is the nearest neighbours, so the ranking would cost what matching costs.
+PRESCREENED_FEATURES: tuple[str, ...] = ("aliked",)
+
+
+def prescreens(fcfg: FeatureConfig) -> bool:
+    """Whether the frame's features (``fcfg``, as resolved: SIFT stands in for missing
+    models) have their all-views fallback prescreened."""
+    from tasks.features import resolve_feature_config
+
+    return resolve_feature_config(fcfg).name in PRESCREENED_FEATURES
+
+
 def prescreened_views(
     feats: Features, site: SiteLike, view_names: list[str], keep: int, ratio: float
 ) -> list[str]:
@@ -1130,7 +1147,7 @@ def _localize_once(
         ranked = site.retrieve(feats, cfg.top_k, skip)
         in_ranked = set(ranked)
         rest = [v for v in all_views if v not in in_ranked]
-        if 0 < cfg.fallback_prescreen_views < len(rest) and get_matcher(fcfg).name != "mnn":
+        if 0 < cfg.fallback_prescreen_views < len(rest) and prescreens(fcfg):
             rest = prescreened_views(feats, site, rest, cfg.fallback_prescreen_views,
                                      cfg.fallback_prescreen_ratio)  # fmt: skip
         views = ranked + rest

@@ -573,12 +573,15 @@ def test_prescreen_ranks_views_by_mutual_neighbours_of_their_points():
 def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
     site, frame_image, monkeypatch
 ):
-    """With a matcher that is not nearest neighbours, the all-views attempt matches the
-    retrieved views and ``fallback_prescreen_views`` more, not every view."""
+    """With prescreened features, the all-views attempt matches the retrieved views and
+    ``fallback_prescreen_views`` more, not every view; other features match every view."""
     import dataclasses
 
+    import tasks.localize as loc
     from tasks.features import get_matcher
     from tasks.localize import frame_feature_config
+
+    assert not loc.prescreens(FCFG) and not loc.prescreens(FeatureConfig(name="xfeat"))
 
     cfg = dataclasses.replace(LocalizationConfig(), retry_below_inliers=10**9,
                               fallback_tilts=(), fallback_prescreen_views=5)  # fmt: skip
@@ -591,14 +594,14 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
         return original(f0, f1)
 
     monkeypatch.setattr(matcher, "match", counting)
-    monkeypatch.setattr(matcher, "name", "lightglue")
+    monkeypatch.setattr(loc, "PRESCREENED_FEATURES", ("sift",))
     monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
     res = localize_frame(frame_image, site, cfg)
     assert res.attempts == ["retrieval", "all views"]
     assert len(site.view_names) > cfg.top_k + 5
     assert len(calls) == cfg.top_k + 5
     assert res.ok
-    monkeypatch.setattr(matcher, "name", "mnn")  # nearest neighbours: every view
+    monkeypatch.setattr(loc, "PRESCREENED_FEATURES", ())  # not prescreened: every view
     calls.clear()
     localize_frame(frame_image, site, cfg)
     assert len(calls) == len(site.view_names)
