@@ -126,8 +126,9 @@ class ReconstructionConfig:
     # pairs kept 77 % inliers (XFeat's 57 %), and verifying them took the standard site's
     # mapping from 62 CPU-s (LightGlue's matches) to 92; at 0.9 it took 40, with 2/3
     # cameras accepted either way and distances 0.25 % RMSE. On all of synthcutc ALIKED
-    # with "mnn" pairs accepted 18/20, distances 0.41 / 0.62 / 3.13 % (median / RMSE /
-    # max), against session 8's LightGlue pairs' 18/20, 0.44 / 0.59 / 2.27 %, at 2.5x less
+    # with "mnn" pairs accepted 18/20, distances 0.41 / 0.54 / 1.83 % (median / RMSE /
+    # max; the fallback prescreened, see LocalizationConfig), against session 8's
+    # LightGlue pairs' 18/20, 0.44 / 0.59 / 2.27 % (older localization), at 2.5x less
     # time a site; XFeat's nearest-neighbour pairs are not measured there.
     pair_matcher: PairMatcher = "auto"
     pair_mnn_ratio: float = 0.9
