@@ -98,6 +98,17 @@ def existing_site(work: Path, images: list[tuple[Any, Path]]) -> Any | None:
     return None
 
 
+def _top_level_items(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets, so that tuple values stay whole."""
+    items, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += (ch in "([{") - (ch in ")]}")
+        if ch == "," and depth == 0:
+            items.append(text[start:i])
+            start = i + 1
+    return [*items, text[start:]]
+
+
 def localization_overrides(text: str, ap: argparse.ArgumentParser) -> dict[str, Any]:
     """``key=value,...`` -> LocalizationConfig field overrides; an unknown field or a value
     that is not a Python literal is a usage error naming it."""
@@ -105,7 +116,7 @@ def localization_overrides(text: str, ap: argparse.ArgumentParser) -> dict[str, 
 
     fields = {f.name for f in dataclasses.fields(LocalizationConfig)}
     out: dict[str, Any] = {}
-    for item in (t.strip() for t in text.split(",") if t.strip()):
+    for item in (t.strip() for t in _top_level_items(text) if t.strip()):
         key, sep, value = item.partition("=")
         if not sep or key.strip() not in fields:
             ap.error(f"--localization: {item!r} is not FIELD=VALUE of LocalizationConfig")
@@ -302,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         "--localization",
         default="",
         help="LocalizationConfig overrides, e.g. 'top_k=20,principal_point_prior_frac=0.01' "
-        "(scalar values, as Python literals)",
+        "or \"fallback_prescreen_features=('aliked','xfeat')\" (Python literals)",
     )
     ap.add_argument("--cameras", default="", help="comma list of camera ids (default: all)")
     ap.add_argument("--seed", type=int, default=None)

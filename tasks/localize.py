@@ -29,7 +29,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from tasks.camera import CameraIntrinsics
-from tasks.features.base import FeatureConfig, Features
+from tasks.features.base import FeatureConfig, FeatureName, Features
 from tasks.log import get_logger
 from tasks.vertical_lines import detect_segments, select_vertical
 
@@ -99,7 +99,7 @@ class LocalizationConfig:
     retry_below_inlier_ratio: float = 0.4
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
-    # With features in ``PRESCREENED_FEATURES`` the all-views fallback first ranks the
+    # With features in ``fallback_prescreen_features`` the all-views fallback first ranks the
     # views retrieval left out by the frame's mutual nearest neighbours (ratio
     # ``fallback_prescreen_ratio``) among the 3D points each view observes, a few
     # milliseconds a view, and matches only the best ``fallback_prescreen_views`` of them
@@ -110,6 +110,11 @@ class LocalizationConfig:
     # rescued, two rejected; `synthcutc_aliked_mnn_s12/`).
     fallback_prescreen_views: int = 24
     fallback_prescreen_ratio: float = 0.95
+    # Not XFeat: a budget of 24 views ranked this way (without the ratio) lost it two
+    # cameras on the standard site in session 8 (one fell from 338 inliers over 39 views
+    # to 58, distance RMSE 0.37 -> 3.40 %; `xfeat_fallback_budget/`). Not SIFT: its matcher
+    # is the nearest neighbours, so the ranking would cost what matching costs.
+    fallback_prescreen_features: tuple[FeatureName, ...] = ("aliked",)
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
     # The tilts make up for SIFT's limited affine invariance; the learned matchers are
     # trained across such changes of view. Measured with the tilted ring: the tilts ran for
@@ -880,20 +885,12 @@ def guided_correspondences(
     )
 
 
-# Features whose all-views fallback is prescreened (LocalizationConfig.
-# fallback_prescreen_views). Not XFeat: a budget of 24 views ranked this way (without the
-# ratio) lost it two cameras on the standard site in session 8 (one fell from 338 inliers
-# over 39 views to 58, distance RMSE 0.37 -> 3.40 %; `xfeat_fallback_budget/`). Not SIFT:
-# its matcher is the nearest neighbours, so the ranking would cost what matching costs.
-PRESCREENED_FEATURES: tuple[str, ...] = ("aliked",)
-
-
-def prescreens(fcfg: FeatureConfig) -> bool:
+def prescreens(fcfg: FeatureConfig, cfg: LocalizationConfig) -> bool:
     """Whether the frame's features (``fcfg``, as resolved: SIFT stands in for missing
-    models) have their all-views fallback prescreened."""
+    models) have their all-views fallback prescreened (``cfg.fallback_prescreen_features``)."""
     from tasks.features import resolve_feature_config
 
-    return resolve_feature_config(fcfg).name in PRESCREENED_FEATURES
+    return resolve_feature_config(fcfg).name in cfg.fallback_prescreen_features
 
 
 def prescreened_views(
@@ -1147,7 +1144,7 @@ def _localize_once(
         ranked = site.retrieve(feats, cfg.top_k, skip)
         in_ranked = set(ranked)
         rest = [v for v in all_views if v not in in_ranked]
-        if 0 < cfg.fallback_prescreen_views < len(rest) and prescreens(fcfg):
+        if 0 < cfg.fallback_prescreen_views < len(rest) and prescreens(fcfg, cfg):
             rest = prescreened_views(feats, site, rest, cfg.fallback_prescreen_views,
                                      cfg.fallback_prescreen_ratio)  # fmt: skip
         views = ranked + rest

@@ -42,3 +42,20 @@ def test_synthcutc_benchmark_on_the_tiny_world(tmp_path: Path) -> None:
     table = (out / "results.md").read_text()
     assert "pos in site median m" in table and "site models" in table
     assert site_id in table
+
+
+def test_localization_overrides_keep_tuple_values_whole() -> None:
+    import argparse
+
+    from benchmarks.synthcutc import localization_overrides
+
+    ap = argparse.ArgumentParser()
+    got = localization_overrides(
+        "top_k=20, fallback_prescreen_features=('aliked', 'xfeat'),"
+        "refine_thresholds_px=(10.0, 4.0)",
+        ap,
+    )
+    assert got == {"top_k": 20, "fallback_prescreen_features": ("aliked", "xfeat"),
+                   "refine_thresholds_px": (10.0, 4.0)}  # fmt: skip
+    with pytest.raises(SystemExit):
+        localization_overrides("no_such_field=1", ap)

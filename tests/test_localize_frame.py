@@ -581,10 +581,13 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
     from tasks.features import get_matcher
     from tasks.localize import frame_feature_config
 
-    assert not loc.prescreens(FCFG) and not loc.prescreens(FeatureConfig(name="xfeat"))
+    default = LocalizationConfig()
+    assert not loc.prescreens(FCFG, default)
+    assert not loc.prescreens(FeatureConfig(name="xfeat"), default)
 
-    cfg = dataclasses.replace(LocalizationConfig(), retry_below_inliers=10**9,
-                              fallback_tilts=(), fallback_prescreen_views=5)  # fmt: skip
+    cfg = dataclasses.replace(default, retry_below_inliers=10**9, fallback_tilts=(),
+                              fallback_prescreen_views=5,
+                              fallback_prescreen_features=("sift",))  # fmt: skip
     matcher = get_matcher(frame_feature_config(site.feature_config, cfg))
     calls: list[int] = []
     original = matcher.match
@@ -594,14 +597,12 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
         return original(f0, f1)
 
     monkeypatch.setattr(matcher, "match", counting)
-    monkeypatch.setattr(loc, "PRESCREENED_FEATURES", ("sift",))
     monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
     res = localize_frame(frame_image, site, cfg)
     assert res.attempts == ["retrieval", "all views"]
     assert len(site.view_names) > cfg.top_k + 5
     assert len(calls) == cfg.top_k + 5
     assert res.ok
-    monkeypatch.setattr(loc, "PRESCREENED_FEATURES", ())  # not prescreened: every view
-    calls.clear()
-    localize_frame(frame_image, site, cfg)
+    calls.clear()  # not prescreened: every view
+    localize_frame(frame_image, site, dataclasses.replace(cfg, fallback_prescreen_features=()))
     assert len(calls) == len(site.view_names)
