@@ -561,17 +561,20 @@ def verify_and_map(
     best = max(recs.values(), key=lambda r: r.num_reg_images())
     unknown = {v.name for v in views if not v.intrinsics_known}
     if unknown:
-        refine_photo_intrinsics(best, unknown)
+        refine_photo_intrinsics(best, unknown, cfg.mapping_threads)
     log.info("mapping: %d model(s), largest %s", len(recs), best.summary().replace("\n", " "))
     return best
 
 
-def refine_photo_intrinsics(rec: Any, unknown_names: set[str]) -> None:
+def refine_photo_intrinsics(rec: Any, unknown_names: set[str], num_threads: int = 1) -> None:
     """Global bundle adjustment refining focal and k1 of the cameras of ``unknown_names``
-    (photos with EXIF-only or no intrinsics); every other camera stays constant."""
+    (photos with EXIF-only or no intrinsics); every other camera stays constant. On
+    ``num_threads`` as the mapping (Ceres's default is every core, whose partial sums
+    make the result differ from run to run)."""
     import pycolmap
 
     ba = pycolmap.BundleAdjustmentOptions()
+    ba.ceres.solver_options.num_threads = num_threads
     ba.refine_focal_length = True
     ba.refine_extra_params = True
     ba.refine_principal_point = False
