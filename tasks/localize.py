@@ -112,7 +112,9 @@ class LocalizationConfig:
     fallback_prescreen_ratio: float = 0.95
     # Not XFeat: a budget of 24 views ranked this way (without the ratio) lost it two
     # cameras on the standard site in session 8 (one fell from 338 inliers over 39 views
-    # to 58, distance RMSE 0.37 -> 3.40 %; `xfeat_fallback_budget/`). Not SIFT: its matcher
+    # to 58, distance RMSE 0.37 -> 3.40 %; `xfeat_fallback_budget/`), and with the ratio, on
+    # three synthcutc cameras, it rejected one that every view accepts and took another's
+    # cx from 2.3 to 6.2 % (`synthcutc_xfeat_mnn_every_view_s13/`). Not SIFT: its matcher
     # is the nearest neighbours, so the ranking would cost what matching costs.
     fallback_prescreen_features: tuple[FeatureName, ...] = ("aliked",)
     fallback_tilts: tuple[float, ...] = (1.0, 2.0, 3.0)
