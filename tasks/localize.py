@@ -890,8 +890,16 @@ def guided_correspondences(
 def prescreens(fcfg: FeatureConfig, cfg: LocalizationConfig) -> bool:
     """Whether the frame's features (``fcfg``, as resolved: SIFT stands in for missing
     models) have their all-views fallback prescreened (``cfg.fallback_prescreen_features``)."""
+    from typing import get_args
+
     from tasks.features import resolve_feature_config
 
+    unknown = set(cfg.fallback_prescreen_features) - set(get_args(FeatureName))
+    if unknown:
+        raise ValueError(
+            f"LocalizationConfig.fallback_prescreen_features: {sorted(unknown)} are not "
+            f"features; choose from {list(get_args(FeatureName))}"
+        )
     return resolve_feature_config(fcfg).name in cfg.fallback_prescreen_features
 
 

@@ -130,8 +130,8 @@ class ReconstructionConfig:
     # max; the fallback prescreened, see LocalizationConfig), against session 8's
     # LightGlue pairs' 18/20, 0.44 / 0.59 / 2.27 % (older localization), at 2.5x less
     # time a site. On the held-out world (seed 2025) "mnn" gave 0.52 / 0.78 / 4.80 % and
-    # LightGlue pairs 0.57 / 0.92 / 2.67 %, worse on every figure but one camera's max
-    # (cy 0.55 -> 1.16 %). XFeat's nearest-neighbour pairs are not measured there.
+    # LightGlue pairs 0.57 / 0.92 / 2.67 %: a lower max (one camera), every other figure
+    # worse (cy 0.55 -> 1.16 %).
     pair_matcher: PairMatcher = "auto"
     pair_mnn_ratio: float = 0.9
     # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not

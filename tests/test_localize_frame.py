@@ -584,6 +584,8 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
     default = LocalizationConfig()
     assert not loc.prescreens(FCFG, default)
     assert not loc.prescreens(FeatureConfig(name="xfeat"), default)
+    with pytest.raises(ValueError, match="fallback_prescreen_features.*alikd"):
+        loc.prescreens(FCFG, dataclasses.replace(default, fallback_prescreen_features=("alikd",)))
 
     cfg = dataclasses.replace(default, retry_below_inliers=10**9, fallback_tilts=(),
                               fallback_prescreen_views=5,
