@@ -21,7 +21,7 @@ from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -890,8 +890,6 @@ def guided_correspondences(
 def prescreens(fcfg: FeatureConfig, cfg: LocalizationConfig) -> bool:
     """Whether the frame's features (``fcfg``, as resolved: SIFT stands in for missing
     models) have their all-views fallback prescreened (``cfg.fallback_prescreen_features``)."""
-    from typing import get_args
-
     from tasks.features import resolve_feature_config
 
     unknown = set(cfg.fallback_prescreen_features) - set(get_args(FeatureName))
