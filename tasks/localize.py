@@ -74,8 +74,16 @@ class LocalizationConfig:
     # sees the road 2-3x less foreshortened than a view from 2.5 m does; squashing the frame
     # brings the road's markings back to the views' appearance, where SIFT's invariance ends.
     frame_tilts: tuple[float, ...] = (1.0,)
-    # Longest side of the frame the extractor sees (None: the site's resize_max).
-    frame_resize_max: int | None = None
+    # Longest side of the frame the extractor sees (None: the site's resize_max). The
+    # frame's own pixels up to 1080p: at the views' 1,024 a 1920-px frame is halved and
+    # its keypoints' errors double in the frame's pixels, where its intrinsics are
+    # measured. Re-localized in the same synthcutc sites at 1920 against 1024 (fx / fy /
+    # cx / cy %; distances median / RMSE / max %): ALIKED 0.27 / 0.24 / 0.55 / 0.93 ->
+    # 0.23 / 0.18 / 0.37 / 0.71, 0.41 / 0.54 / 1.83 -> 0.36 / 0.44 / 1.01; XFeat 1.28 /
+    # 1.12 / 1.62 / 1.51 -> 0.72 / 0.65 / 0.74 / 1.46, 0.65 / 1.83 / 7.52 -> 0.46 / 0.93 /
+    # 3.70 (`synthcutc_frame1920_s14/`). XFeat's keypoints sit about 0.9 px (median) from
+    # their tracks' reprojections in its site models, ALIKED's and SIFT's 0.3.
+    frame_resize_max: int | None = 1920
     # Fallbacks when the first attempt has no plausible camera with this many inliers:
     # match every view of a site with at most
     # ``fallback_all_views_up_to`` views, then add ``fallback_tilts``. Measured on the two

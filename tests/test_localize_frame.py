@@ -608,3 +608,19 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
     calls.clear()  # not prescreened: every view
     localize_frame(frame_image, site, dataclasses.replace(cfg, fallback_prescreen_features=()))
     assert len(calls) == len(site.view_names)
+
+
+def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
+    """The frame is extracted at its own size up to 1920 px, not at the views' 1,024."""
+    from tasks.features.learned import network_size
+    from tasks.localize import frame_feature_config
+
+    site_cfg = FeatureConfig(name="aliked", max_keypoints=1024, resize_max=1024)
+    fcfg = frame_feature_config(site_cfg, LocalizationConfig())
+    assert (fcfg.max_keypoints, fcfg.resize_max) == (4096, 1920)
+    assert network_size(1920, 1080, fcfg.resize_max) == (1920, 1088)
+    assert network_size(3840, 2160, fcfg.resize_max) == (1920, 1088)
+    assert network_size(1280, 720, fcfg.resize_max) == (1280, 704)
+    # None keeps the site's size, as before.
+    same = frame_feature_config(site_cfg, LocalizationConfig(frame_resize_max=None))
+    assert same.resize_max == 1024
