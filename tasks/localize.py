@@ -74,16 +74,21 @@ class LocalizationConfig:
     # sees the road 2-3x less foreshortened than a view from 2.5 m does; squashing the frame
     # brings the road's markings back to the views' appearance, where SIFT's invariance ends.
     frame_tilts: tuple[float, ...] = (1.0,)
-    # Longest side of the frame the extractor sees (None: the site's resize_max). The
+    # Longest side of the frame the extractor sees for the features in
+    # ``frame_resize_features`` (None, or other features: the site's resize_max). The
     # frame's own pixels up to 1080p: at the views' 1,024 a 1920-px frame is halved and
     # its keypoints' errors double in the frame's pixels, where its intrinsics are
-    # measured. Re-localized in the same synthcutc sites at 1920 against 1024 (fx / fy /
-    # cx / cy %; distances median / RMSE / max %): ALIKED 0.27 / 0.24 / 0.55 / 0.93 ->
-    # 0.23 / 0.18 / 0.37 / 0.71, 0.41 / 0.54 / 1.83 -> 0.36 / 0.44 / 1.01; XFeat 1.28 /
-    # 1.12 / 1.62 / 1.51 -> 0.72 / 0.65 / 0.74 / 1.46, 0.65 / 1.83 / 7.52 -> 0.46 / 0.93 /
-    # 3.70 (`synthcutc_frame1920_s14/`). XFeat's keypoints sit about 0.9 px (median) from
-    # their tracks' reprojections in its site models, ALIKED's and SIFT's 0.3.
+    # measured. Re-localized in the same sites at 1920 against 1024, distances median /
+    # RMSE / max %: synthcutc SIFT 0.26 / 0.40 / 1.26 -> 0.24 / 0.37 / 0.99, XFeat 0.65 /
+    # 1.83 / 7.52 -> 0.46 / 0.93 / 3.70, ALIKED 0.41 / 0.54 / 1.83 -> 0.36 / 0.44 / 1.01;
+    # the held-out world's max SIFT 1.69 -> 1.29, XFeat 5.78 -> 4.30, ALIKED 4.80 -> 1.96.
+    # SIFT's synthcutc cy went 0.46 -> 0.75 % (two cameras); every figure is in
+    # `synthcutc_frame1920_s14/README.md`. Not ALIKED by default: at 1920 px it finds
+    # 4,096 keypoints where it found about 2,000, and the speed site's peak memory went
+    # 3.4 -> 5.2 GiB (the target is 4; onnxruntime's arena for the larger frame and
+    # LightGlue over twice the points) and its localization 112 -> 190 CPU-s.
     frame_resize_max: int | None = 1920
+    frame_resize_features: tuple[FeatureName, ...] = ("sift", "xfeat")
     # Fallbacks when the first attempt has no plausible camera with this many inliers:
     # match every view of a site with at most
     # ``fallback_all_views_up_to`` views, then add ``fallback_tilts``. Measured on the two
@@ -900,13 +905,17 @@ def prescreens(fcfg: FeatureConfig, cfg: LocalizationConfig) -> bool:
     models) have their all-views fallback prescreened (``cfg.fallback_prescreen_features``)."""
     from tasks.features import resolve_feature_config
 
-    unknown = set(cfg.fallback_prescreen_features) - set(get_args(FeatureName))
+    _check_feature_names(cfg.fallback_prescreen_features, "fallback_prescreen_features")
+    return resolve_feature_config(fcfg).name in cfg.fallback_prescreen_features
+
+
+def _check_feature_names(names: tuple[str, ...], field_name: str) -> None:
+    unknown = set(names) - set(get_args(FeatureName))
     if unknown:
         raise ValueError(
-            f"LocalizationConfig.fallback_prescreen_features: {sorted(unknown)} are not "
-            f"features; choose from {list(get_args(FeatureName))}"
+            f"LocalizationConfig.{field_name}: {sorted(unknown)} are not features; "
+            f"choose from {list(get_args(FeatureName))}"
         )
-    return resolve_feature_config(fcfg).name in cfg.fallback_prescreen_features
 
 
 def prescreened_views(
@@ -944,12 +953,16 @@ def _observed_points(site: SiteLike, name: str) -> tuple[NDArray[np.int64], NDAr
 
 def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> FeatureConfig:
     """The site's feature config with the frame's keypoint budget, match ratio and size."""
+    from tasks.features import resolve_feature_config
+
     changes: dict[str, Any] = {}
     if cfg.frame_max_keypoints is not None:
         changes["max_keypoints"] = cfg.frame_max_keypoints
     if cfg.match_ratio is not None:
         changes["ratio"] = cfg.match_ratio
-    if cfg.frame_resize_max is not None:
+    _check_feature_names(cfg.frame_resize_features, "frame_resize_features")
+    in_list = resolve_feature_config(site_cfg).name in cfg.frame_resize_features
+    if cfg.frame_resize_max is not None and in_list:
         changes["resize_max"] = cfg.frame_resize_max
     return dataclasses.replace(site_cfg, **changes)
 

@@ -8,6 +8,7 @@ localization from reconstruction error: what the tests measure is this module's.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -611,16 +612,26 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
 
 
 def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
-    """The frame is extracted at its own size up to 1920 px, not at the views' 1,024."""
+    """SIFT's and XFeat's frames are extracted at their own size up to 1920 px; ALIKED's
+    (and any features left out of ``frame_resize_features``) at the views' size."""
     from tasks.features.learned import network_size
     from tasks.localize import frame_feature_config
 
-    site_cfg = FeatureConfig(name="aliked", max_keypoints=1024, resize_max=1024)
-    fcfg = frame_feature_config(site_cfg, LocalizationConfig())
-    assert (fcfg.max_keypoints, fcfg.resize_max) == (4096, 1920)
-    assert network_size(1920, 1080, fcfg.resize_max) == (1920, 1088)
-    assert network_size(3840, 2160, fcfg.resize_max) == (1920, 1088)
-    assert network_size(1280, 720, fcfg.resize_max) == (1280, 704)
-    # None keeps the site's size, as before.
-    same = frame_feature_config(site_cfg, LocalizationConfig(frame_resize_max=None))
-    assert same.resize_max == 1024
+    cfg = LocalizationConfig()
+    for name in ("sift", "xfeat"):
+        site_cfg = FeatureConfig(name=name, max_keypoints=1024, resize_max=1024)  # type: ignore[arg-type]
+        fcfg = frame_feature_config(site_cfg, cfg)
+        assert (fcfg.name, fcfg.max_keypoints, fcfg.resize_max) == (name, 4096, 1920)
+    assert network_size(1920, 1080, 1920) == (1920, 1088)
+    assert network_size(3840, 2160, 1920) == (1920, 1088)
+    assert network_size(1280, 720, 1920) == (1280, 704)
+
+    aliked = FeatureConfig(name="aliked", max_keypoints=1024, resize_max=1024)
+    assert frame_feature_config(aliked, cfg).resize_max == 1024
+    every = dataclasses.replace(cfg, frame_resize_features=("aliked", "sift", "xfeat"))
+    assert frame_feature_config(aliked, every).resize_max == 1920
+    sift = FeatureConfig(name="sift", resize_max=1024)
+    off = dataclasses.replace(cfg, frame_resize_max=None)
+    assert frame_feature_config(sift, off).resize_max == 1024
+    with pytest.raises(ValueError, match="frame_resize_features.*choose from"):
+        frame_feature_config(sift, dataclasses.replace(cfg, frame_resize_features=("orb",)))  # type: ignore[arg-type]
