@@ -166,9 +166,9 @@ def _xfeat_reference(tensor: np.ndarray, top_k: int) -> dict[str, np.ndarray]:
     r = XFEAT_SUBPIXEL_RADIUS
     padded = np.pad(heat, r)
     refined = peaks.astype(np.float64).copy()
+    steps = np.arange(-r, r + 1)
     for n, (px, py) in enumerate(peaks.astype(np.int64)):
         window = padded[py : py + 2 * r + 1, px : px + 2 * r + 1]
-        steps = np.arange(-r, r + 1)
         refined[n, 0] += (window.sum(axis=0) * steps).sum() / window.sum()
         refined[n, 1] += (window.sum(axis=1) * steps).sum() / window.sum()
     h, w = heat.shape
