@@ -63,6 +63,12 @@ class LocalizationConfig:
     # ratio kept only a few dozen matches across the height and focal change between a
     # pole-mounted camera and street-level views). None keeps the site's value.
     frame_max_keypoints: int | None = 4096
+    # The frame's budget for these features instead of ``frame_max_keypoints``: a lever on
+    # LightGlue's cost and memory, which grow with the frame's points. Not used by
+    # default: ALIKED's frame at 1,920 px with 2,048 keypoints (re-localized in session
+    # 12's synthcutc sites) took s02-toronto-cam00 to fx 3.8 %, distance max 6.39 % (0.90
+    # with 4,096), the others as with 4,096 (`synthcutc_aliked_frame_budget2048_s15/`).
+    frame_max_keypoints_by_feature: tuple[tuple[FeatureName, int], ...] = ()
     match_ratio: float | None = 0.9
     # Extract the frame at these scales and pool the keypoints (measured on the tiny world:
     # pooling 1.0 and 0.5 halved the inliers with SIFT, as the ratio test then meets the same
@@ -83,12 +89,14 @@ class LocalizationConfig:
     # 1.83 / 7.52 -> 0.46 / 0.93 / 3.70, ALIKED 0.41 / 0.54 / 1.83 -> 0.36 / 0.44 / 1.01;
     # the held-out world's max SIFT 1.69 -> 1.29, XFeat 5.78 -> 4.30, ALIKED 4.80 -> 1.96.
     # SIFT's synthcutc cy went 0.46 -> 0.75 % (two cameras); every figure is in
-    # `synthcutc_frame1920_s14/README.md`. Not ALIKED by default: at 1920 px it finds
-    # 4,096 keypoints where it found about 2,000, and the speed site's peak memory went
-    # 3.4 -> 5.2 GiB (the target is 4; onnxruntime's arena for the larger frame and
-    # LightGlue over twice the points) and its localization 112 -> 190 CPU-s.
+    # `synthcutc_frame1920_s14/README.md`. ALIKED finds 4,096 keypoints in a 1920-px
+    # frame where it found about 2,000: on the speed site its peak memory went 3.4 -> 5.2
+    # GiB until the arenas were given back (the views' after the views, the frame's after
+    # its extraction; tasks.features.models.arena_released_after_runs), 2.6 GiB now; one
+    # run each way on a quiet box, the site took 243.5 s (448 CPU-s) against 200.2 (365)
+    # at 1,024 px, the localization 94.5 s against 59.3.
     frame_resize_max: int | None = 1920
-    frame_resize_features: tuple[FeatureName, ...] = ("sift", "xfeat")
+    frame_resize_features: tuple[FeatureName, ...] = ("aliked", "sift", "xfeat")
     # Fallbacks when the first attempt has no plausible camera with this many inliers:
     # match every view of a site with at most
     # ``fallback_all_views_up_to`` views, then add ``fallback_tilts``. Measured on the two
@@ -955,13 +963,18 @@ def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> Fe
     """The site's feature config with the frame's keypoint budget, match ratio and size."""
     from tasks.features import resolve_feature_config
 
+    used = resolve_feature_config(site_cfg).name
+    budgets = dict(cfg.frame_max_keypoints_by_feature)
+    _check_feature_names(tuple(budgets), "frame_max_keypoints_by_feature")
     changes: dict[str, Any] = {}
-    if cfg.frame_max_keypoints is not None:
+    if used in budgets:
+        changes["max_keypoints"] = budgets[used]
+    elif cfg.frame_max_keypoints is not None:
         changes["max_keypoints"] = cfg.frame_max_keypoints
     if cfg.match_ratio is not None:
         changes["ratio"] = cfg.match_ratio
     _check_feature_names(cfg.frame_resize_features, "frame_resize_features")
-    in_list = resolve_feature_config(site_cfg).name in cfg.frame_resize_features
+    in_list = used in cfg.frame_resize_features
     if cfg.frame_resize_max is not None and in_list:
         changes["resize_max"] = cfg.frame_resize_max
     return dataclasses.replace(site_cfg, **changes)
@@ -980,28 +993,34 @@ def extract_frame_parts(
     import cv2
 
     from tasks.features import get_extractor
+    from tasks.features.models import arena_released_after_runs
 
     ext = get_extractor(fcfg)
     h, w = image.shape[:2]
     shapes = [(s, s) for s in scales] + [(1.0, 1.0 / t) for t in tilts if t != 1.0]
     parts: list[Features] = []
-    for sx_f, sy_f in dict.fromkeys(shapes):
-        if memo is not None and (sx_f, sy_f) in memo:
-            parts.append(memo[(sx_f, sy_f)])
-            continue
-        if sx_f == 1.0 and sy_f == 1.0:
-            parts.append(ext.extract(image))
+    # Each frame is a new input size: its arena goes back after it (see
+    # tasks.features.models.arena_released_after_runs).
+    with arena_released_after_runs():
+        for sx_f, sy_f in dict.fromkeys(shapes):
+            if memo is not None and (sx_f, sy_f) in memo:
+                parts.append(memo[(sx_f, sy_f)])
+                continue
+            if sx_f == 1.0 and sy_f == 1.0:
+                parts.append(ext.extract(image))
+                if memo is not None:
+                    memo[(sx_f, sy_f)] = parts[-1]
+                continue
+            size = (max(16, round(w * sx_f)), max(16, round(h * sy_f)))
+            small = np.asarray(
+                cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8
+            )
+            f = ext.extract(small)
+            sx, sy = w / size[0], h / size[1]
+            kp = f.keypoints.astype(np.float64) * [sx, sy]  # +0.5 centres scale with the image
+            parts.append(Features(kp.astype(np.float32), f.descriptors, f.scores, (w, h)))
             if memo is not None:
                 memo[(sx_f, sy_f)] = parts[-1]
-            continue
-        size = (max(16, round(w * sx_f)), max(16, round(h * sy_f)))
-        small = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-        f = ext.extract(small)
-        sx, sy = w / size[0], h / size[1]
-        kp = f.keypoints.astype(np.float64) * [sx, sy]  # +0.5 centres scale with the image
-        parts.append(Features(kp.astype(np.float32), f.descriptors, f.scores, (w, h)))
-        if memo is not None:
-            memo[(sx_f, sy_f)] = parts[-1]
     return parts
 
 

@@ -1026,6 +1026,11 @@ def reconstruct_site(
         # the GIL); results in input order, so the site is the same for any thread count.
         with stage("views"):
             made = _in_threads(views_of, todo, cfg.num_threads)
+        # The views' sessions keep their arenas for the next site's views; the cameras
+        # localized meanwhile should not carry them (learned extractors only).
+        release_arenas = getattr(get_extractor(cfg.features), "release_arenas", None)
+        if release_arenas is not None:
+            release_arenas()
         for img, got in zip(todo, made, strict=True):
             if isinstance(got, ValueError):
                 log.warning("skipping %s: %s", img.record.image_id, got)

@@ -399,6 +399,98 @@ def test_extractors_side_by_side_share_the_cores(
     np.testing.assert_allclose(alone.descriptors, shared.descriptors, atol=1e-5)
 
 
+def test_frame_extraction_gives_its_arena_back(
+    models_root: Path, shared_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Views run with onnxruntime's default run options (the arena kept); inside
+    ``arena_released_after_runs``, and so for every frame the localization extracts, the
+    runs ask for the CPU arena to shrink, and give the same features."""
+    from tasks.features import learned
+    from tasks.localize import extract_frame_parts
+
+    cfg = FeatureConfig(name="aliked", max_keypoints=256, resize_max=320)
+    ex = learned.AlikedExtractor(cfg)
+    asked: list[str | None] = []
+
+    class Spy:
+        def __init__(self, real: object) -> None:
+            self.real = real
+
+        def run(self, names, feeds, run_options=None):  # type: ignore[no-untyped-def]
+            asked.append(
+                None
+                if run_options is None
+                else run_options.get_run_config_entry("memory.enable_memory_arena_shrinkage")
+            )
+            return self.real.run(names, feeds, run_options)  # type: ignore[attr-defined]
+
+    monkeypatch.setattr(ex, "session", Spy(ex.session))
+    image = _rgb(shared_data, "05.jpg")
+    kept = ex.extract(image)
+    assert asked == [None]
+    with models_mod.arena_released_after_runs():
+        released = ex.extract(image)
+    assert asked == [None, "cpu:0"]
+    assert models_mod.run_options() is None  # the context ended
+    np.testing.assert_array_equal(kept.keypoints, released.keypoints)
+    np.testing.assert_array_equal(kept.descriptors, released.descriptors)
+
+    from tasks import features
+
+    monkeypatch.setattr(features, "get_extractor", lambda c: ex)
+    asked.clear()
+    (part,) = extract_frame_parts(image, cfg)
+    assert asked == ["cpu:0"]
+    np.testing.assert_array_equal(part.keypoints, kept.keypoints)
+
+
+def test_release_arenas_shrinks_every_session_of_the_graph(
+    models_root: Path, shared_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After a site's views (on the threads' shared sessions and the default one), each
+    session of the extractor's graph runs once with arena shrinkage; later extractions
+    give the same features, and the process gives memory back."""
+    import threading
+
+    from tasks.features import learned
+
+    monkeypatch.setenv(models_mod.ENV_THREADS, "2")
+    ex = learned.AlikedExtractor(FeatureConfig(name="aliked", max_keypoints=512, resize_max=640))
+    image = _rgb(shared_data, "05.jpg")
+    before = ex.extract(image)
+
+    def side_by_side() -> None:
+        with models_mod.ort_threads_shared_by(2):
+            ex.extract(image)
+
+    threads = [threading.Thread(target=side_by_side) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    sessions = models_mod.sessions_of(models_mod.MODEL_SETS["aliked"][0])
+    assert len(sessions) >= 2  # the default settings and the threads' share
+    shrunk: list[int] = []
+    real_run = type(sessions[0]).run
+
+    def spying(self, names, feeds, run_options=None):  # type: ignore[no-untyped-def]
+        if (
+            run_options is not None
+            and run_options.get_run_config_entry("memory.enable_memory_arena_shrinkage") == "cpu:0"
+        ):
+            shrunk.append(id(self))
+        return real_run(self, names, feeds, run_options)
+
+    monkeypatch.setattr(type(sessions[0]), "run", spying)
+    rss = int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    ex.release_arenas()
+    after = int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    assert sorted(shrunk) == sorted(id(s) for s in sessions)
+    assert after < rss - 50e6, (rss, after)  # ALIKED's 640 px arenas are a few hundred MB
+    again = ex.extract(image)
+    np.testing.assert_array_equal(before.keypoints, again.keypoints)
+
+
 # ----------------------------------------------------------------------------- real photos
 
 

@@ -612,26 +612,32 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
 
 
 def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
-    """SIFT's and XFeat's frames are extracted at their own size up to 1920 px; ALIKED's
-    (and any features left out of ``frame_resize_features``) at the views' size."""
+    """Every feature's frame is extracted at its own size up to 1920 px, with 4,096
+    keypoints (or its own budget, ``frame_max_keypoints_by_feature``); features left out
+    of ``frame_resize_features`` at the views' size."""
     from tasks.features.learned import network_size
     from tasks.localize import frame_feature_config
 
     cfg = LocalizationConfig()
-    for name in ("sift", "xfeat"):
+    for name, budget in (("sift", 4096), ("xfeat", 4096), ("aliked", 4096)):
         site_cfg = FeatureConfig(name=name, max_keypoints=1024, resize_max=1024)  # type: ignore[arg-type]
         fcfg = frame_feature_config(site_cfg, cfg)
-        assert (fcfg.name, fcfg.max_keypoints, fcfg.resize_max) == (name, 4096, 1920)
+        assert (fcfg.name, fcfg.max_keypoints, fcfg.resize_max) == (name, budget, 1920)
     assert network_size(1920, 1080, 1920) == (1920, 1088)
     assert network_size(3840, 2160, 1920) == (1920, 1088)
     assert network_size(1280, 720, 1920) == (1280, 704)
 
     aliked = FeatureConfig(name="aliked", max_keypoints=1024, resize_max=1024)
-    assert frame_feature_config(aliked, cfg).resize_max == 1024
-    every = dataclasses.replace(cfg, frame_resize_features=("aliked", "sift", "xfeat"))
-    assert frame_feature_config(aliked, every).resize_max == 1920
+    views_size = dataclasses.replace(cfg, frame_resize_features=("sift", "xfeat"))
+    assert frame_feature_config(aliked, views_size).resize_max == 1024
+    own_budget = dataclasses.replace(cfg, frame_max_keypoints_by_feature=(("aliked", 2048),))
+    assert frame_feature_config(aliked, own_budget).max_keypoints == 2048
+    assert frame_feature_config(FeatureConfig(name="sift"), own_budget).max_keypoints == 4096
     sift = FeatureConfig(name="sift", resize_max=1024)
     off = dataclasses.replace(cfg, frame_resize_max=None)
     assert frame_feature_config(sift, off).resize_max == 1024
     with pytest.raises(ValueError, match="frame_resize_features.*choose from"):
         frame_feature_config(sift, dataclasses.replace(cfg, frame_resize_features=("orb",)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="frame_max_keypoints_by_feature.*choose from"):
+        bad = dataclasses.replace(cfg, frame_max_keypoints_by_feature=(("orb", 10),))  # type: ignore[arg-type]
+        frame_feature_config(sift, bad)

@@ -33,10 +33,13 @@ from tasks.features.models import (
     SPLIT_LAYER_MODELS,
     ModelsNotBuiltError,
     OrtSettings,
+    arena_released_after_runs,
     extractor_settings,
     get_session,
     models_available,
     ort_settings,
+    run_options,
+    sessions_of,
     split_layers_available,
 )
 from tasks.log import get_logger
@@ -159,6 +162,7 @@ class _OnnxExtractor:
                 "allowed": allowed,
                 "max_keypoints": np.array([max_keypoints], np.int64),
             },
+            run_options(),
         )
         return kpts, scores, desc
 
@@ -199,6 +203,18 @@ class _OnnxExtractor:
 
     def keep(self, scores: NDArray[np.float32]) -> NDArray[np.bool_]:
         return np.ones(scores.shape, bool)
+
+    def release_arenas(self) -> None:
+        """Give back the memory arena of every session of this extractor's graph: after a
+        site's views, whose arenas (about 1.4 GB for ALIKED's 1,024-px views on two
+        threads) the site's cameras would otherwise carry through their localization. A
+        blank 32 px image runs with arena shrinkage (tasks.features.models.
+        arena_released_after_runs), which frees every chunk no run holds."""
+        tensor, allowed, _ = self.prepare(np.zeros((STRIDE, STRIDE, 3), np.uint8), None)
+        feeds = {"image": tensor, "allowed": allowed, "max_keypoints": np.array([1], np.int64)}
+        with arena_released_after_runs():
+            for session in sessions_of(MODEL_SETS[self.model_set][0]):
+                session.run(None, feeds, run_options())
 
 
 class AlikedExtractor(_OnnxExtractor):

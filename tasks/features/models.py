@@ -240,6 +240,38 @@ def ort_threads_shared_by(workers: int) -> Iterator[None]:
         _worker_share.workers = before
 
 
+_arena_release = threading.local()
+
+
+@contextmanager
+def arena_released_after_runs() -> Iterator[None]:
+    """Within, the extractor runs this thread makes give their sessions' unused memory
+    arena back when they end (onnxruntime's arena shrinkage). For the frame: each camera's
+    frame is a new input size, and the arena kept what every earlier size needed. A 1080p
+    frame extracted by ALIKED at 1,920 px grew the process by 1.1 GB, and by 1.0 GB more
+    on the second run of the same frame; with shrinkage it stayed within 0.4 GB of where
+    it started, at the same CPU time. Views keep their arena: shrinking after each view
+    cost 15-20 % of ALIKED's extraction CPU (8 views, two threads)."""
+    before = getattr(_arena_release, "on", False)
+    _arena_release.on = True
+    try:
+        yield
+    finally:
+        _arena_release.on = before
+
+
+def run_options() -> Any:
+    """The onnxruntime RunOptions for this thread's extractor runs (None: the default);
+    see :func:`arena_released_after_runs`."""
+    if not getattr(_arena_release, "on", False):
+        return None
+    import onnxruntime as ort
+
+    opts = ort.RunOptions()
+    opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+    return opts
+
+
 def extractor_settings() -> OrtSettings:
     """:func:`ort_settings`, with the threads shared as :func:`ort_threads_shared_by` says."""
     settings = ort_settings()
@@ -291,6 +323,13 @@ def get_session(
             sess = _new_session(path, settings)
             _sessions[key] = sess
     return sess
+
+
+def sessions_of(file_name: str, root: Path | None = None) -> list[Any]:
+    """Every session this process holds of one model file (one per settings)."""
+    path = str(model_path(file_name, root).resolve())
+    with _lock:
+        return [sess for (p, _), sess in _sessions.items() if p == path]
 
 
 def session_count() -> int:
