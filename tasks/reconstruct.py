@@ -1026,8 +1026,8 @@ def reconstruct_site(
         # the GIL); results in input order, so the site is the same for any thread count.
         with stage("views"):
             made = _in_threads(views_of, todo, cfg.num_threads)
-        # The views' sessions keep their arenas for the next site's views; the cameras
-        # localized meanwhile should not carry them (learned extractors only).
+        # The views' arenas go back: the cameras localized next would carry them (learned
+        # extractors only; the next site's views grow them again).
         release_arenas = getattr(get_extractor(cfg.features), "release_arenas", None)
         if release_arenas is not None:
             release_arenas()

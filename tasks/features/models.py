@@ -249,9 +249,10 @@ def arena_released_after_runs() -> Iterator[None]:
     arena back when they end (onnxruntime's arena shrinkage). For the frame: each camera's
     frame is a new input size, and the arena kept what every earlier size needed. A 1080p
     frame extracted by ALIKED at 1,920 px grew the process by 1.1 GB, and by 1.0 GB more
-    on the second run of the same frame; with shrinkage it stayed within 0.4 GB of where
-    it started, at the same CPU time. Views keep their arena: shrinking after each view
-    cost 15-20 % of ALIKED's extraction CPU (8 views, two threads)."""
+    on the second run of the same frame; with shrinkage it ended each run within 0.5 GB
+    of where it started, at no more CPU time. A site's views keep theirs until the last
+    view (tasks.features.learned._OnnxExtractor.release_arenas): shrinking after each
+    view cost 15-20 % of ALIKED's extraction CPU (8 views, two threads)."""
     before = getattr(_arena_release, "on", False)
     _arena_release.on = True
     try:
