@@ -69,6 +69,19 @@ class LocalizationConfig:
     # 12's synthcutc sites) took s02-toronto-cam00 to fx 3.8 %, distance max 6.39 % (0.90
     # with 4,096), the others as with 4,096 (`synthcutc_aliked_frame_budget2048_s15/`).
     frame_max_keypoints_by_feature: tuple[tuple[FeatureName, int], ...] = ()
+    # (features, depth, width): the adaptive thresholds of the frame's learned matcher for
+    # these features (FeatureConfig.depth_confidence / width_confidence; the model's own
+    # for the rest). ALIKED's LightGlue stops a layer sooner and drops more points than at
+    # its own 0.95 / 0.99: on the speed site the localization took 123 CPU-s against 212
+    # with the same inliers (700 and 390) and distances. Re-localized in the same sites
+    # (session 15, `synthcutc_aliked_frame_matcher_s15/`), both 18/20 and 17/20:
+    # synthcutc fx / fy / cx / cy 0.23 / 0.18 / 0.37 / 0.71 -> 0.26 / 0.22 / 0.35 / 0.75 %,
+    # distances 0.36 / 0.44 / 1.01 -> 0.44 / 0.46 / 1.01 %; held-out 0.24 / 0.18 / 0.56 /
+    # 0.57 -> 0.17 / 0.13 / 0.58 / 0.63 %, distances 0.60 / 0.71 / 1.96 -> 0.60 / 0.71 /
+    # 1.84 %: within what one camera moves either way.
+    frame_matcher_confidence: tuple[tuple[FeatureName, float, float], ...] = (
+        ("aliked", 0.9, 0.95),
+    )
     match_ratio: float | None = 0.9
     # Extract the frame at these scales and pool the keypoints (measured on the tiny world:
     # pooling 1.0 and 0.5 halved the inliers with SIFT, as the ratio test then meets the same
@@ -960,7 +973,8 @@ def _observed_points(site: SiteLike, name: str) -> tuple[NDArray[np.int64], NDAr
 
 
 def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> FeatureConfig:
-    """The site's feature config with the frame's keypoint budget, match ratio and size."""
+    """The site's feature config with the frame's keypoint budget, match ratio, matcher
+    thresholds and size."""
     from tasks.features import resolve_feature_config
 
     used = resolve_feature_config(site_cfg).name
@@ -973,6 +987,10 @@ def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> Fe
         changes["max_keypoints"] = cfg.frame_max_keypoints
     if cfg.match_ratio is not None:
         changes["ratio"] = cfg.match_ratio
+    confidence = {name: (depth, width) for name, depth, width in cfg.frame_matcher_confidence}
+    _check_feature_names(tuple(confidence), "frame_matcher_confidence")
+    if used in confidence:
+        changes["depth_confidence"], changes["width_confidence"] = confidence[used]
     _check_feature_names(cfg.frame_resize_features, "frame_resize_features")
     in_list = used in cfg.frame_resize_features
     if cfg.frame_resize_max is not None and in_list:

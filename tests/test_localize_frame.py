@@ -641,3 +641,23 @@ def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
     with pytest.raises(ValueError, match="frame_max_keypoints_by_feature.*choose from"):
         bad = dataclasses.replace(cfg, frame_max_keypoints_by_feature=(("orb", 10),))  # type: ignore[arg-type]
         frame_feature_config(sift, bad)
+
+
+def test_frame_matcher_thresholds_come_from_the_config_per_feature() -> None:
+    """``frame_matcher_confidence`` sets the frame's LightGlue / LighterGlue adaptive
+    thresholds for the features it names; the others keep the site's (the model's own)."""
+    from tasks.localize import frame_feature_config
+
+    cfg = LocalizationConfig()  # ALIKED's (0.9, 0.95) by default
+    aliked = frame_feature_config(FeatureConfig(name="aliked"), cfg)
+    assert (aliked.depth_confidence, aliked.width_confidence) == (0.9, 0.95)
+    xfeat = frame_feature_config(FeatureConfig(name="xfeat"), cfg)
+    assert (xfeat.depth_confidence, xfeat.width_confidence) == (None, None)
+    own = dataclasses.replace(cfg, frame_matcher_confidence=(("xfeat", 0.8, 0.9),))
+    aliked = frame_feature_config(FeatureConfig(name="aliked"), own)
+    assert (aliked.depth_confidence, aliked.width_confidence) == (None, None)
+    xfeat = frame_feature_config(FeatureConfig(name="xfeat"), own)
+    assert (xfeat.depth_confidence, xfeat.width_confidence) == (0.8, 0.9)
+    with pytest.raises(ValueError, match="frame_matcher_confidence.*choose from"):
+        bad = dataclasses.replace(cfg, frame_matcher_confidence=(("orb", 0.9, 0.9),))  # type: ignore[arg-type]
+        frame_feature_config(FeatureConfig(name="sift"), bad)
