@@ -105,9 +105,10 @@ class LocalizationConfig:
     # `synthcutc_frame1920_s14/README.md`. ALIKED finds 4,096 keypoints in a 1920-px
     # frame where it found about 2,000: on the speed site its peak memory went 3.4 -> 5.2
     # GiB until the arenas were given back (the views' after the views, the frame's after
-    # its extraction; tasks.features.models.arena_released_after_runs), 2.6 GiB now; one
-    # run each way on a quiet box, the site took 243.5 s (448 CPU-s) against 200.2 (365)
-    # at 1,024 px, the localization 94.5 s against 59.3.
+    # its extraction; tasks.features.models.arena_released_after_runs), 2.6 GiB; one run
+    # each way on a quiet box, the site took 243.5 s (448 CPU-s) against 200.2 (365) at
+    # 1,024 px, the localization 94.5 s against 59.3. With ``frame_matcher_confidence``
+    # (above) the site takes 194.4 s (357 CPU-s), 2.5 GiB, the localization 58.4 s.
     frame_resize_max: int | None = 1920
     frame_resize_features: tuple[FeatureName, ...] = ("aliked", "sift", "xfeat")
     # Fallbacks when the first attempt has no plausible camera with this many inliers:
