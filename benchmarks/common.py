@@ -187,3 +187,22 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
     if "gps_pairs" in t:
         retrieval = dataclasses.replace(retrieval, max_gps_pairs_per_view=int(t.pop("gps_pairs")))
     return cfg.with_(features=fc, cut=cut, retrieval=retrieval, **t)
+
+
+def matcher_confidence_arg(text: str) -> tuple[tuple[str, float, float], ...]:
+    """``NAME:DEPTH:WIDTH,...`` (e.g. ``xfeat:0.95:0.95``) -> the (features, depth, width)
+    tuples of ``ReconstructionConfig.pair_matcher_confidence``; for argparse's ``type``."""
+    import argparse
+
+    out: list[tuple[str, float, float]] = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        parts = item.split(":")
+        try:
+            if len(parts) != 3:
+                raise ValueError
+            out.append((parts[0], float(parts[1]), float(parts[2])))
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{item!r} is not NAME:DEPTH:WIDTH (e.g. xfeat:0.95:0.95; <= 0 disables one)"
+            ) from None
+    return tuple(out)

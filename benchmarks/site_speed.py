@@ -57,6 +57,7 @@ from benchmarks.common import (  # noqa: E402
     load_note,
     machine_info,
     markdown_table,
+    matcher_confidence_arg,
     write_json,
     write_markdown,
 )
@@ -930,6 +931,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
         "top_k": args.top_k,
         "gps_pairs": args.gps_pairs,
         "pair_mnn_ratio": args.pair_mnn_ratio,
+        "pair_matcher_confidence": args.pair_matcher_confidence,
     }
     npano = args.max_panoramas
     features = [f.strip() for f in args.features.split(",") if f.strip()]
@@ -1070,6 +1072,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=float,
         default=None,
         help="Lowe ratio of NAME:mnn pair matching (ReconstructionConfig.pair_mnn_ratio)",
+    )
+    ap.add_argument(
+        "--pair-matcher-confidence",
+        type=matcher_confidence_arg,
+        default=None,
+        help="NAME:DEPTH:WIDTH,...: the pairs' learned matcher thresholds "
+        "(ReconstructionConfig.pair_matcher_confidence)",
     )
     ap.add_argument("--peer-yaws", type=int, default=12, help="peer's yaw views per panorama")
     ap.add_argument("--deadline", default=None, help="UTC HH:MM: start no part after it")

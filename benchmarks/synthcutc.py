@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from benchmarks.common import matcher_confidence_arg  # noqa: E402
 from tasks.calibrate import (  # noqa: E402
     CalibrateConfig,
     build_or_load_site,
@@ -301,6 +302,13 @@ def main(argv: list[str] | None = None) -> int:
         help="how the site's view pairs are matched (ReconstructionConfig.pair_matcher)",
     )
     ap.add_argument(
+        "--pair-matcher-confidence",
+        type=matcher_confidence_arg,
+        default=None,
+        help="NAME:DEPTH:WIDTH,...: the pairs' learned matcher thresholds "
+        "(ReconstructionConfig.pair_matcher_confidence)",
+    )
+    ap.add_argument(
         "--view-pitch", type=float, default=None, help="pitch of the cut views, degrees up +"
     )
     ap.add_argument(
@@ -344,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.features and "features" not in changes:
             changes["features"] = args.features
         knobs = ("max_keypoints", "resize_max", "top_k", "gps_pairs", "views", "view_pitch",
-                 "down_views", "down_pitch", "pair_matcher")  # fmt: skip
+                 "down_views", "down_pitch", "pair_matcher", "pair_matcher_confidence")  # fmt: skip
         for key in knobs:
             if getattr(args, key) is not None:
                 changes[key] = getattr(args, key)

@@ -39,7 +39,7 @@ from tasks.features import (
     get_matcher,
     resolve_feature_config,
 )
-from tasks.features.base import Matcher
+from tasks.features.base import FeatureName, Matcher
 from tasks.features.models import ort_threads_shared_by
 from tasks.features.sift import MutualNNMatcher
 from tasks.geo import EnuFrame, FloatArray, world_from_cam_rotation
@@ -134,6 +134,11 @@ class ReconstructionConfig:
     # worse (cy 0.55 -> 1.16 %).
     pair_matcher: PairMatcher = "auto"
     pair_mnn_ratio: float = 0.9
+    # (features, depth, width): the adaptive thresholds of the pairs' learned matcher for
+    # these features (FeatureConfig.depth_confidence / width_confidence; the model's own
+    # for the rest, and for the frame, which LocalizationConfig.frame_matcher_confidence
+    # sets). A lever on LighterGlue, which has no early stop of its own.
+    pair_matcher_confidence: tuple[tuple[FeatureName, float, float], ...] = ()
     # RANSAC trials of the two-view verification (COLMAP's default). Pairs that do not
     # overlap run them all: on the standard site 2,000 halved the verification's CPU
     # (13.3 -> 7.4 s) and kept 700 of 706 verified pairs, but on synthcutc one camera's
@@ -889,6 +894,18 @@ def pair_matcher_for(cfg: ReconstructionConfig) -> Matcher:
         )
     used = resolve_feature_config(cfg.features)
     own = cfg.pair_matcher == "features" or (cfg.pair_matcher == "auto" and used.name != "aliked")
+    confidence = {name: (depth, width) for name, depth, width in cfg.pair_matcher_confidence}
+    unknown = set(confidence) - set(get_args(FeatureName))
+    if unknown:
+        raise ValueError(
+            f"ReconstructionConfig.pair_matcher_confidence: {sorted(unknown)} are not "
+            f"features; choose from {list(get_args(FeatureName))}"
+        )
+    if own and used.name in confidence:
+        depth, width = confidence[used.name]
+        return get_matcher(
+            dataclasses.replace(cfg.features, depth_confidence=depth, width_confidence=width)
+        )
     if own or used.name == "sift":
         return get_matcher(cfg.features)
     if not 0.0 < cfg.pair_mnn_ratio <= 1.0:

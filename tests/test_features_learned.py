@@ -566,6 +566,29 @@ def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
         pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="mnn", pair_mnn_ratio=0))
 
 
+def test_pair_matcher_thresholds_come_from_the_config_per_feature(models_root: Path) -> None:
+    from tasks.features import learned
+    from tasks.reconstruct import ReconstructionConfig, pair_matcher_for
+
+    fc = FeatureConfig(name="xfeat", max_keypoints=1024, resize_max=640)
+    own = pair_matcher_for(ReconstructionConfig(features=fc))
+    assert isinstance(own, learned._OnnxMatcher)
+    assert (own.depth_confidence, own.width_confidence) == (-1.0, 0.95)  # LighterGlue's
+    cfg = ReconstructionConfig(
+        features=fc, pair_matcher_confidence=(("aliked", 0.5, 0.5), ("xfeat", 0.9, 0.97))
+    )
+    tuned = pair_matcher_for(cfg)
+    assert isinstance(tuned, learned._OnnxMatcher)
+    assert (tuned.depth_confidence, tuned.width_confidence) == (0.9, 0.97)
+    # Nearest-neighbour pairs have no thresholds; the entry changes nothing there.
+    mnn = pair_matcher_for(cfg.with_(pair_matcher="mnn"))
+    assert not isinstance(mnn, learned._OnnxMatcher)
+    with pytest.raises(ValueError, match="pair_matcher_confidence"):
+        pair_matcher_for(
+            ReconstructionConfig(features=fc, pair_matcher_confidence=(("orb", 0.9, 0.9),))
+        )  # type: ignore[arg-type]
+
+
 def test_keypoints_use_pixel_centre_convention(models_root: Path, shared_data: Path) -> None:
     """A 2x nearest upscale, resized back by the extractor, gives keypoints at exactly 2x."""
     from tasks.features.learned import AlikedExtractor
