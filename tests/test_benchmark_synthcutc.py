@@ -59,3 +59,17 @@ def test_localization_overrides_keep_tuple_values_whole() -> None:
                    "refine_thresholds_px": (10.0, 4.0)}  # fmt: skip
     with pytest.raises(SystemExit):
         localization_overrides("no_such_field=1", ap)
+
+
+def test_pair_matcher_confidence_reaches_the_site_config() -> None:
+    import argparse
+
+    from benchmarks.common import matcher_confidence_arg, tuned_recon_config
+
+    got = matcher_confidence_arg("xfeat:0.95:0.95, aliked:0.9:-1")
+    assert got == (("xfeat", 0.95, 0.95), ("aliked", 0.9, -1.0))
+    cfg = tuned_recon_config("default", {"features": "xfeat", "pair_matcher_confidence": got})
+    assert cfg.pair_matcher_confidence == got and cfg.features.name == "xfeat"
+    for bad in ("xfeat:0.95", "xfeat:high:0.9"):
+        with pytest.raises(argparse.ArgumentTypeError, match="NAME:DEPTH:WIDTH"):
+            matcher_confidence_arg(bad)
