@@ -134,6 +134,16 @@ class LocalizationConfig:
     retry_below_inlier_ratio: float = 0.4
     retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
+    # Run the fallbacks also when the retrieved views gave no camera at all (fewer
+    # correspondences or RANSAC inliers than ``min_correspondences``). Off: the views most
+    # like the frame do not see what it sees, and the rest see it less. In the logs of
+    # every stored synthcutc, held-out and hard run (session 16: all three features, 48
+    # such cameras) the fallbacks turned none of them into a right camera: 46 ended
+    # rejected after matching every view, two were false accepts (held-out
+    # s02-mumbai-cam03 with SIFT, distance max 24 %; s05-tokyo-cam01 with XFeat, cy 6.3 %).
+    # On the speed site the one camera that finds nothing spent 61 of XFeat's 81 s of
+    # localization there.
+    fallback_without_camera: bool = False
     # With features in ``fallback_prescreen_features`` the all-views fallback first ranks the
     # views retrieval left out by the frame's mutual nearest neighbours (ratio
     # ``fallback_prescreen_ratio``) among the 3D points each view observes, a few
@@ -1086,7 +1096,8 @@ def localize_frame(
     ``cfg.retry_below_inlier_ratio`` and an RMS within ``cfg.retry_above_rms_px``, the
     fallbacks run in turn (every view of a small site, then simulated tilts too, for
     SIFT: :func:`fallback_tilts_for`) and the plausible result with the most inliers is
-    kept.
+    kept; where it found no camera at all, they run only with
+    ``cfg.fallback_without_camera``.
     """
     from tasks.features import resolve_feature_config
 
@@ -1123,6 +1134,10 @@ def localize_frame(
             )
     elif tilts:
         attempts.append(("tilts", dataclasses.replace(cfg, frame_tilts=tilts)))
+    if res.base_inliers < 0 and not cfg.fallback_without_camera and attempts:
+        log.info("localization: no camera from the retrieved views (%s); no fallback",
+                 res.reason)  # fmt: skip
+        attempts = []
     best, best_ok = res, _good(res, plausible is not None, cfg.retry_above_rms_px)
     tried = ["retrieval"]
     for label, acfg in attempts:

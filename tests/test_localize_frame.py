@@ -450,6 +450,25 @@ def test_fallbacks_match_each_frame_part_to_each_view_once(site, frame_image, mo
     assert len(set(calls)) == len(calls)
 
 
+def test_no_fallback_when_the_retrieved_views_give_no_camera(site, frame_image, monkeypatch):
+    """A retrieval that returns no view gives no camera: the fallbacks are skipped by
+    default (the frame is rejected with the first attempt's reason), and run with
+    ``fallback_without_camera``, which finds the camera among every view here."""
+    monkeypatch.setattr(site, "view_names", sorted(site._features), raising=False)
+    monkeypatch.setattr(site, "retrieve", lambda features, k, exclude=frozenset(): [])
+    cfg = LocalizationConfig(fallback_tilts=())
+    res = localize_frame(frame_image, site, cfg)
+    assert not res.ok and res.base_inliers < 0
+    assert res.attempts == ["retrieval"]
+    assert "only 0 2D-3D correspondences" in res.reason
+    rescued = localize_frame(
+        frame_image, site, dataclasses.replace(cfg, fallback_without_camera=True)
+    )
+    assert rescued.attempts == ["retrieval", "all views"]
+    assert rescued.ok, rescued.reason
+    assert abs(rescued.intrinsics.fx - TRAFFIC_CAM.fx) / TRAFFIC_CAM.fx < 0.01
+
+
 def test_joint_refinement_holds_points_of_one_view_and_not_the_jackknife(site, frame_image):
     """The joint refinement (on by default) runs last; every point of this site is seen by
     one view, so none is freed and the camera stays the one-image adjustment's. The view
