@@ -137,9 +137,9 @@ class LocalizationConfig:
     # Run the fallbacks also when the retrieved views gave no camera at all (fewer
     # correspondences or RANSAC inliers than ``min_correspondences``). Off: the views most
     # like the frame do not see what it sees, and the rest see it less. In the logs of
-    # every stored synthcutc, held-out and hard run (session 16: all three features, 48
-    # such cameras) the fallbacks turned none of them into a right camera: 46 ended
-    # rejected after matching every view, two were false accepts (held-out
+    # every stored synthcutc, held-out and hard run (session 16: 48 localizations of 7
+    # cameras, all three features) the fallbacks turned none into a right camera: 46
+    # ended rejected after matching every view, two were false accepts (held-out
     # s02-mumbai-cam03 with SIFT, distance max 24 %; s05-tokyo-cam01 with XFeat, cy 6.3 %).
     # On the speed site the one camera that finds nothing spent 61 of XFeat's 81 s of
     # localization there.
