@@ -206,3 +206,14 @@ def matcher_confidence_arg(text: str) -> tuple[tuple[str, float, float], ...]:
                 f"{item!r} is not NAME:DEPTH:WIDTH (e.g. xfeat:0.95:0.95; <= 0 disables one)"
             ) from None
     return tuple(out)
+
+
+def add_pair_matcher_confidence_arg(ap: Any) -> None:
+    """``--pair-matcher-confidence`` on an argparse parser (site_speed, synthcutc)."""
+    ap.add_argument(
+        "--pair-matcher-confidence",
+        type=matcher_confidence_arg,
+        default=None,
+        help="NAME:DEPTH:WIDTH,...: the pairs' learned matcher thresholds "
+        "(ReconstructionConfig.pair_matcher_confidence)",
+    )

@@ -54,10 +54,10 @@ if str(REPO) not in sys.path:
 
 from benchmarks.common import (  # noqa: E402
     RESULTS_DIR,
+    add_pair_matcher_confidence_arg,
     load_note,
     machine_info,
     markdown_table,
-    matcher_confidence_arg,
     write_json,
     write_markdown,
 )
@@ -1073,13 +1073,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=None,
         help="Lowe ratio of NAME:mnn pair matching (ReconstructionConfig.pair_mnn_ratio)",
     )
-    ap.add_argument(
-        "--pair-matcher-confidence",
-        type=matcher_confidence_arg,
-        default=None,
-        help="NAME:DEPTH:WIDTH,...: the pairs' learned matcher thresholds "
-        "(ReconstructionConfig.pair_matcher_confidence)",
-    )
+    add_pair_matcher_confidence_arg(ap)
     ap.add_argument("--peer-yaws", type=int, default=12, help="peer's yaw views per panorama")
     ap.add_argument("--deadline", default=None, help="UTC HH:MM: start no part after it")
     ap.add_argument("--no-peer", action="store_true")

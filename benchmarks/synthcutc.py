@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from benchmarks.common import matcher_confidence_arg  # noqa: E402
+from benchmarks.common import add_pair_matcher_confidence_arg  # noqa: E402
 from tasks.calibrate import (  # noqa: E402
     CalibrateConfig,
     build_or_load_site,
@@ -301,13 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="how the site's view pairs are matched (ReconstructionConfig.pair_matcher)",
     )
-    ap.add_argument(
-        "--pair-matcher-confidence",
-        type=matcher_confidence_arg,
-        default=None,
-        help="NAME:DEPTH:WIDTH,...: the pairs' learned matcher thresholds "
-        "(ReconstructionConfig.pair_matcher_confidence)",
-    )
+    add_pair_matcher_confidence_arg(ap)
     ap.add_argument(
         "--view-pitch", type=float, default=None, help="pitch of the cut views, degrees up +"
     )
