@@ -583,10 +583,9 @@ def test_pair_matcher_thresholds_come_from_the_config_per_feature(models_root: P
     # Nearest-neighbour pairs have no thresholds; the entry changes nothing there.
     mnn = pair_matcher_for(cfg.with_(pair_matcher="mnn"))
     assert not isinstance(mnn, learned._OnnxMatcher)
+    orb: Any = (("orb", 0.9, 0.9),)
     with pytest.raises(ValueError, match="pair_matcher_confidence"):
-        pair_matcher_for(
-            ReconstructionConfig(features=fc, pair_matcher_confidence=(("orb", 0.9, 0.9),))
-        )  # type: ignore[arg-type]
+        pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher_confidence=orb))
 
 
 def test_keypoints_use_pixel_centre_convention(models_root: Path, shared_data: Path) -> None:
