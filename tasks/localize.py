@@ -21,7 +21,7 @@ from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, get_args
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +29,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from tasks.camera import CameraIntrinsics
-from tasks.features.base import FeatureConfig, FeatureName, Features
+from tasks.features.base import FeatureConfig, FeatureName, Features, check_feature_names
 from tasks.log import get_logger
 from tasks.vertical_lines import detect_segments, select_vertical
 
@@ -937,17 +937,10 @@ def prescreens(fcfg: FeatureConfig, cfg: LocalizationConfig) -> bool:
     models) have their all-views fallback prescreened (``cfg.fallback_prescreen_features``)."""
     from tasks.features import resolve_feature_config
 
-    _check_feature_names(cfg.fallback_prescreen_features, "fallback_prescreen_features")
+    check_feature_names(
+        cfg.fallback_prescreen_features, "LocalizationConfig.fallback_prescreen_features"
+    )
     return resolve_feature_config(fcfg).name in cfg.fallback_prescreen_features
-
-
-def _check_feature_names(names: tuple[str, ...], field_name: str) -> None:
-    unknown = set(names) - set(get_args(FeatureName))
-    if unknown:
-        raise ValueError(
-            f"LocalizationConfig.{field_name}: {sorted(unknown)} are not features; "
-            f"choose from {list(get_args(FeatureName))}"
-        )
 
 
 def prescreened_views(
@@ -990,7 +983,7 @@ def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> Fe
 
     used = resolve_feature_config(site_cfg).name
     budgets = dict(cfg.frame_max_keypoints_by_feature)
-    _check_feature_names(tuple(budgets), "frame_max_keypoints_by_feature")
+    check_feature_names(budgets, "LocalizationConfig.frame_max_keypoints_by_feature")
     changes: dict[str, Any] = {}
     if used in budgets:
         changes["max_keypoints"] = budgets[used]
@@ -999,10 +992,10 @@ def frame_feature_config(site_cfg: FeatureConfig, cfg: LocalizationConfig) -> Fe
     if cfg.match_ratio is not None:
         changes["ratio"] = cfg.match_ratio
     confidence = {name: (depth, width) for name, depth, width in cfg.frame_matcher_confidence}
-    _check_feature_names(tuple(confidence), "frame_matcher_confidence")
+    check_feature_names(confidence, "LocalizationConfig.frame_matcher_confidence")
     if used in confidence:
         changes["depth_confidence"], changes["width_confidence"] = confidence[used]
-    _check_feature_names(cfg.frame_resize_features, "frame_resize_features")
+    check_feature_names(cfg.frame_resize_features, "LocalizationConfig.frame_resize_features")
     in_list = used in cfg.frame_resize_features
     if cfg.frame_resize_max is not None and in_list:
         changes["resize_max"] = cfg.frame_resize_max

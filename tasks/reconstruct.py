@@ -39,7 +39,7 @@ from tasks.features import (
     get_matcher,
     resolve_feature_config,
 )
-from tasks.features.base import FeatureName, Matcher
+from tasks.features.base import FeatureName, Matcher, check_feature_names
 from tasks.features.models import ort_threads_shared_by
 from tasks.features.sift import MutualNNMatcher
 from tasks.geo import EnuFrame, FloatArray, world_from_cam_rotation
@@ -895,12 +895,7 @@ def pair_matcher_for(cfg: ReconstructionConfig) -> Matcher:
     used = resolve_feature_config(cfg.features)
     own = cfg.pair_matcher == "features" or (cfg.pair_matcher == "auto" and used.name != "aliked")
     confidence = {name: (depth, width) for name, depth, width in cfg.pair_matcher_confidence}
-    unknown = set(confidence) - set(get_args(FeatureName))
-    if unknown:
-        raise ValueError(
-            f"ReconstructionConfig.pair_matcher_confidence: {sorted(unknown)} are not "
-            f"features; choose from {list(get_args(FeatureName))}"
-        )
+    check_feature_names(confidence, "ReconstructionConfig.pair_matcher_confidence")
     if own and used.name in confidence:
         depth, width = confidence[used.name]
         return get_matcher(

@@ -2,14 +2,26 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal, Protocol, get_args
 
 import numpy as np
 from numpy.typing import NDArray
 
 FeatureName = Literal["aliked", "xfeat", "sift"]
 MatcherMode = Literal["adaptive", "full"]
+
+
+def check_feature_names(names: Iterable[str], where: str) -> None:
+    """Raise a ValueError naming ``where`` (a config field) if any of ``names`` is not a
+    feature name."""
+    unknown = set(names) - set(get_args(FeatureName))
+    if unknown:
+        raise ValueError(
+            f"{where}: {sorted(unknown)} are not features; "
+            f"choose from {list(get_args(FeatureName))}"
+        )
 
 
 @dataclass(frozen=True)
