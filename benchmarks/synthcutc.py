@@ -110,21 +110,21 @@ def _top_level_items(text: str) -> list[str]:
     return [*items, text[start:]]
 
 
-def localization_overrides(text: str, ap: argparse.ArgumentParser) -> dict[str, Any]:
-    """``key=value,...`` -> LocalizationConfig field overrides; an unknown field or a value
-    that is not a Python literal is a usage error naming it."""
-    from tasks.localize import LocalizationConfig
-
-    fields = {f.name for f in dataclasses.fields(LocalizationConfig)}
+def config_overrides(
+    text: str, cls: type, flag: str, ap: argparse.ArgumentParser
+) -> dict[str, Any]:
+    """``key=value,...`` -> field overrides of the dataclass ``cls`` (given as ``flag``); an
+    unknown field or a value that is not a Python literal is a usage error naming it."""
+    fields = {f.name for f in dataclasses.fields(cls)}
     out: dict[str, Any] = {}
     for item in (t.strip() for t in _top_level_items(text) if t.strip()):
         key, sep, value = item.partition("=")
         if not sep or key.strip() not in fields:
-            ap.error(f"--localization: {item!r} is not FIELD=VALUE of LocalizationConfig")
+            ap.error(f"{flag}: {item!r} is not FIELD=VALUE of {cls.__name__}")
         try:
             out[key.strip()] = ast.literal_eval(value.strip())
         except (ValueError, SyntaxError):
-            ap.error(f"--localization: {value!r} for {key} is not a Python literal")
+            ap.error(f"{flag}: {value!r} for {key} is not a Python literal")
     return out
 
 
@@ -317,6 +317,12 @@ def main(argv: list[str] | None = None) -> int:
         help="LocalizationConfig overrides, e.g. 'top_k=20,principal_point_prior_frac=0.01' "
         "or \"fallback_prescreen_features=('aliked','xfeat')\" (Python literals)",
     )
+    ap.add_argument(
+        "--reconstruction",
+        default="",
+        help="ReconstructionConfig field overrides, e.g. 'ba_global_growth_ratio=1.1' "
+        "(Python literals; applied after the knobs above)",
+    )
     ap.add_argument("--cameras", default="", help="comma list of camera ids (default: all)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--max-sites", type=int, default=None, help="only the first N sites")
@@ -334,7 +340,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
     args.out.mkdir(parents=True, exist_ok=True)
     summaries: dict[str, dict[str, Any]] = {}
-    localization = localization_overrides(args.localization, ap)
+    from tasks.localize import LocalizationConfig
+    from tasks.reconstruct import ReconstructionConfig
+
+    localization = config_overrides(args.localization, LocalizationConfig, "--localization", ap)
+    recon_fields = config_overrides(
+        args.reconstruction, ReconstructionConfig, "--reconstruction", ap
+    )
     for name in names:
         v = VARIANTS[name]
         world = (
@@ -350,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         for key in knobs:
             if getattr(args, key) is not None:
                 changes[key] = getattr(args, key)
-        recon = recon_config(args.recon_preset, changes)
+        recon = recon_config(args.recon_preset, {**changes, **recon_fields})
         work = args.out / "work" / name
         summaries[name] = run_variant(
             name, world, recon, work, args.out, args.max_sites, args.reuse_sites,

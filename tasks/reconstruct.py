@@ -144,6 +144,11 @@ class ReconstructionConfig:
     # (13.3 -> 7.4 s) and kept 700 of 706 verified pairs, but on synthcutc one camera's
     # localization then went astray (a false accept, caught now by the aspect gate).
     verification_max_trials: int = 10_000
+    # The fewest trials (COLMAP: 100). RANSAC stops once its inlier ratio makes more
+    # trials pointless (about 26 for the 5-point model at the site's typical 89 %), unless
+    # this floor holds it: at 20 the standard site's verification took 11.8 CPU-s against
+    # 14.3, with the same 1,039 verified pairs (163,087 inliers against 163,135).
+    verification_min_trials: int = 20
     num_threads: int = 2
     # Threads of COLMAP's incremental mapping. With 2 it is not bit-reproducible: two runs
     # on one verified database gave 12,434 points each but camera centres apart in the
@@ -159,6 +164,17 @@ class ReconstructionConfig:
     # CPU-s at the default, 11.3 at 10 and 8.9 at 3, with frame-centre distances the same
     # to 0.003 % (two default runs differ by 0.002 %).
     local_ba_max_iterations: int = 5
+    # Refinement rounds of each local and each global adjustment (COLMAP: 2 and 5; a round
+    # re-triangulates and filters, then adjusts again), and how much the model must grow
+    # (frames or points) between global adjustments (COLMAP: 1.1, after nearly every rig
+    # frame of a site of 8; at 2.0 after the 2nd, 4th, 8th, ... and at the end, as
+    # always). On the standard site's stored database, one thread: 12.2 CPU-s at COLMAP's,
+    # 10.4 with one round each, 8.5 with the growth 2.0 too; the same 128 views, points
+    # 12,359 -> 12,360, reprojection error 0.376 -> 0.375 px, frame-centre distances the
+    # same to 0.003 %.
+    ba_local_max_refinements: int = 1
+    ba_global_max_refinements: int = 1
+    ba_global_growth_ratio: float = 2.0
     write_views: bool = True
 
     def with_(self, **changes: Any) -> ReconstructionConfig:
@@ -523,6 +539,7 @@ def verify_and_map(
     tv.min_num_inliers = cfg.min_matches
     tv.ransac.random_seed = cfg.seed
     tv.ransac.max_num_trials = cfg.verification_max_trials
+    tv.ransac.min_num_trials = cfg.verification_min_trials
     pycolmap.verify_matches(db_path, pairs_path, tv)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = cfg.mapping_threads
@@ -531,6 +548,10 @@ def verify_and_map(
     opts.multiple_models = True
     opts.max_runtime_seconds = int(cfg.max_mapping_seconds)
     opts.ba_local_max_num_iterations = cfg.local_ba_max_iterations
+    opts.ba_local_max_refinements = cfg.ba_local_max_refinements
+    opts.ba_global_max_refinements = cfg.ba_global_max_refinements
+    opts.ba_global_frames_ratio = cfg.ba_global_growth_ratio
+    opts.ba_global_points_ratio = cfg.ba_global_growth_ratio
     opts.ba_refine_principal_point = False
     opts.ba_refine_sensor_from_rig = False
     opts.extract_colors = cfg.write_views

@@ -44,21 +44,44 @@ def test_synthcutc_benchmark_on_the_tiny_world(tmp_path: Path) -> None:
     assert site_id in table
 
 
-def test_localization_overrides_keep_tuple_values_whole() -> None:
+def test_config_overrides_keep_tuple_values_whole() -> None:
     import argparse
 
-    from benchmarks.synthcutc import localization_overrides
+    from benchmarks.synthcutc import config_overrides
+    from tasks.localize import LocalizationConfig
 
     ap = argparse.ArgumentParser()
-    got = localization_overrides(
+    got = config_overrides(
         "top_k=20, fallback_prescreen_features=('aliked', 'xfeat'),"
         "refine_thresholds_px=(10.0, 4.0)",
+        LocalizationConfig,
+        "--localization",
         ap,
     )
     assert got == {"top_k": 20, "fallback_prescreen_features": ("aliked", "xfeat"),
                    "refine_thresholds_px": (10.0, 4.0)}  # fmt: skip
     with pytest.raises(SystemExit):
-        localization_overrides("no_such_field=1", ap)
+        config_overrides("no_such_field=1", LocalizationConfig, "--localization", ap)
+
+
+def test_reconstruction_overrides_reach_the_site_config() -> None:
+    import argparse
+
+    from benchmarks.synthcutc import config_overrides, recon_config
+    from tasks.reconstruct import ReconstructionConfig
+
+    ap = argparse.ArgumentParser()
+    got = config_overrides(
+        "ba_global_growth_ratio=1.1, verification_min_trials=100",
+        ReconstructionConfig,
+        "--reconstruction",
+        ap,
+    )
+    cfg = recon_config("default", {"features": "sift", **got})
+    assert cfg.ba_global_growth_ratio == 1.1 and cfg.verification_min_trials == 100
+    assert cfg.features.name == "sift"
+    with pytest.raises(SystemExit):
+        config_overrides("growth=2", ReconstructionConfig, "--reconstruction", ap)
 
 
 def test_pair_matcher_confidence_reaches_the_site_config() -> None:
