@@ -523,24 +523,23 @@ def build_database(
     return ids
 
 
-def verify_and_map(
-    work: Path,
-    db_path: Path,
-    pairs: list[tuple[str, str]],
-    views: list[_View],
-    cfg: ReconstructionConfig,
-) -> Any:
-    """Geometric verification, then incremental mapping; returns the largest model or None."""
+def verification_options(cfg: ReconstructionConfig) -> Any:
+    """COLMAP's two-view geometry options for the site's pairs, from ``cfg``."""
     import pycolmap
 
-    pairs_path = work / "pairs.txt"
-    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
     tv = pycolmap.TwoViewGeometryOptions()
     tv.min_num_inliers = cfg.min_matches
     tv.ransac.random_seed = cfg.seed
     tv.ransac.max_num_trials = cfg.verification_max_trials
     tv.ransac.min_num_trials = cfg.verification_min_trials
-    pycolmap.verify_matches(db_path, pairs_path, tv)
+    return tv
+
+
+def mapping_options(cfg: ReconstructionConfig, has_photos: bool) -> Any:
+    """COLMAP's incremental mapping options from ``cfg``; ``has_photos``: the site has
+    street photos (views with no rig index), which need laxer initial-pair rules."""
+    import pycolmap
+
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = cfg.mapping_threads
     opts.random_seed = cfg.seed
@@ -561,7 +560,7 @@ def verify_and_map(
     opts.ba_refine_extra_params = False
     opts.mapper.abs_pose_refine_focal_length = False
     opts.mapper.abs_pose_refine_extra_params = False
-    if any(v.rig_index is None for v in views):
+    if has_photos:
         # Street photos are often taken driving forward: allow forward motion and small
         # triangulation angles for the initial pair (COLMAP's defaults reject both), and
         # register images on fewer inliers.
@@ -570,6 +569,23 @@ def verify_and_map(
         opts.mapper.init_min_num_inliers = 50
         opts.mapper.abs_pose_min_num_inliers = 15
         opts.mapper.abs_pose_min_inlier_ratio = 0.1
+    return opts
+
+
+def verify_and_map(
+    work: Path,
+    db_path: Path,
+    pairs: list[tuple[str, str]],
+    views: list[_View],
+    cfg: ReconstructionConfig,
+) -> Any:
+    """Geometric verification, then incremental mapping; returns the largest model or None."""
+    import pycolmap
+
+    pairs_path = work / "pairs.txt"
+    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    pycolmap.verify_matches(db_path, pairs_path, verification_options(cfg))
+    opts = mapping_options(cfg, any(v.rig_index is None for v in views))
     with pycolmap.Database.open(db_path) as db:
         _, inliers = db.read_two_view_geometry_num_inliers()
     good = [n for n in inliers if n >= cfg.min_matches]

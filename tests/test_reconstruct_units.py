@@ -676,3 +676,31 @@ def test_ply_points_round_trip(tmp_path):
     np.testing.assert_array_equal(read_ply_xyz(tmp_path / "p.ply"), xyz)
     write_ply(tmp_path / "empty.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
     assert read_ply_xyz(tmp_path / "empty.ply").shape == (0, 3)
+
+
+def test_mapping_and_verification_options_come_from_the_config():
+    from tasks.reconstruct import ReconstructionConfig, mapping_options, verification_options
+
+    cfg = ReconstructionConfig(
+        ba_local_max_refinements=3,
+        ba_global_max_refinements=4,
+        ba_global_growth_ratio=1.5,
+        verification_min_trials=60,
+        verification_max_trials=700,
+        mapping_threads=1,
+        seed=9,
+    )
+    rigs = mapping_options(cfg, has_photos=False)
+    assert (rigs.ba_local_max_refinements, rigs.ba_global_max_refinements) == (3, 4)
+    assert rigs.ba_global_frames_ratio == rigs.ba_global_points_ratio == 1.5
+    assert rigs.num_threads == 1 and rigs.random_seed == 9
+    assert not rigs.ba_refine_focal_length and not rigs.ba_refine_sensor_from_rig
+    # COLMAP's initial-pair rules for rigs; the laxer ones only where photos are mapped.
+    default = pycolmap.IncrementalPipelineOptions().mapper
+    assert rigs.mapper.init_min_tri_angle == default.init_min_tri_angle
+    photos = mapping_options(cfg, has_photos=True)
+    assert photos.mapper.init_min_tri_angle < default.init_min_tri_angle
+    assert photos.mapper.abs_pose_min_num_inliers < default.abs_pose_min_num_inliers
+    tv = verification_options(cfg)
+    assert (tv.ransac.min_num_trials, tv.ransac.max_num_trials) == (60, 700)
+    assert tv.ransac.random_seed == 9 and tv.min_num_inliers == cfg.min_matches
