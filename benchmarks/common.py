@@ -189,6 +189,37 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
     return cfg.with_(features=fc, cut=cut, retrieval=retrieval, **t)
 
 
+def _top_level_items(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets, so that tuple values stay whole."""
+    items, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += (ch in "([{") - (ch in ")]}")
+        if ch == "," and depth == 0:
+            items.append(text[start:i])
+            start = i + 1
+    return [*items, text[start:]]
+
+
+def config_overrides(text: str, cls: type, flag: str, ap: Any) -> dict[str, Any]:
+    """``key=value,...`` -> field overrides of the dataclass ``cls`` (given as ``flag``); an
+    unknown field or a value that is not a Python literal is a usage error (``ap.error``)
+    naming it; for the ``--localization`` and ``--reconstruction`` flags of the benchmarks."""
+    import ast
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(cls)}
+    out: dict[str, Any] = {}
+    for item in (t.strip() for t in _top_level_items(text) if t.strip()):
+        key, sep, value = item.partition("=")
+        if not sep or key.strip() not in fields:
+            ap.error(f"{flag}: {item!r} is not FIELD=VALUE of {cls.__name__}")
+        try:
+            out[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            ap.error(f"{flag}: {value!r} for {key} is not a Python literal")
+    return out
+
+
 def matcher_confidence_arg(text: str) -> tuple[tuple[str, float, float], ...]:
     """``NAME:DEPTH:WIDTH,...`` (e.g. ``xfeat:0.95:0.95``) -> the (features, depth, width)
     tuples of ``ReconstructionConfig.pair_matcher_confidence``; for argparse's ``type``."""

@@ -55,6 +55,7 @@ if str(REPO) not in sys.path:
 from benchmarks.common import (  # noqa: E402
     RESULTS_DIR,
     add_pair_matcher_confidence_arg,
+    config_overrides,
     load_note,
     machine_info,
     markdown_table,
@@ -932,6 +933,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
         "gps_pairs": args.gps_pairs,
         "pair_mnn_ratio": args.pair_mnn_ratio,
         "pair_matcher_confidence": args.pair_matcher_confidence,
+        **args.reconstruction,
     }
     npano = args.max_panoramas
     features = [f.strip() for f in args.features.split(",") if f.strip()]
@@ -1082,7 +1084,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="features of the unit costs (default: --features)")  # fmt: skip
     ap.add_argument("--no-pairs", action="store_true")
     ap.add_argument("--no-rerun", action="store_true")
-    return ap.parse_args(argv)
+    ap.add_argument(
+        "--reconstruction",
+        default="",
+        help="ReconstructionConfig field overrides for our site, e.g. "
+        "'ba_global_growth_ratio=1.1' (Python literals; applied after the knobs above)",
+    )
+    args = ap.parse_args(argv)
+    from tasks.reconstruct import ReconstructionConfig
+
+    args.reconstruction = config_overrides(
+        args.reconstruction, ReconstructionConfig, "--reconstruction", ap
+    )
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,7 +14,6 @@ the site is localized in it. Worlds are generated once under ``--cache``.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import hashlib
 import json
@@ -28,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from benchmarks.common import add_pair_matcher_confidence_arg  # noqa: E402
+from benchmarks.common import add_pair_matcher_confidence_arg, config_overrides  # noqa: E402
 from tasks.calibrate import (  # noqa: E402
     CalibrateConfig,
     build_or_load_site,
@@ -97,35 +96,6 @@ def existing_site(work: Path, images: list[tuple[Any, Path]]) -> Any | None:
             log.info("reusing the site model in %s", doc_path.parent)
             return SiteModel.load(doc_path.parent)
     return None
-
-
-def _top_level_items(text: str) -> list[str]:
-    """``text`` split at the commas outside brackets, so that tuple values stay whole."""
-    items, depth, start = [], 0, 0
-    for i, ch in enumerate(text):
-        depth += (ch in "([{") - (ch in ")]}")
-        if ch == "," and depth == 0:
-            items.append(text[start:i])
-            start = i + 1
-    return [*items, text[start:]]
-
-
-def config_overrides(
-    text: str, cls: type, flag: str, ap: argparse.ArgumentParser
-) -> dict[str, Any]:
-    """``key=value,...`` -> field overrides of the dataclass ``cls`` (given as ``flag``); an
-    unknown field or a value that is not a Python literal is a usage error naming it."""
-    fields = {f.name for f in dataclasses.fields(cls)}
-    out: dict[str, Any] = {}
-    for item in (t.strip() for t in _top_level_items(text) if t.strip()):
-        key, sep, value = item.partition("=")
-        if not sep or key.strip() not in fields:
-            ap.error(f"{flag}: {item!r} is not FIELD=VALUE of {cls.__name__}")
-        try:
-            out[key.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            ap.error(f"{flag}: {value!r} for {key} is not a Python literal")
-    return out
 
 
 def run_variant(

@@ -47,7 +47,7 @@ def test_synthcutc_benchmark_on_the_tiny_world(tmp_path: Path) -> None:
 def test_config_overrides_keep_tuple_values_whole() -> None:
     import argparse
 
-    from benchmarks.synthcutc import config_overrides
+    from benchmarks.common import config_overrides
     from tasks.localize import LocalizationConfig
 
     ap = argparse.ArgumentParser()
@@ -67,7 +67,8 @@ def test_config_overrides_keep_tuple_values_whole() -> None:
 def test_reconstruction_overrides_reach_the_site_config() -> None:
     import argparse
 
-    from benchmarks.synthcutc import config_overrides, recon_config
+    from benchmarks.common import config_overrides
+    from benchmarks.synthcutc import recon_config
     from tasks.reconstruct import ReconstructionConfig
 
     ap = argparse.ArgumentParser()
@@ -82,6 +83,20 @@ def test_reconstruction_overrides_reach_the_site_config() -> None:
     assert cfg.features.name == "sift"
     with pytest.raises(SystemExit):
         config_overrides("growth=2", ReconstructionConfig, "--reconstruction", ap)
+
+
+def test_site_speed_reconstruction_overrides_reach_its_site_config() -> None:
+    from benchmarks.site_speed import parse_args, recon_config
+
+    args = parse_args(
+        ["--reconstruction", "ba_local_max_refinements=2,verification_min_trials=100"]
+    )
+    assert args.reconstruction == {"ba_local_max_refinements": 2, "verification_min_trials": 100}
+    cfg = recon_config("default", "sift", args.reconstruction)
+    assert cfg.ba_local_max_refinements == 2 and cfg.verification_min_trials == 100
+    assert parse_args([]).reconstruction == {}
+    with pytest.raises(SystemExit):
+        parse_args(["--reconstruction", "refinements=2"])
 
 
 def test_pair_matcher_confidence_reaches_the_site_config() -> None:
