@@ -144,11 +144,12 @@ class ReconstructionConfig:
     # (13.3 -> 7.4 s) and kept 700 of 706 verified pairs, but on synthcutc one camera's
     # localization then went astray (a false accept, caught now by the aspect gate).
     verification_max_trials: int = 10_000
-    # The fewest trials (COLMAP: 100). RANSAC stops once its inlier ratio makes more
-    # trials pointless (about 26 for the 5-point model at the site's typical 89 %), unless
-    # this floor holds it: at 20 the standard site's verification took 11.8 CPU-s against
-    # 14.3, with the same 1,039 verified pairs (163,087 inliers against 163,135).
-    verification_min_trials: int = 20
+    # The fewest trials (COLMAP's 100). RANSAC would stop sooner at the site's typical
+    # inlier ratio (89 %: about 26 trials for the 5-point model); at 20 the standard
+    # site's verification took 11.8 CPU-s against 14.3, with the same 1,039 verified pairs
+    # (163,087 inliers against 163,135). Not measured alone on the worlds yet (with the
+    # adjustments below at one round each, both worlds lost accuracy).
+    verification_min_trials: int = 100
     num_threads: int = 2
     # Threads of COLMAP's incremental mapping. With 2 it is not bit-reproducible: two runs
     # on one verified database gave 12,434 points each but camera centres apart in the
@@ -164,17 +165,18 @@ class ReconstructionConfig:
     # CPU-s at the default, 11.3 at 10 and 8.9 at 3, with frame-centre distances the same
     # to 0.003 % (two default runs differ by 0.002 %).
     local_ba_max_iterations: int = 5
-    # Refinement rounds of each local and each global adjustment (COLMAP: 2 and 5; a round
-    # re-triangulates and filters, then adjusts again), and how much the model must grow
-    # (frames or points) between global adjustments (COLMAP: 1.1, after nearly every rig
-    # frame of a site of 8; at 2.0 after the 2nd, 4th, 8th, ... and at the end, as
-    # always). On the standard site's stored database, one thread: 12.2 CPU-s at COLMAP's,
-    # 10.4 with one round each, 8.5 with the growth 2.0 too; the same 128 views, points
-    # 12,359 -> 12,360, reprojection error 0.376 -> 0.375 px, frame-centre distances the
-    # same to 0.003 %.
-    ba_local_max_refinements: int = 1
-    ba_global_max_refinements: int = 1
-    ba_global_growth_ratio: float = 2.0
+    # Refinement rounds of each local and each global adjustment (a round re-triangulates
+    # and filters, then adjusts again), and how much the model must grow (frames or
+    # points) between global adjustments: COLMAP's 2, 5 and 1.1 (a global adjustment after
+    # nearly every rig frame of a site of 8). On the standard site's stored database, one
+    # thread, 1 / 1 / 2.0 took the mapping from 12.2 to 8.5 CPU-s with the same 128 views
+    # and reprojection error, but with verification_min_trials 20 beside them both worlds
+    # lost accuracy (SIFT, session 18: synthcutc accepted a camera 10 % off in distance,
+    # 19/20, distance max 0.99 -> 11.1 %; held-out 17/20, distance RMSE 0.48 -> 0.81 %,
+    # max 1.29 -> 2.10 %; `benchmarks/results/mapping_refinements_s18/`). Levers only.
+    ba_local_max_refinements: int = 2
+    ba_global_max_refinements: int = 5
+    ba_global_growth_ratio: float = 1.1
     write_views: bool = True
 
     def with_(self, **changes: Any) -> ReconstructionConfig:
