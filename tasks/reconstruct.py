@@ -147,8 +147,9 @@ class ReconstructionConfig:
     # The fewest trials (COLMAP's 100). RANSAC would stop sooner at the site's typical
     # inlier ratio (89 %: about 26 trials for the 5-point model); at 20 the standard
     # site's verification took 11.8 CPU-s against 14.3, with the same 1,039 verified pairs
-    # (163,087 inliers against 163,135). Not measured alone on the worlds yet (with the
-    # adjustments below at one round each, both worlds lost accuracy).
+    # (163,087 inliers against 163,135). Alone it was neutral for SIFT on both worlds
+    # (synthcutc 19/20 with one right camera more) and saved 1.9 s of the speed site's
+    # mapping stage (session 18); COLMAP's until the learned features' rows are re-run.
     verification_min_trials: int = 100
     num_threads: int = 2
     # Threads of COLMAP's incremental mapping. With 2 it is not bit-reproducible: two runs
