@@ -73,13 +73,13 @@ def test_reconstruction_overrides_reach_the_site_config() -> None:
 
     ap = argparse.ArgumentParser()
     got = config_overrides(
-        "ba_global_growth_ratio=1.1, verification_min_trials=100",
+        "ba_global_growth_ratio=2.0, verification_min_trials=20",
         ReconstructionConfig,
         "--reconstruction",
         ap,
     )
     cfg = recon_config("default", {"features": "sift", **got})
-    assert cfg.ba_global_growth_ratio == 1.1 and cfg.verification_min_trials == 100
+    assert cfg.ba_global_growth_ratio == 2.0 and cfg.verification_min_trials == 20
     assert cfg.features.name == "sift"
     with pytest.raises(SystemExit):
         config_overrides("growth=2", ReconstructionConfig, "--reconstruction", ap)
@@ -88,12 +88,12 @@ def test_reconstruction_overrides_reach_the_site_config() -> None:
 def test_site_speed_reconstruction_overrides_reach_its_site_config() -> None:
     from benchmarks.site_speed import parse_args, recon_config
 
-    args = parse_args(
-        ["--reconstruction", "ba_local_max_refinements=2,verification_min_trials=100"]
-    )
-    assert args.reconstruction == {"ba_local_max_refinements": 2, "verification_min_trials": 100}
+    args = parse_args(["--reconstruction", "ba_local_max_refinements=1,verification_min_trials=20"])
+    assert args.reconstruction == {"ba_local_max_refinements": 1, "verification_min_trials": 20}
     cfg = recon_config("default", "sift", args.reconstruction)
-    assert cfg.ba_local_max_refinements == 2 and cfg.verification_min_trials == 100
+    assert cfg.ba_local_max_refinements == 1 and cfg.verification_min_trials == 20
+    # Not the defaults, so the assertions above can only pass through the override.
+    assert recon_config("default", "sift").verification_min_trials != 20
     assert parse_args([]).reconstruction == {}
     with pytest.raises(SystemExit):
         parse_args(["--reconstruction", "refinements=2"])
