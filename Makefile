@@ -30,15 +30,15 @@ $(MODELS_STAMP): $(STAMP) tasks/features/export.py
 models: $(MODELS_STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check flows tasks catalog infra tests benchmarks notebooks
-	$(BIN)/ruff format --check flows tasks catalog infra tests benchmarks notebooks
+	$(BIN)/ruff check planetcal flows tasks catalog infra tests benchmarks notebooks
+	$(BIN)/ruff format --check planetcal flows tasks catalog infra tests benchmarks notebooks
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
 test: $(STAMP) $(MODELS_STAMP)
-	$(BIN)/ruff check flows tasks catalog infra tests benchmarks notebooks
-	$(BIN)/ruff format --check flows tasks catalog infra tests benchmarks notebooks
+	$(BIN)/ruff check planetcal flows tasks catalog infra tests benchmarks notebooks
+	$(BIN)/ruff format --check planetcal flows tasks catalog infra tests benchmarks notebooks
 	$(BIN)/mypy
 	$(BIN)/python -m pytest
 

@@ -35,15 +35,15 @@ from typing import Any, Literal
 
 import numpy as np
 
-from tasks.camera import CameraIntrinsics
-from tasks.features.base import FeatureConfig, Features
-from tasks.geo import EnuFrame
-from tasks.georegister import rotation_between
-from tasks.ground_plane import GroundPlaneConfig, fit_ground_plane
-from tasks.log import get_logger
-from tasks.profiling import Profiler, stage
-from tasks.providers.base import ImageryRecord
-from tasks.retrieval import RetrievalConfig, RetrievalIndex
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import EnuFrame
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.log import get_logger
+from planetcal.tasks.pipeline.profiling import Profiler, stage
+from planetcal.tasks.sfm.features.base import FeatureConfig, Features
+from planetcal.tasks.sfm.georegister import rotation_between
+from planetcal.tasks.sfm.ground_plane import GroundPlaneConfig, fit_ground_plane
+from planetcal.tasks.sfm.retrieval import RetrievalConfig, RetrievalIndex
 
 log = get_logger("benchmarks.colmap_peer")
 
@@ -136,7 +136,7 @@ def _alt(r: ImageryRecord, frame: EnuFrame) -> float:
 
 
 def _write_rejected(site_dir: Path, reason: str, stats: dict[str, Any]) -> PeerResult:
-    from tasks.site_model import write_site_atomically
+    from planetcal.tasks.sfm.site_model import write_site_atomically
 
     log.warning("peer site %s rejected: %s", site_dir, reason)
     write_site_atomically(site_dir, {"version": 1, "status": "rejected", "reason": reason,
@@ -160,7 +160,7 @@ def run_peer(
     import pycolmap
     from pycolmap import panorama as pp
 
-    from tasks.site_model import ModelPayload, write_site_atomically
+    from planetcal.tasks.sfm.site_model import ModelPayload, write_site_atomically
 
     out_dir = Path(out_dir)
     panos = [(r, Path(p)) for r, p in images if r.camera_type == "spherical"]
@@ -386,7 +386,7 @@ def run_peer(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tasks.log import configure
+    from planetcal.tasks.log import configure
 
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip

@@ -131,9 +131,9 @@ def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
     import shutil
     import time
 
-    from tasks.config import config_hash
-    from tasks.log import get_logger
-    from tasks.simulate import generate_world
+    from planetcal.tasks.config import config_hash
+    from planetcal.tasks.log import get_logger
+    from planetcal.tasks.simulate import generate_world
 
     manifest = dest / "manifest.json"
     if manifest.is_file():
@@ -160,7 +160,7 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
     per view); any other key is a ReconstructionConfig field (e.g. use_rig)."""
     import dataclasses
 
-    from tasks.reconstruct import PRESETS
+    from planetcal.tasks.sfm.reconstruct import PRESETS
 
     cfg = PRESETS[base_preset]
     t = {k: v for k, v in (tuning or {}).items() if v is not None}

@@ -62,8 +62,8 @@ from benchmarks.common import (  # noqa: E402
     write_json,
     write_markdown,
 )
-from tasks.features.base import FeatureConfig, Features  # noqa: E402
-from tasks.log import get_logger  # noqa: E402
+from planetcal.tasks.log import get_logger  # noqa: E402
+from planetcal.tasks.sfm.features.base import FeatureConfig, Features  # noqa: E402
 
 log = get_logger("benchmarks.features_speed")
 
@@ -114,7 +114,7 @@ def world(args: argparse.Namespace) -> Path:
     if args.world is not None:
         return Path(args.world)
     from benchmarks.common import cached_world
-    from tasks.simulate import preset_config
+    from planetcal.tasks.simulate import preset_config
 
     cfg = preset_config("standard", n_panoramas=args.panoramas, n_cameras=(1, 1))
     return cached_world(cfg, Path(args.cache) / f"standard-{cfg.seed}-p{args.panoramas}")[0]
@@ -125,11 +125,11 @@ def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str
     dicts with name, group, image (H, W, 3) uint8, mask (H, W) bool, geometry inputs."""
     import json
 
-    from tasks.masks import MaskConfig, geometric_mask
-    from tasks.panorama import PRESETS, cut_equirectangular, view_name
-    from tasks.providers.selection import select_imagery
-    from tasks.providers.synthetic import SyntheticProvider
-    from tasks.reconstruct import _check_inputs, default_origin, load_rgb
+    from planetcal.tasks.imagery.panorama import PRESETS, cut_equirectangular, view_name
+    from planetcal.tasks.imagery.providers.selection import select_imagery
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.masks import MaskConfig, geometric_mask
+    from planetcal.tasks.sfm.reconstruct import _check_inputs, default_origin, load_rgb
 
     site = json.loads((world_dir / "ground_truth.json").read_text())["sites"][0]
     provider = SyntheticProvider(world_dir)
@@ -168,7 +168,12 @@ def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str
 
 def select_site_pairs(views: list[dict[str, Any]], feats: list[Features]) -> list[tuple[int, int]]:
     """The pipeline's pairs (geometry + retrieval, tasks.retrieval) as view index pairs."""
-    from tasks.retrieval import RetrievalConfig, RetrievalIndex, ViewGeometry, select_pairs
+    from planetcal.tasks.sfm.retrieval import (
+        RetrievalConfig,
+        RetrievalIndex,
+        ViewGeometry,
+        select_pairs,
+    )
 
     cfg = RetrievalConfig()
     names = [v["name"] for v in views]
@@ -224,7 +229,7 @@ def inliers(f0: Features, f1: Features, m: np.ndarray) -> int:
 
 def ort_variants() -> dict[str, Any]:
     """onnxruntime settings to compare; "default" is what the run time uses."""
-    from tasks.features.models import ort_settings
+    from planetcal.tasks.sfm.features.models import ort_settings
 
     base = ort_settings()
     return {
@@ -251,7 +256,7 @@ def modes_for(kind: str, budgets: list[int]) -> list[tuple[int, Mode]]:
 
 
 def make_matcher(kind: str, k: int, mode: Mode, settings: Any) -> Any:
-    from tasks.features import learned
+    from planetcal.tasks.sfm.features import learned
 
     cfg = FeatureConfig(
         name=kind,  # type: ignore[arg-type]
@@ -301,8 +306,8 @@ def bench_set(
     args: argparse.Namespace,
 ) -> dict[str, Any]:
     """Extraction, pairs, and every matcher mode on the same pairs, for one feature set."""
-    from tasks.features import learned
-    from tasks.features.models import split_layers_available
+    from planetcal.tasks.sfm.features import learned
+    from planetcal.tasks.sfm.features.models import split_layers_available
 
     budgets = sorted(args.budgets, reverse=True)
     top = budgets[0]
@@ -705,7 +710,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.budgets = args.budgets or [2048, 1024]
 
-    from tasks.features.models import models_available, models_dir, ort_settings
+    from planetcal.tasks.sfm.features.models import models_available, models_dir, ort_settings
 
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
     for kind in sets:

@@ -67,7 +67,7 @@ from benchmarks.common import (
     write_json,
     write_markdown,
 )
-from tasks.log import get_logger
+from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
 
@@ -128,7 +128,7 @@ def choose_holdouts(names_in_order: list[str], registered: set[str], n: int) -> 
 def common_origin(records: list[Any]) -> Any:
     """ENU origin of every model: mean EXIF lat/lon/alt of the photos (metres, WGS84),
     as ``tasks.reconstruct.default_origin`` places a photo-only site."""
-    from tasks.geo import EnuFrame
+    from planetcal.tasks.geo import EnuFrame
 
     alts = [r.alt for r in records if r.alt is not None]
     return EnuFrame(
@@ -140,8 +140,8 @@ def common_origin(records: list[Any]) -> Any:
 
 def recon_config(features: str) -> Any:
     """The reconstruction config: the Lund test's for SIFT, the default preset otherwise."""
-    from tasks.features.base import FeatureConfig
-    from tasks.reconstruct import PRESETS
+    from planetcal.tasks.sfm.features.base import FeatureConfig
+    from planetcal.tasks.sfm.reconstruct import PRESETS
 
     base = PRESETS["default"]
     if features == "sift":
@@ -157,7 +157,7 @@ def localization_variants() -> dict[str, Any]:
     the usual phone camera (principal point at the centre, fx = fy, p1 = p2 = 0; k1, k2
     free), ``focal_only`` also drops distortion (pose and one focal: P4Pf refined), and
     ``fixed_points`` leaves out the joint refinement (the site's points held)."""
-    from tasks.localize import LocalizationConfig
+    from planetcal.tasks.localization.localize import LocalizationConfig
 
     return {
         "default": LocalizationConfig(),
@@ -199,8 +199,8 @@ def peak_rss_gib() -> float:
 def build_site(images: list[tuple[Any, Path]], site_dir: Path, cfg: Any, origin: Any) -> Any:
     """Reconstruct (or reuse, by cache key) the site in ``site_dir``; returns a summary
     dict with the SiteModel under ``"model"`` (wall/CPU seconds, 0 work when cached)."""
-    from tasks.reconstruct import reconstruct_site
-    from tasks.site_model import SiteModel
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
+    from planetcal.tasks.sfm.site_model import SiteModel
 
     res, wall, cpu = timed(lambda: reconstruct_site(images, site_dir, cfg, origin=origin))
     st = res.stats
@@ -341,8 +341,12 @@ def localize_holdout(
     """Localize one photo (pixels only) in ``site``, gate it and compare with EXIF, GPS and
     the reference model (directly, and after ``align`` maps the hold-out model onto the
     reference). Lengths in metres (ENU), angles in degrees, focal in pixels."""
-    from tasks.gates import GateConfig, apply_gates, camera_height_above_plane
-    from tasks.localize import LocalizationConfig, localize_frame, read_frame
+    from planetcal.tasks.localization.gates import (
+        GateConfig,
+        apply_gates,
+        camera_height_above_plane,
+    )
+    from planetcal.tasks.localization.localize import LocalizationConfig, localize_frame, read_frame
 
     image = read_frame(Path(record.uri))  # decoded RGB: EXIF (focal, GPS) is gone
     prior = (float(record.lat), float(record.lon))
@@ -674,16 +678,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     args = ap.parse_args(argv)
 
-    from tasks.log import configure
-    from tasks.providers.local import LocalProvider
+    from planetcal.tasks.imagery.providers.local import LocalProvider
+    from planetcal.tasks.log import configure
 
     configure()
     # Import the measured modules now, so the provenance hashes below are of the code run
     # (others edit the tree; a module imported later could differ from the hash).
-    import tasks.features.learned
-    import tasks.gates
-    import tasks.localize
-    import tasks.reconstruct  # noqa: F401
+    import planetcal.tasks.localization.gates
+    import planetcal.tasks.localization.localize
+    import planetcal.tasks.sfm.features.learned
+    import planetcal.tasks.sfm.reconstruct  # noqa: F401
 
     info = machine_info()
     before = info.get("load_avg_1_5_15")

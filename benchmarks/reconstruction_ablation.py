@@ -28,12 +28,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import RESULTS_DIR, machine_info, markdown_table, write_json, write_markdown  # noqa: E402
-from tasks.evaluate import evaluate_site  # noqa: E402
-from tasks.features.base import FeatureConfig  # noqa: E402
-from tasks.log import configure, get_logger  # noqa: E402
-from tasks.providers.synthetic import SyntheticProvider  # noqa: E402
-from tasks.reconstruct import PRESETS, reconstruct_site  # noqa: E402
-from tasks.site_model import SiteModel  # noqa: E402
+from planetcal.tasks.evaluate.metrics import evaluate_site  # noqa: E402
+from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider  # noqa: E402
+from planetcal.tasks.log import configure, get_logger  # noqa: E402
+from planetcal.tasks.sfm.features.base import FeatureConfig  # noqa: E402
+from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site  # noqa: E402
+from planetcal.tasks.sfm.site_model import SiteModel  # noqa: E402
 
 log = get_logger("benchmarks.reconstruction_ablation")
 
@@ -45,7 +45,7 @@ def evaluate(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
 
 def _default_world() -> Path:
     from benchmarks.common import cached_world
-    from tasks.simulate import preset_config
+    from planetcal.tasks.simulate import preset_config
 
     dest = REPO / "build" / "bench" / "worlds" / "ablation-tiny12"
     return cached_world(preset_config("tiny", n_panoramas=12), dest)[0]

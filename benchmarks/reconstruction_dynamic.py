@@ -22,9 +22,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import RESULTS_DIR, machine_info, write_json  # noqa: E402
-from tasks.geo import EnuFrame  # noqa: E402
-from tasks.georegister import GeoRegistrationConfig, register_to_enu  # noqa: E402
-from tasks.site_model import SiteModel  # noqa: E402
+from planetcal.tasks.geo import EnuFrame  # noqa: E402
+from planetcal.tasks.sfm.georegister import GeoRegistrationConfig, register_to_enu  # noqa: E402
+from planetcal.tasks.sfm.site_model import SiteModel  # noqa: E402
 
 
 def read_ply_xyz(path: Path) -> np.ndarray:
@@ -50,8 +50,8 @@ def static_distance(world: Path, site_index: int, p_in_gt_enu: np.ndarray) -> np
     """Distance (N,) in metres from points to the site's static geometry."""
     import open3d as o3d
 
-    from tasks.simulate import preset_config
-    from tasks.simulate.scene import build_site
+    from planetcal.tasks.simulate import preset_config
+    from planetcal.tasks.simulate.scene import build_site
 
     gt = json.loads((world / "ground_truth.json").read_text())
     cfg = preset_config(gt["preset"], seed=gt["seed"])

@@ -35,13 +35,13 @@ from benchmarks.common import (
     write_json,
     write_markdown,
 )
-from tasks.geo import world_from_cam_rotation, world_from_pano_rotation
-from tasks.simulate import preset_config
-from tasks.simulate.parallel import RenderJob, RenderPool, resolve_workers
-from tasks.simulate.render import skip_noise
-from tasks.simulate.scene import Site, build_site, dynamic_objects
-from tasks.simulate.textures import sky_texture
-from tasks.simulate.world import sample_intrinsics, sample_lighting
+from planetcal.tasks.geo import world_from_cam_rotation, world_from_pano_rotation
+from planetcal.tasks.simulate import preset_config
+from planetcal.tasks.simulate.parallel import RenderJob, RenderPool, resolve_workers
+from planetcal.tasks.simulate.render import skip_noise
+from planetcal.tasks.simulate.scene import Site, build_site, dynamic_objects
+from planetcal.tasks.simulate.textures import sky_texture
+from planetcal.tasks.simulate.world import sample_intrinsics, sample_lighting
 
 CAMERA_SIZE = (1920, 1080)
 

@@ -37,7 +37,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from benchmarks.common import RESULTS_DIR, markdown_table, write_json, write_markdown  # noqa: E402
-from tasks.log import configure, get_logger  # noqa: E402
+from planetcal.tasks.log import configure, get_logger  # noqa: E402
 
 log = get_logger("benchmarks.road_level_replay")
 
@@ -75,15 +75,15 @@ def replay_site(
 ) -> dict[str, Any] | None:
     """The stored scale error and each variant's replayed one (fractions) for one site model;
     None where the stored scale did not come from a level under the track."""
-    from tasks.evaluate import evaluate_site
-    from tasks.ground_plane import (
+    from planetcal.tasks.evaluate.metrics import evaluate_site
+    from planetcal.tasks.sfm.ground_plane import (
         GroundPlaneConfig,
         blended_scale_factor,
         height_agrees_with_gps,
         road_level,
         road_levels_under_track,
     )
-    from tasks.site_model import SINGLE_RUN_PLY, SiteModel, read_ply_xyz
+    from planetcal.tasks.sfm.site_model import SINGLE_RUN_PLY, SiteModel, read_ply_xyz
 
     site = SiteModel.load(site_dir)
     if site.status != "ok":

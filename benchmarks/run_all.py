@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tasks.log import configure, get_logger  # noqa: E402
+from planetcal.tasks.log import configure, get_logger  # noqa: E402
 
 log = get_logger("benchmarks.run_all")
 

@@ -48,7 +48,7 @@ STAGE_METRICS = {
 def world_for(preset: str, sites: int, seed: int) -> Path:
     """The benchmark's synthetic world (generated once under build/bench/)."""
     from benchmarks.common import cached_world
-    from tasks.simulate import preset_config
+    from planetcal.tasks.simulate import preset_config
 
     dest = REPO / "build" / "bench" / f"scaling-{preset}-{sites}-{seed}"
     return cached_world(preset_config(preset, seed=seed, n_sites=sites), dest)[0]
@@ -57,13 +57,13 @@ def world_for(preset: str, sites: int, seed: int) -> Path:
 def run_once(
     catalog: Path, work: Path, workers: int, preset: str, all_cameras: bool = True
 ) -> dict[str, Any]:
-    from flows.recalibrate import make_task_runner, recalibrate
+    from planetcal.flows.recalibrate import make_task_runner, recalibrate
 
     flow = recalibrate.with_options(task_runner=make_task_runner(workers=workers, threads=1))
     t0 = time.perf_counter()
     summary: dict[str, Any] = flow(
         catalog=str(catalog),
-        db=str(work / "catalog.duckdb"),
+        db=str(work / "planetcal.catalog.duckdb"),
         store=str(work / "store"),
         all_cameras=all_cameras,
         reconstruction_preset=preset,
@@ -75,7 +75,7 @@ def run_once(
 
 def stage_figures(db: Path, run_id: str, n_cameras: int, n_sites: int) -> dict[str, float]:
     """Mean per-site / per-camera stage seconds of one run, from its metrics rows."""
-    from catalog.db import query
+    from planetcal.catalog.db import query
 
     rows = query(
         db, f"SELECT name, sum(value) AS total FROM metrics WHERE run_id = '{run_id}' GROUP BY 1"
@@ -97,7 +97,7 @@ def predict(
 ) -> dict[str, Any]:
     """Wall time for ``cameras`` on ``workers``, with the site-size distribution of the
     real US camera list (G's grouping benchmark) scaled to ``cameras``."""
-    from tasks.plan import makespan_s
+    from planetcal.tasks.pipeline.plan import makespan_s
 
     dist = {1: 5185, 2: 358, 3: 195, 4: 44, 5: 2, 6: 1, 7: 4, 8: 34}  # 6,978 cameras
     grouping = RESULTS_DIR / "site_grouping.json"
@@ -223,7 +223,9 @@ def main() -> None:
             work = tmp_root / f"w{w}"
             work.mkdir()
             s = run_once(catalog, work, w, args.reconstruction)
-            figs = stage_figures(work / "catalog.duckdb", s["run_id"], s["cameras_due"], s["sites"])
+            figs = stage_figures(
+                work / "planetcal.catalog.duckdb", s["run_id"], s["cameras_due"], s["sites"]
+            )
             runs.append(
                 {
                     "workers": w,

@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 
 from benchmarks.common import machine_info, write_json
-from catalog.importers import import_list
-from tasks.sites import cameras_per_site, group_sites
+from planetcal.catalog.importers import import_list
+from planetcal.tasks.pipeline.sites import cameras_per_site, group_sites
 
 REPO = Path(__file__).resolve().parents[1]
 USA = REPO.parent / "shared" / "data" / "opentrafficcammap" / "USA.json"

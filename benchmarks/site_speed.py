@@ -62,10 +62,10 @@ from benchmarks.common import (  # noqa: E402
     write_json,
     write_markdown,
 )
-from tasks.geo import EnuFrame  # noqa: E402
-from tasks.log import get_logger  # noqa: E402
-from tasks.profiling import GIB, Profiler, instrument, stage  # noqa: E402
-from tasks.providers.base import ImageryRecord  # noqa: E402
+from planetcal.tasks.geo import EnuFrame  # noqa: E402
+from planetcal.tasks.imagery.providers.base import ImageryRecord  # noqa: E402
+from planetcal.tasks.log import get_logger  # noqa: E402
+from planetcal.tasks.pipeline.profiling import GIB, Profiler, instrument, stage  # noqa: E402
 
 log = get_logger("benchmarks.site_speed")
 
@@ -105,7 +105,7 @@ STAGE_ROWS: list[tuple[str, tuple[str, ...]]] = [
 def world_dir(preset: str, seed: int | None, cache: Path) -> tuple[Path, float]:
     """The world of ``preset`` (generated once under ``cache``) and the seconds it took now."""
     from benchmarks.common import cached_world
-    from tasks.simulate import preset_config
+    from planetcal.tasks.simulate import preset_config
 
     cfg = preset_config(preset, seed=seed)
     return cached_world(cfg, cache / f"{preset}-{cfg.seed}")
@@ -130,8 +130,8 @@ def site_images(
     world: Path, site_id: str | None = None, dest: Path | None = None, radius_m: float = 40.0
 ) -> list[tuple[ImageryRecord, Path]]:
     """Search, select and fetch the site's street imagery with the synthetic provider."""
-    from tasks.providers.selection import select_imagery
-    from tasks.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.imagery.providers.selection import select_imagery
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
 
     s = site_of(world, site_id)
     provider = SyntheticProvider(world)
@@ -160,7 +160,7 @@ def site_cameras(world: Path, site_id: str) -> list[dict[str, Any]]:
 def centre_accuracy(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
     """Registered panorama centres against the truth: position errors (m, in the true site
     ENU frame) and the scale error (% over all pairwise centre distances, median)."""
-    from tasks.site_model import SiteModel
+    from planetcal.tasks.sfm.site_model import SiteModel
 
     site = SiteModel.load(site_dir)
     if site.status != "ok":
@@ -213,10 +213,10 @@ def centre_accuracy(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
 @contextlib.contextmanager
 def instrumented(feature_cfg: Any) -> Iterator[None]:
     """Time the reconstruction's and localization's inner stages without editing them."""
-    import tasks.reconstruct as rc
-    import tasks.site_model as sm
-    from tasks.features import get_extractor, get_matcher
-    from tasks.retrieval import RetrievalIndex
+    import planetcal.tasks.sfm.reconstruct as rc
+    import planetcal.tasks.sfm.site_model as sm
+    from planetcal.tasks.sfm.features import get_extractor, get_matcher
+    from planetcal.tasks.sfm.retrieval import RetrievalIndex
 
     hooks: list[tuple[Any, str, str]] = [
         (rc, "load_rgb", "decode"),
@@ -262,8 +262,8 @@ def tapped(tap: Tap | None, feature_cfg: Any) -> Iterator[None]:
     if tap is None:
         yield
         return
-    import tasks.reconstruct as rc
-    from tasks.features import get_matcher
+    import planetcal.tasks.sfm.reconstruct as rc
+    from planetcal.tasks.sfm.features import get_matcher
 
     make_views = rc.make_views
     mcls = type(get_matcher(feature_cfg))
@@ -294,9 +294,9 @@ def localize_cameras(
 ) -> tuple[list[Any], list[dict[str, Any]]]:
     """calibrate_in_site for each camera (stage ``localize``), through the calibration cache
     in the site's work folder as a run would; records and per-camera rows."""
-    from tasks.calibrate import calibrate_in_site
-    from tasks.site_model import SiteModel
-    from tasks.store import ArtifactStore
+    from planetcal.tasks.pipeline.calibrate import calibrate_in_site
+    from planetcal.tasks.pipeline.store import ArtifactStore
+    from planetcal.tasks.sfm.site_model import SiteModel
 
     cache = ArtifactStore(site_dir.parent / "store")
 
@@ -323,7 +323,7 @@ def localize_cameras(
 
 def evaluation(world: Path, site_id: str, records: list[Any]) -> dict[str, Any]:
     """The localization issue's figures for this site's cameras (tasks.evaluate)."""
-    from tasks.evaluate import evaluate
+    from planetcal.tasks.evaluate.metrics import evaluate
 
     gt = ground_truth(world)
     gt = dict(gt, cameras=[c for c in gt["cameras"] if c["site_id"] == site_id])
@@ -368,7 +368,7 @@ FEATURE_NAMES = ("sift", "xfeat", "aliked")
 def parse_feature_spec(spec: str) -> tuple[str, str | None]:
     """``"aliked"`` or ``"aliked:mnn"`` -> (features, pair matcher or None: the preset's).
     Raises ValueError for an unknown name or matcher."""
-    from tasks.reconstruct import PAIR_MATCHERS
+    from planetcal.tasks.sfm.reconstruct import PAIR_MATCHERS
 
     name, _, matcher = spec.strip().partition(":")
     if name not in FEATURE_NAMES:
@@ -410,9 +410,9 @@ def run_ours(
     tap: Tap | None = None,
 ) -> dict[str, Any]:
     """Imagery -> reconstruct_site -> every camera localized -> evaluation, profiled."""
-    from tasks.calibrate import CalibrateConfig
-    from tasks.features import resolve_feature_config
-    from tasks.reconstruct import reconstruct_site
+    from planetcal.tasks.pipeline.calibrate import CalibrateConfig
+    from planetcal.tasks.sfm.features import resolve_feature_config
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
 
     cfg = recon_config(recon_preset, feature, tuning)
     used = resolve_feature_config(cfg.features).name
@@ -469,7 +469,7 @@ def run_peer_chain(
 ) -> dict[str, Any]:
     """The peer on the same imagery, then the same localization and evaluation."""
     from benchmarks.colmap_peer import PeerConfig, run_peer
-    from tasks.calibrate import CalibrateConfig
+    from planetcal.tasks.pipeline.calibrate import CalibrateConfig
 
     cams = site_cameras(world, site_id)
     site_dir = work / "site"
@@ -535,9 +535,9 @@ def pair_selection(
     """Exhaustive vs retrieval only vs geometry only vs geometry + retrieval on one site:
     pairs, matching seconds (each pair matched once, its time charged to every variant that
     uses it) and the registered fraction after D's verification and mapping."""
-    import tasks.reconstruct as rc
-    from tasks.features import get_matcher
-    from tasks.retrieval import RetrievalIndex, select_pairs
+    import planetcal.tasks.sfm.reconstruct as rc
+    from planetcal.tasks.sfm.features import get_matcher
+    from planetcal.tasks.sfm.retrieval import RetrievalIndex, select_pairs
 
     cfg = recon_config(recon_preset, feature, tuning)
     work.mkdir(parents=True, exist_ok=True)
@@ -630,8 +630,8 @@ def feature_costs(
     preset, on ``n_views`` same-azimuth views of the site's first two panoramas (pairs:
     view j of one with view j of the other). Cheap; it projects a preset's site time when
     its full run does not fit (``summary.projected``)."""
-    import tasks.reconstruct as rc
-    from tasks.features import get_extractor, get_matcher, resolve_feature_config
+    import planetcal.tasks.sfm.reconstruct as rc
+    from planetcal.tasks.sfm.features import get_extractor, get_matcher, resolve_feature_config
 
     images = site_images(world, site_id, work / "imagery")[:2]
     usable, _ = rc._check_inputs(images)
@@ -904,7 +904,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
     selection, ours with the other features, unit costs -- writing the JSON and Markdown
     after each part to ``out`` (if given), so parts skipped by ``--deadline`` (or a run
     stopped early) lose nothing done before them."""
-    from tasks.features.base import FeatureConfig
+    from planetcal.tasks.sfm.features.base import FeatureConfig
 
     m0 = machine_info()
     if args.world is not None:
@@ -1091,7 +1091,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "'ba_global_growth_ratio=1.1' (Python literals; applied after the knobs above)",
     )
     args = ap.parse_args(argv)
-    from tasks.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
 
     args.reconstruction = config_overrides(
         args.reconstruction, ReconstructionConfig, "--reconstruction", ap
@@ -1100,7 +1100,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tasks.log import configure
+    from planetcal.tasks.log import configure
 
     args = parse_args(argv)
     configure(logging.INFO)

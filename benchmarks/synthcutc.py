@@ -28,22 +28,22 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from benchmarks.common import add_pair_matcher_confidence_arg, config_overrides  # noqa: E402
-from tasks.calibrate import (  # noqa: E402
+from planetcal.tasks.evaluate.metrics import (  # noqa: E402
+    evaluate,
+    evaluate_site,
+    markdown_table,
+    site_offset_ecef,
+)
+from planetcal.tasks.log import configure, get_logger  # noqa: E402
+from planetcal.tasks.pipeline.calibrate import (  # noqa: E402
     CalibrateConfig,
     build_or_load_site,
     calibrate_in_site,
     failed_record,
     write_record,
 )
-from tasks.evaluate import (  # noqa: E402
-    evaluate,
-    evaluate_site,
-    markdown_table,
-    site_offset_ecef,
-)
-from tasks.log import configure, get_logger  # noqa: E402
-from tasks.reconstruct import PAIR_MATCHERS  # noqa: E402
-from tasks.record import CalibrationRecord  # noqa: E402
+from planetcal.tasks.record import CalibrationRecord  # noqa: E402
+from planetcal.tasks.sfm.reconstruct import PAIR_MATCHERS  # noqa: E402
 
 log = get_logger("benchmarks.synthcutc")
 
@@ -58,7 +58,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 def world_dir(preset: str, cache: Path, seed: int | None) -> Path:
     from benchmarks.common import cached_world
-    from tasks.simulate import preset_config
+    from planetcal.tasks.simulate import preset_config
 
     cfg = preset_config(preset, seed=seed)
     return cached_world(cfg, cache / f"{preset}-{cfg.seed}")[0]
@@ -82,7 +82,7 @@ def existing_site(work: Path, images: list[tuple[Any, Path]]) -> Any | None:
     """A site model under ``work`` built from exactly these images (any config), or None.
     For re-localizing in the models of an earlier run after a config or code change that
     moved the cache key but not the reconstruction."""
-    from tasks.site_model import SiteModel
+    from planetcal.tasks.sfm.site_model import SiteModel
 
     want = {r.image_id for r, _ in images}
     for doc_path in sorted(work.glob("**/site.json")):
@@ -106,8 +106,8 @@ def run_variant(
     """Calibrate every camera of ``world`` (of its first ``max_sites`` sites); returns the
     evaluation summary (+ timings). The evaluation is rewritten after every site, so an
     interrupted run leaves the figures of the sites it finished."""
-    from tasks.providers.selection import select_imagery
-    from tasks.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.imagery.providers.selection import select_imagery
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
 
     gt = json.loads((world / "ground_truth.json").read_text())
     cat = catalog_positions(world)
@@ -310,8 +310,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
     args.out.mkdir(parents=True, exist_ok=True)
     summaries: dict[str, dict[str, Any]] = {}
-    from tasks.localize import LocalizationConfig
-    from tasks.reconstruct import ReconstructionConfig
+    from planetcal.tasks.localization.localize import LocalizationConfig
+    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
 
     localization = config_overrides(args.localization, LocalizationConfig, "--localization", ap)
     recon_fields = config_overrides(

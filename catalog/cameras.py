@@ -31,8 +31,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from fsspec.implementations.local import LocalFileSystem
 
-from catalog._atomic import atomic_write
-from tasks.log import get_logger
+from planetcal.catalog._atomic import atomic_write
+from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
 

@@ -31,11 +31,11 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from catalog._atomic import atomic_write
-from catalog.cameras import CameraCatalog, CameraRow, cameras_table
-from tasks.log import get_logger
-from tasks.providers.base import ImageryRecord
-from tasks.record import RECORD_FIELDS, CalibrationRecord
+from planetcal.catalog._atomic import atomic_write
+from planetcal.catalog.cameras import CameraCatalog, CameraRow, cameras_table
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.log import get_logger
+from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
 log = get_logger(__name__)
 
@@ -167,7 +167,7 @@ class Migration:
 def load_migrations() -> list[Migration]:
     """The migrations shipped in ``catalog/migrations``, by version (1, 2, ... no gaps)."""
     out = []
-    for entry in resources.files("catalog.migrations").iterdir():
+    for entry in resources.files("planetcal.catalog.migrations").iterdir():
         m = _MIGRATION_RE.fullmatch(entry.name)
         if m:
             out.append(Migration(int(m.group(1)), m.group(2), entry.read_text("utf-8")))

@@ -17,7 +17,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from catalog.cameras import CAMERA_SCHEMA, CameraRow, write_cameras
+from planetcal.catalog.cameras import CAMERA_SCHEMA, CameraRow, write_cameras
 
 # (name, lat, lon, heading_deg) per camera; the two groups lie ~1.4 km apart.
 _EXAMPLE: tuple[tuple[str, float, float, float | None], ...] = (

@@ -9,8 +9,8 @@ import sys
 
 import typer
 
-from tasks import __version__
-from tasks.log import configure
+from planetcal.tasks import __version__
+from planetcal.tasks.log import configure
 
 app = typer.Typer(
     name="planetcal",
@@ -26,14 +26,14 @@ EXIT_FAILURE = 1  # the command ran and found problems (bad rows, failed cameras
 EXIT_USAGE = 2  # bad arguments or input that cannot be read
 
 COMMAND_MODULES: tuple[str, ...] = (
-    "flows.cli_catalog",
-    "flows.cli_catalog_lists",
-    "flows.cli_run",
-    "flows.cli_synth",
-    "flows.cli_calibrate",
-    "flows.cli_providers",
-    "flows.cli_reconstruct",
-    "flows.cli_models",
+    "planetcal.flows.cli_catalog",
+    "planetcal.flows.cli_catalog_lists",
+    "planetcal.flows.cli_run",
+    "planetcal.flows.cli_synth",
+    "planetcal.flows.cli_calibrate",
+    "planetcal.flows.cli_providers",
+    "planetcal.flows.cli_reconstruct",
+    "planetcal.flows.cli_models",
 )
 
 

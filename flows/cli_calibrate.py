@@ -10,7 +10,7 @@ from typing import Any
 
 import typer
 
-from tasks.log import get_logger
+from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
 
@@ -21,7 +21,7 @@ def _recon_config(features: str | None) -> Any:
     """The reconstruction config, with the feature choice applied if given."""
     if features is None:
         return None
-    from tasks.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
 
     cfg = ReconstructionConfig()
     return cfg.with_(features=dataclasses.replace(cfg.features, name=features))  # type: ignore[arg-type]
@@ -46,10 +46,10 @@ def calibrate_cmd(
     run_id: str = typer.Option("adhoc", "--run-id", help="Run id written into the record."),
 ) -> None:
     """Calibrate one camera: imagery -> site model -> localization -> gates -> record."""
-    from tasks.calibrate import CalibrateConfig, calibrate_camera, write_record
-    from tasks.export import write_opencv_json, write_opencv_yaml
-    from tasks.providers.base import ProviderError
-    from tasks.providers.registry import open_provider
+    from planetcal.tasks.export.opencv import write_opencv_json, write_opencv_yaml
+    from planetcal.tasks.imagery.providers.base import ProviderError
+    from planetcal.tasks.imagery.providers.registry import open_provider
+    from planetcal.tasks.pipeline.calibrate import CalibrateConfig, calibrate_camera, write_record
 
     if not image.is_file():
         typer.echo(f"--image {image} does not exist", err=True)
@@ -92,7 +92,7 @@ def evaluate_cmd(
     include_rejected: bool = typer.Option(False, help="Also score rejected cameras."),
 ) -> None:
     """The paper's metrics: intrinsic % errors, ground distances, pose errors, coverage."""
-    from tasks.evaluate import evaluate, records_from_db, records_from_dir
+    from planetcal.tasks.evaluate.metrics import evaluate, records_from_db, records_from_dir
 
     if (db is None) == (records is None):
         typer.echo("give exactly one of --db CATALOG.duckdb or --records DIR", err=True)

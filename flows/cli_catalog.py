@@ -24,8 +24,8 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from catalog.cameras import CameraCatalog, CatalogFileError, read_cameras
-from catalog.db import (
+from planetcal.catalog.cameras import CameraCatalog, CatalogFileError, read_cameras
+from planetcal.catalog.db import (
     SCHEMA_VERSION,
     CatalogDBError,
     import_cameras,
@@ -35,7 +35,7 @@ from catalog.db import (
     query,
     schema_version,
 )
-from catalog.example import write_example_catalog
+from planetcal.catalog.example import write_example_catalog
 
 # Same values as flows.cli (not imported from there: flows.cli imports this module).
 EXIT_OK = 0

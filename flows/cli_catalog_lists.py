@@ -18,11 +18,21 @@ from rich.markdown import Markdown
 from rich.table import Table
 from rich.text import Text
 
-from catalog.cameras import CatalogFileError, CatalogValidationError, read_cameras, write_cameras
-from catalog.importers import IMPORTERS, ImportFileError, ImportReport, get_importer
-from flows.cli_catalog import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, PATH_HELP, catalog_app
-from tasks.plan import PlanConfig, plan_run, render_plan
-from tasks.sites import DEFAULT_MAX_GAP_M, DEFAULT_MAX_SPAN_M, cameras_per_site, group_sites
+from planetcal.catalog.cameras import (
+    CatalogFileError,
+    CatalogValidationError,
+    read_cameras,
+    write_cameras,
+)
+from planetcal.catalog.importers import IMPORTERS, ImportFileError, ImportReport, get_importer
+from planetcal.flows.cli_catalog import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, PATH_HELP, catalog_app
+from planetcal.tasks.pipeline.plan import PlanConfig, plan_run, render_plan
+from planetcal.tasks.pipeline.sites import (
+    DEFAULT_MAX_GAP_M,
+    DEFAULT_MAX_SPAN_M,
+    cameras_per_site,
+    group_sites,
+)
 
 
 def _stdout() -> Console:
@@ -151,7 +161,8 @@ def plan_command(
     workers: str = typer.Option("2,100,1000", help="Worker counts for the cost table."),
     usd_per_worker_hour: float = typer.Option(0.05, help="Price of one worker for an hour."),
     benchmarks: Path | None = typer.Option(
-        None, help="Folder of benchmark results (*.json); default benchmarks/results."
+        None,
+        help="Folder of benchmark results or a run folder (*.json); default: the figures shipped with planetcal.",
     ),
     figure: list[str] = typer.Option(
         [],

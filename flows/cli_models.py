@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from tasks.features.models import MODEL_SETS, models_dir, read_manifest, verify_models
+from planetcal.tasks.sfm.features.models import MODEL_SETS, models_dir, read_manifest, verify_models
 
 # Same values as flows.cli (not imported from there: flows.cli imports this module).
 EXIT_OK = 0
@@ -40,7 +40,7 @@ def build_command(
     if unknown:
         typer.echo(f"unknown model set(s) {unknown}; choose from {sorted(MODEL_SETS)}", err=True)
         raise typer.Exit(EXIT_USAGE)
-    from tasks.features.export import ExportError, build_models
+    from planetcal.tasks.model_build.export import ExportError, build_models
 
     target = out if out is not None else models_dir()
     started = time.perf_counter()

@@ -17,9 +17,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from tasks.providers.base import ProviderError
-from tasks.providers.registry import list_providers, open_provider
-from tasks.providers.selection import SelectionConfig, select_imagery_report
+from planetcal.tasks.imagery.providers.base import ProviderError
+from planetcal.tasks.imagery.providers.registry import list_providers, open_provider
+from planetcal.tasks.imagery.providers.selection import SelectionConfig, select_imagery_report
 
 EXIT_OK = 0
 EXIT_FAILURE = 1

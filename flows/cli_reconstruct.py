@@ -13,7 +13,7 @@ from typing import Any, cast
 
 import typer
 
-from tasks.features.base import FeatureName
+from planetcal.tasks.sfm.features.base import FeatureName
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -94,10 +94,10 @@ def reconstruct_command(
     as_json: bool = typer.Option(False, "--json", help="Print the statistics as JSON."),
 ) -> None:
     """Build a metric, geo-registered site model from street-level imagery."""
-    from tasks.providers.base import ProviderError
-    from tasks.providers.local import LocalProvider
-    from tasks.providers.synthetic import SyntheticProvider
-    from tasks.reconstruct import PRESETS, reconstruct_site
+    from planetcal.tasks.imagery.providers.base import ProviderError
+    from planetcal.tasks.imagery.providers.local import LocalProvider
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site
 
     if provider not in ("synthetic", "local"):
         typer.echo(f"error: --provider must be synthetic or local, got {provider!r}", err=True)

@@ -156,7 +156,7 @@ def run_flow(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the recalibrate flow with the given task runner options; returns its summary."""
-    from flows import recalibrate as rc
+    from planetcal.flows import recalibrate as rc
 
     runner = rc.make_task_runner(workers, threads, address, cluster)
     view = _ProgressView(_out()) if progress else None
@@ -244,7 +244,7 @@ def run_command(
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
     """Recalibrate the cameras that are due, on Dask, and ingest into the DuckDB catalog."""
-    from catalog.cameras import CatalogFileError
+    from planetcal.catalog.cameras import CatalogFileError
 
     if dask_address and cluster:
         raise _fail("give either --dask-address or --cluster, not both")
@@ -267,10 +267,10 @@ def run_command(
 
 
 def _dry_run(catalog: str, workers: int | None, providers: str | None) -> None:
-    from catalog.cameras import CatalogFileError, read_cameras
+    from planetcal.catalog.cameras import CatalogFileError, read_cameras
 
     try:
-        from tasks.plan import PlanConfig, plan_run, render_plan
+        from planetcal.tasks.pipeline.plan import PlanConfig, plan_run, render_plan
     except ImportError as e:
         raise _fail(f"the dry-run planner (tasks.plan) is not available: {e}") from e
     try:
@@ -320,7 +320,7 @@ def serve_command(
     except ValueError as e:
         raise _fail(f"--cron {cron!r} is not a valid cron expression: {e}") from e
     _set_cluster_env(workers, threads, dask_address, cluster)
-    from flows.recalibrate import recalibrate
+    from planetcal.flows.recalibrate import recalibrate
 
     params = _params(
         catalog, db.resolve(), out, all_cameras, max_age_days, retry_after_hours, retries,
@@ -341,14 +341,14 @@ def demo_command(
     """Synthetic catalog -> recalibrate on a local Dask cluster -> evaluation + SQL."""
     out = out.resolve()
     world = out / "world"
-    db = out / "catalog.duckdb"
+    db = out / "planetcal.catalog.duckdb"
     if not keep and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if not (world / "cameras.parquet").exists():
         try:
-            from tasks.simulate import generate_world, preset_config
+            from planetcal.tasks.simulate import generate_world, preset_config
         except ImportError as e:
             raise _fail(f"the synthetic world generator is not available: {e}") from e
         try:
@@ -364,7 +364,7 @@ def demo_command(
     )  # fmt: skip
     summary = run_flow(params, workers, 1, None, None, progress=True)
     _out().print(summary_table(summary))
-    from tasks.evaluate import evaluate, records_from_db
+    from planetcal.tasks.evaluate.metrics import evaluate, records_from_db
 
     report = evaluate(world / "ground_truth.json", records_from_db(db, summary["run_id"]))
     report.write_json(out / "evaluation.json")
@@ -372,7 +372,7 @@ def demo_command(
     (out / "evaluation.md").write_text(md)
     # Plain Markdown: the table has 16 columns, too wide to lay out in most terminals.
     typer.echo(md)
-    from catalog.db import query
+    from planetcal.catalog.db import query
 
     sql = DEMO_QUERY.format(run_id=summary["run_id"])
     table = query(db, sql)

@@ -11,7 +11,7 @@ from typing import Any
 
 import typer
 
-from tasks.log import get_logger
+from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
 
@@ -69,7 +69,7 @@ def synth_command(
     ),
 ) -> None:
     """Generate a synthetic world: imagery folder, camera catalog, frames and ground truth."""
-    from tasks.simulate import OutputExistsError, generate_world, preset_config
+    from planetcal.tasks.simulate import OutputExistsError, generate_world, preset_config
 
     overrides: dict[str, Any] = {
         "seed": seed,

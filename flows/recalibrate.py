@@ -46,11 +46,11 @@ from prefect.cache_policies import NO_CACHE
 from prefect.futures import as_completed
 from prefect_dask import DaskTaskRunner
 
-from catalog.cameras import CameraCatalog, CameraRow, read_cameras
-from tasks import __version__
-from tasks.config import config_dict, config_hash
-from tasks.log import get_logger
-from tasks.site_job import (
+from planetcal.catalog.cameras import CameraCatalog, CameraRow, read_cameras
+from planetcal.tasks import __version__
+from planetcal.tasks.config import config_dict, config_hash
+from planetcal.tasks.log import get_logger
+from planetcal.tasks.pipeline.site_job import (
     CameraOutcome,
     CameraTask,
     SiteJobConfig,
@@ -63,8 +63,8 @@ from tasks.site_job import (
     run_site_job,
     site_marker_key,
 )
-from tasks.sites import DEFAULT_MAX_GAP_M, group_sites
-from tasks.store import ArtifactStore, StoreError, sha256_file
+from planetcal.tasks.pipeline.sites import DEFAULT_MAX_GAP_M, group_sites
+from planetcal.tasks.pipeline.store import ArtifactStore, StoreError, sha256_file
 
 log = get_logger(__name__)
 
@@ -117,7 +117,7 @@ FROM last l LEFT JOIN acc a USING (camera_id) LEFT JOIN fails f USING (camera_id
 
 def load_history(db: str | Path) -> dict[str, CameraHistory]:
     """Per camera, its last outcome and last accepted calibration (empty for a new db)."""
-    from catalog.db import query
+    from planetcal.catalog.db import query
 
     if not Path(db).exists():
         return {}
@@ -288,7 +288,7 @@ def make_task_runner(
     if address:
         return DaskTaskRunner(address=address)
     if cluster:
-        from infra.clusters import load_spec
+        from planetcal.infra.clusters import load_spec
 
         return load_spec(cluster).task_runner()
     n = workers if workers else max(1, (os.cpu_count() or 2) // max(threads, 1))
@@ -377,8 +377,8 @@ def _job_config(
     cal = None
     if reconstruction_preset:
         try:
-            from tasks.calibrate import CalibrateConfig
-            from tasks.reconstruct import PRESETS
+            from planetcal.tasks.pipeline.calibrate import CalibrateConfig
+            from planetcal.tasks.sfm.reconstruct import PRESETS
         except ImportError as e:
             raise ValueError(f"reconstruction presets are not available: {e}") from e
         if reconstruction_preset not in PRESETS:
@@ -439,7 +439,7 @@ def _site_failed(
     store: ArtifactStore, run_id: str, site: SiteTask, reason: str, cfg: SiteJobConfig
 ) -> SiteJobResult:
     """Record every camera of a site that could not run as ``failed`` (from the flow)."""
-    from catalog.db import write_part
+    from planetcal.catalog.db import write_part
 
     run_dir = local_run_dir(store, run_id)
     recs = [
@@ -538,7 +538,7 @@ def recalibrate(
         due_reasons = plan["due"]
         say(logging.INFO, "resuming run %s (%d sites)", rid, len(sites))
     else:
-        from catalog.db import import_cameras
+        from planetcal.catalog.db import import_cameras
 
         rid = rid or new_run_id()
         started_at = datetime.now(UTC).isoformat()
@@ -641,7 +641,7 @@ def recalibrate(
             finished_at=datetime.now(UTC).isoformat(),
         )
         art.write_json(f"{run_key(rid)}/run.json", run_row)
-        from catalog.db import ingest_run
+        from planetcal.catalog.db import ingest_run
 
         ingest = ingest_run(db, _ingest_dir(art, rid), run_row)
         seconds = time.perf_counter() - t_start

@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.camera import CameraIntrinsics
-from tasks.evaluate import ground_homography, ground_points, pose_from_record
-from tasks.geo import EnuFrame
-from tasks.record import CalibrationRecord
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import EnuFrame
+from planetcal.tasks.ground.homography import ground_homography, ground_points
+from planetcal.tasks.record import CalibrationRecord, pose_from_record
 
 world = Path(os.environ.get("PLANETCAL_WORLD", "build/demo/world"))
 truth = json.loads((world / "ground_truth.json").read_text())

@@ -11,6 +11,10 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
 Status = Literal["accepted", "rejected", "failed"]
 
 
@@ -83,3 +87,21 @@ class CalibrationRecord:
 
 
 RECORD_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(CalibrationRecord))
+
+
+def pose_from_record(rec: CalibrationRecord) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(R_cam_from_ecef (3, 3), t (3,)) of a record; ValueError if it has no pose."""
+    q = [rec.qw, rec.qx, rec.qy, rec.qz]
+    t = [rec.tx, rec.ty, rec.tz]
+    if any(v is None for v in q + t):
+        raise ValueError(f"record of camera {rec.camera_id!r} has no pose")
+    w, x, y, z = (float(v or 0) for v in q)
+    R = Rotation.from_quat([x, y, z, w]).as_matrix()
+    return R, np.array([float(v or 0) for v in t])
+
+
+def quat_wxyz_from_matrix(R: NDArray[np.float64]) -> list[float]:
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    if w < 0:  # one hemisphere, so equal rotations have equal quaternions
+        w, x, y, z = -w, -x, -y, -z
+    return [float(w), float(x), float(y), float(z)]

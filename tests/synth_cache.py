@@ -32,7 +32,7 @@ def synth_world(preset: str = "tiny", seed: int = 0, photos: int = 0) -> Path:
     """The folder of a generated world for ``preset`` and ``seed`` (generated on first use),
     with ``photos`` perspective street photos per site when > 0 (a name of its own, so
     that the clean-up of one variant's old worlds leaves the others alone)."""
-    from tasks.simulate import generate_world, preset_config
+    from planetcal.tasks.simulate import generate_world, preset_config
 
     name = f"{preset}photos{photos}" if photos else preset
     key = f"{name}-{seed}-{source_hash()}"

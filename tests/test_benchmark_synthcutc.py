@@ -48,7 +48,7 @@ def test_config_overrides_keep_tuple_values_whole() -> None:
     import argparse
 
     from benchmarks.common import config_overrides
-    from tasks.localize import LocalizationConfig
+    from planetcal.tasks.localization.localize import LocalizationConfig
 
     ap = argparse.ArgumentParser()
     got = config_overrides(
@@ -69,7 +69,7 @@ def test_reconstruction_overrides_reach_the_site_config() -> None:
 
     from benchmarks.common import config_overrides
     from benchmarks.synthcutc import recon_config
-    from tasks.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
 
     ap = argparse.ArgumentParser()
     got = config_overrides(

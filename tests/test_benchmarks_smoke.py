@@ -34,7 +34,7 @@ def test_write_json_is_strict_and_atomic(tmp_path: Path) -> None:
 
 
 def test_a_cached_world_is_regenerated_when_its_config_changed(tmp_path: Path) -> None:
-    from tasks.simulate import preset_config
+    from planetcal.tasks.simulate import preset_config
 
     small = {"n_panoramas": 2, "pano_width": 128, "n_cameras": (1, 1),
              "camera_sizes": ((320, 180),), "texel_m": 0.08}  # fmt: skip

@@ -13,9 +13,12 @@ from typing import Any
 import pytest
 from flows_fixtures import textured_jpeg
 
-import tasks.calibrate as cal
-import tasks.site_job as sj
-from tasks.calibrate import (
+import planetcal.tasks.pipeline.calibrate as cal
+import planetcal.tasks.pipeline.site_job as sj
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.localization.gates import GateConfig
+from planetcal.tasks.localization.localize import LocalizationConfig
+from planetcal.tasks.pipeline.calibrate import (
     CalibrateConfig,
     cache_calibration,
     cached_calibration,
@@ -25,12 +28,9 @@ from tasks.calibrate import (
     reuse_calibration,
     site_content_hash,
 )
-from tasks.gates import GateConfig
-from tasks.localize import LocalizationConfig
-from tasks.providers.base import ImageryRecord
-from tasks.record import CalibrationRecord
-from tasks.site_job import CameraTask, SiteJobConfig, SiteTask, run_site_job
-from tasks.store import COMPLETE_MARKER, ArtifactStore, dir_content_hash
+from planetcal.tasks.pipeline.site_job import CameraTask, SiteJobConfig, SiteTask, run_site_job
+from planetcal.tasks.pipeline.store import COMPLETE_MARKER, ArtifactStore, dir_content_hash
+from planetcal.tasks.record import CalibrationRecord
 
 SHA_A = "a" * 64
 SHA_B = "b" * 64
@@ -312,7 +312,7 @@ class _Provider:
 def test_calibrate_camera_reuses_its_record(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import tasks.providers.selection as selection
+    import planetcal.tasks.imagery.providers.selection as selection
 
     calls: list[tuple[str, tuple[int, int] | None]] = []
     sites: list[Path] = []

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tasks.camera import CameraIntrinsics
+from planetcal.tasks.camera import CameraIntrinsics
 
 CAMERAS = [
     CameraIntrinsics(1280, 720, 900.0, 905.0, 650.0, 355.0, -0.3, 0.1, 0.001, -0.001),

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from catalog.cameras import (
+from planetcal.catalog.cameras import (
     CAMERA_ID_PATTERN,
     CAMERA_SCHEMA,
     COLUMN_DOCS,
@@ -29,7 +29,7 @@ from catalog.cameras import (
     validate_rows,
     write_cameras,
 )
-from catalog.example import (
+from planetcal.catalog.example import (
     example_cameras,
     example_rows_with_errors,
     write_example_catalog,

@@ -16,11 +16,11 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from catalog.cameras import CAMERA_SCHEMA
-from catalog.db import ingest_run, write_part
-from flows.cli import app
-from flows.cli_catalog import catalog_app
-from tasks.record import CalibrationRecord
+from planetcal.catalog.cameras import CAMERA_SCHEMA
+from planetcal.catalog.db import ingest_run, write_part
+from planetcal.flows.cli import app
+from planetcal.flows.cli_catalog import catalog_app
+from planetcal.tasks.record import CalibrationRecord
 
 LOOSE_SCHEMA = pa.schema([f.with_nullable(True) for f in CAMERA_SCHEMA])
 WIDE = {"COLUMNS": "220"}  # rich folds long cells at 80 columns otherwise

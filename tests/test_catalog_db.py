@@ -16,8 +16,8 @@ import duckdb
 import pyarrow.parquet as pq
 import pytest
 
-from catalog.cameras import CameraRow
-from catalog.db import (
+from planetcal.catalog.cameras import CameraRow
+from planetcal.catalog.db import (
     MIGRATIONS,
     PART_SCHEMAS,
     SCHEMA_VERSION,
@@ -36,9 +36,9 @@ from catalog.db import (
     schema_version,
     write_part,
 )
-from catalog.example import example_cameras
-from tasks.providers.base import ImageryRecord
-from tasks.record import RECORD_FIELDS, CalibrationRecord
+from planetcal.catalog.example import example_cameras
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
 REPO = Path(__file__).resolve().parents[1]
 TABLES = ("schema_version", "cameras", "runs", "calibrations", "metrics", "imagery")
@@ -378,7 +378,7 @@ KILL_SCRIPT = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
-    from catalog.db import ingest_run
+    from planetcal.catalog.db import ingest_run
 
     db, run_dir, marker = sys.argv[1:4]
 

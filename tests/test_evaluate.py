@@ -8,19 +8,19 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from tasks.calibrate import build_record, write_record
-from tasks.camera import CameraIntrinsics
-from tasks.evaluate import (
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.evaluate.metrics import (
     evaluate,
-    ground_points,
     markdown_table,
-    quat_wxyz_from_matrix,
     records_from_dir,
     rotation_error_deg,
 )
-from tasks.export import opencv_dict, write_opencv_yaml
-from tasks.geo import EnuFrame, world_from_cam_rotation
-from tasks.localize import LocalizationResult
+from planetcal.tasks.export.opencv import opencv_dict, write_opencv_yaml
+from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
+from planetcal.tasks.ground.homography import ground_points
+from planetcal.tasks.localization.localize import LocalizationResult
+from planetcal.tasks.pipeline.calibrate import build_record, write_record
+from planetcal.tasks.record import quat_wxyz_from_matrix
 
 FRAME = EnuFrame(40.4433, -79.9436, 260.0)
 
@@ -154,7 +154,7 @@ def test_record_geometry_homography_and_roundtrip(tmp_path):
         and back[0].ground_homography == rec.ground_homography
     )
     # Rotation error against itself via the stored quaternion.
-    from tasks.evaluate import pose_from_record
+    from planetcal.tasks.record import pose_from_record
 
     R_e, _ = pose_from_record(back[0])
     assert rotation_error_deg(R_e, FRAME.cam_from_ecef(R, t)[0]) < 1e-6
@@ -190,8 +190,8 @@ def test_markdown_table_has_a_row_per_run():
 
 
 def test_failed_record_has_no_calibration():
-    from tasks.calibrate import failed_record
-    from tasks.export import intrinsics_from_record
+    from planetcal.tasks.export.opencv import intrinsics_from_record
+    from planetcal.tasks.pipeline.calibrate import failed_record
 
     rec = failed_record("c", "r", "cannot read frame x.jpg")
     assert rec.status == "failed" and rec.fx is None and rec.qw is None

@@ -24,8 +24,8 @@ from flows_fixtures import (
     textured_jpeg,
 )
 
-from catalog.cameras import write_cameras
-from catalog.db import query
+from planetcal.catalog.cameras import write_cameras
+from planetcal.catalog.db import query
 
 # The fixtures this module uses (flows_fixtures is shared; the harness lives here only).
 booting_cluster = flows_fixtures.booting_cluster
@@ -39,7 +39,7 @@ def _scalar(db: Path, sql: str) -> Any:
 
 
 def _run(address: str, **params: Any) -> dict[str, Any]:
-    from flows.recalibrate import make_task_runner, recalibrate
+    from planetcal.flows.recalibrate import make_task_runner, recalibrate
 
     flow = recalibrate.with_options(task_runner=make_task_runner(address=address))
     return flow(**{"site_retries": 0, **params})  # type: ignore[no-any-return]
@@ -90,7 +90,7 @@ def test_failure_isolation_and_idempotence(
     ]  # fmt: skip
     assert imagery.is_dir()
     catalog = Path(write_cameras(rows, tmp_path / "cams.parquet"))
-    db = tmp_path / "catalog.duckdb"
+    db = tmp_path / "planetcal.catalog.duckdb"
 
     s1 = _run(session_cluster.address, catalog=str(catalog), db=str(db))
     assert s1["cameras_due"] == 5 and s1["sites"] == 4
@@ -139,7 +139,7 @@ def test_resume_after_killing_flow_process(
     n = 6
     frame_server.delay_s = 1.5
     catalog = _slow_catalog(tmp_path, frame_server, n)
-    db = tmp_path / "catalog.duckdb"
+    db = tmp_path / "planetcal.catalog.duckdb"
     store = tmp_path / "store"
     code = (
         "from flows.recalibrate import make_task_runner, recalibrate\n"
@@ -218,9 +218,9 @@ def test_end_to_end_tiny_world_via_cli(
     from synth_cache import synth_world
     from typer.testing import CliRunner
 
-    from catalog.cameras import read_cameras
-    from flows.cli import app
-    from tasks.evaluate import evaluate, records_from_db
+    from planetcal.catalog.cameras import read_cameras
+    from planetcal.flows.cli import app
+    from planetcal.tasks.evaluate.metrics import evaluate, records_from_db
 
     world = synth_world("tiny", 0)
     cat = read_cameras(world / "cameras.parquet")
@@ -237,7 +237,7 @@ def test_end_to_end_tiny_world_via_cli(
     rows.append({**far, "lat": far["lat"] + 0.05, "camera_id": "no_imagery",
                  "image_uri": rows[0]["image_uri"], "imagery_uri": str(tmp_path / "gone")})  # fmt: skip
     catalog = write_cameras(rows, tmp_path / "cams.parquet")
-    db = tmp_path / "catalog.duckdb"
+    db = tmp_path / "planetcal.catalog.duckdb"
     store = tmp_path / "store"
     args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(store),
             "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
@@ -281,7 +281,7 @@ def test_worker_killed_mid_run_loses_no_camera(
     n = 8
     frame_server.delay_s = 1.5
     catalog = _slow_catalog(tmp_path, frame_server, n)
-    db = tmp_path / "catalog.duckdb"
+    db = tmp_path / "planetcal.catalog.duckdb"
     cluster = session_cluster
     victim = cluster.workers[0]
     killed = threading.Event()
@@ -325,10 +325,10 @@ def test_mixed_real_and_synthetic_catalog(
     from synth_cache import synth_world
     from typer.testing import CliRunner
 
-    from catalog.cameras import read_cameras
-    from catalog.importers import import_list
-    from flows.cli import app
-    from tasks.evaluate import records_from_db
+    from planetcal.catalog.cameras import read_cameras
+    from planetcal.catalog.importers import import_list
+    from planetcal.flows.cli import app
+    from planetcal.tasks.evaluate.metrics import records_from_db
 
     # Fence every frame fetch to loopback, so no process of this test reaches the internet.
     monkeypatch.setenv("PLANETCAL_ALLOWED_HOSTS", "127.0.0.1,localhost")
@@ -345,7 +345,7 @@ def test_mixed_real_and_synthetic_catalog(
     assert len(real) == 20
     real_ids = {r["camera_id"] for r in real}
     catalog = write_cameras(rows + real, tmp_path / "mixed.parquet")
-    db = tmp_path / "catalog.duckdb"
+    db = tmp_path / "planetcal.catalog.duckdb"
     args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(tmp_path / "store"),
             "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
     res = CliRunner().invoke(app, args)

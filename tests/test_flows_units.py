@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from catalog.cameras import read_cameras, write_cameras
-from flows.recalibrate import (
+from planetcal.catalog.cameras import read_cameras, write_cameras
+from planetcal.flows.recalibrate import (
     CameraHistory,
     DuePolicy,
     default_store,
@@ -21,8 +21,8 @@ from flows.recalibrate import (
     plan_sites,
     select_due,
 )
-from infra.clusters import ClusterSpec, ClusterSpecError, load_spec
-from tasks.site_job import (
+from planetcal.infra.clusters import ClusterSpec, ClusterSpecError, load_spec
+from planetcal.tasks.pipeline.site_job import (
     CameraTask,
     SiteJobConfig,
     SiteTask,
@@ -30,7 +30,7 @@ from tasks.site_job import (
     site_marker_key,
     site_model_key,
 )
-from tasks.store import COMPLETE_MARKER, ArtifactStore, StoreError
+from planetcal.tasks.pipeline.store import COMPLETE_MARKER, ArtifactStore, StoreError
 
 NOW = datetime(2026, 12, 13, 12, 0, tzinfo=UTC)
 
@@ -220,7 +220,7 @@ def test_cluster_specs_load_without_their_packages(monkeypatch: pytest.MonkeyPat
             with pytest.raises(ClusterSpecError, match=f"pip install {spec.package}"):
                 spec.task_runner()
     slurm = load_spec("slurm")
-    from infra.clusters import _expand
+    from planetcal.infra.clusters import _expand
 
     assert _expand(slurm.cluster)["queue"] == "gpu-short"
     with pytest.raises(ClusterSpecError, match="unknown kind"):
@@ -246,7 +246,7 @@ def test_prefect_yaml_names_the_flow_and_a_work_pool() -> None:
 
 
 def test_cli_help_and_bad_input(tmp_path: Path) -> None:
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     runner = CliRunner()
     for cmd in ("run", "serve", "demo"):
@@ -262,7 +262,7 @@ def test_cli_help_and_bad_input(tmp_path: Path) -> None:
 
 
 def test_cli_dry_run_plans_without_running(tmp_path: Path) -> None:
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     rows = [{"camera_id": f"c{i}", "lat": 40.0 + i * 0.01, "lon": -80.0, "image_uri": "x.jpg"}
             for i in range(3)]  # fmt: skip
@@ -279,7 +279,7 @@ def test_native_calls_are_bounded_by_our_own_timeout(tmp_path: Path) -> None:
     for sync tasks on Dask); a child that raises reports its error instead of crashing."""
     import time
 
-    from tasks.site_job import _run_child
+    from planetcal.tasks.pipeline.site_job import _run_child
 
     work = tmp_path / "run" / "work" / "site-a"
     (tmp_path / "run" / "logs").mkdir(parents=True)
@@ -296,8 +296,8 @@ def test_native_calls_are_bounded_by_our_own_timeout(tmp_path: Path) -> None:
 def test_site_job_and_ingest_through_a_remote_store(tmp_path: Path) -> None:
     """With an fsspec URL as the store (memory:// stands in for s3://), a site's parts are
     uploaded and the ingest step reads them back into the database."""
-    from catalog.db import ingest_run, query
-    from flows.recalibrate import _ingest_dir
+    from planetcal.catalog.db import ingest_run, query
+    from planetcal.flows.recalibrate import _ingest_dir
 
     store = ArtifactStore(f"memory://pc-{tmp_path.name}", cache_dir=tmp_path / "cache")
     cams = tuple(
@@ -325,7 +325,7 @@ def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
 
     import psutil
 
-    from tasks.site_job import ChildCrashed, _run_child
+    from planetcal.tasks.pipeline.site_job import ChildCrashed, _run_child
 
     work = tmp_path / "work" / "site-b"
     me = psutil.Process()
@@ -333,7 +333,11 @@ def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
     def kill_child() -> None:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            kids = [p for p in me.children() if "tasks.site_job" in " ".join(p.cmdline())]
+            kids = [
+                p
+                for p in me.children()
+                if "planetcal.tasks.pipeline.site_job" in " ".join(p.cmdline())
+            ]
             if kids:
                 time.sleep(0.3)
                 kids[0].send_signal(signal.SIGKILL)

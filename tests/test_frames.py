@@ -14,7 +14,7 @@ import pytest
 from pytest_httpserver import HTTPServer
 from werkzeug import Request, Response
 
-from tasks.frames import (
+from planetcal.tasks.imagery.frames import (
     FrameConfig,
     FrameError,
     fetch_frame,

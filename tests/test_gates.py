@@ -7,10 +7,15 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from tasks.camera import CameraIntrinsics
-from tasks.gates import GateConfig, apply_gates, camera_height_above_plane, distance_from_prior_m
-from tasks.geo import EnuFrame, world_from_cam_rotation
-from tasks.localize import LocalizationResult
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
+from planetcal.tasks.localization.gates import (
+    GateConfig,
+    apply_gates,
+    camera_height_above_plane,
+    distance_from_prior_m,
+)
+from planetcal.tasks.localization.localize import LocalizationResult
 
 ORIGIN = EnuFrame(48.85, 2.35, 40.0)
 

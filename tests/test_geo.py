@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tasks import geo
+from planetcal.tasks import geo
 
 
 @settings(max_examples=60, deadline=None)

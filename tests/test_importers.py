@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from catalog.cameras import read_cameras, write_cameras
-from catalog.importers import (
+from planetcal.catalog.cameras import read_cameras, write_cameras
+from planetcal.catalog.importers import (
     IMPORTERS,
     Importer,
     ImportFileError,
@@ -19,7 +19,7 @@ from catalog.importers import (
     import_list,
     list_importers,
 )
-from catalog.importers.opentrafficcammap import camera_id_for
+from planetcal.catalog.importers.opentrafficcammap import camera_id_for
 
 
 @pytest.fixture(scope="module")
@@ -234,7 +234,7 @@ def test_file_errors_and_registry(tmp_path: Path) -> None:
 def test_cli_import_list_sites_and_plan(shared_data: Path, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     runner = CliRunner()
     usa = shared_data / "opentrafficcammap" / "USA.json"
@@ -277,7 +277,7 @@ def test_cli_import_list_sites_and_plan(shared_data: Path, tmp_path: Path) -> No
 def test_cli_import_list_clean_list_exits_0(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     src = _write(tmp_path, {"Ohio": {"Franklin": [_cam()]}})
     res = CliRunner().invoke(

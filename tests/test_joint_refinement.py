@@ -8,10 +8,14 @@ import numpy as np
 import pycolmap
 import pytest
 
-from tasks.camera import CameraIntrinsics
-from tasks.geo import world_from_cam_rotation
-from tasks.joint_refinement import project_views, refine_with_site_points, view_observations
-from tasks.localize import (
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import world_from_cam_rotation
+from planetcal.tasks.localization.joint_refinement import (
+    project_views,
+    refine_with_site_points,
+    view_observations,
+)
+from planetcal.tasks.localization.localize import (
     Correspondences,
     LocalizationConfig,
     params_from_camera,
@@ -144,8 +148,8 @@ def test_a_refinement_that_folds_the_lens_over_is_not_kept(monkeypatch):
     no such cascade, so a folding result gives way to the camera before it."""
     import dataclasses
 
-    import tasks.joint_refinement as jr
-    from tasks.localize import _jointly_refined
+    import planetcal.tasks.localization.joint_refinement as jr
+    from planetcal.tasks.localization.localize import _jointly_refined
 
     rec, truth, stored, ids = _site(0)
     corr, _ = _frame_correspondences(truth, stored, ids, 0)

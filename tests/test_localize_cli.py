@@ -8,12 +8,12 @@ import numpy as np
 import typer
 from typer.testing import CliRunner
 
-from flows.cli_calibrate import register
-from tasks.calibrate import build_record, write_record
-from tasks.camera import CameraIntrinsics
-from tasks.evaluate import quat_wxyz_from_matrix
-from tasks.geo import EnuFrame, world_from_cam_rotation
-from tasks.localize import LocalizationResult
+from planetcal.flows.cli_calibrate import register
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
+from planetcal.tasks.localization.localize import LocalizationResult
+from planetcal.tasks.pipeline.calibrate import build_record, write_record
+from planetcal.tasks.record import quat_wxyz_from_matrix
 
 
 def _app() -> typer.Typer:
@@ -79,8 +79,8 @@ def test_evaluate_records_folder(tmp_path):
 
 
 def test_evaluate_from_the_duckdb_catalog(tmp_path):
-    from catalog.db import ingest_run, write_part
-    from tasks.evaluate import records_from_db
+    from planetcal.catalog.db import ingest_run, write_part
+    from planetcal.tasks.evaluate.metrics import records_from_db
 
     frame = EnuFrame(52.52, 13.40, 34.0)
     cam = CameraIntrinsics(960, 540, 500.0, 500.0, 480.0, 270.0)

@@ -7,16 +7,16 @@ import json
 import pyarrow.parquet as pq
 import pytest
 
-from tasks.calibrate import CalibrateConfig, calibrate_camera
-from tasks.evaluate import evaluate
+from planetcal.tasks.evaluate.metrics import evaluate
+from planetcal.tasks.pipeline.calibrate import CalibrateConfig, calibrate_camera
 
 
 @pytest.mark.slow
 def test_tiny_world_end_to_end(tmp_path):
     from synth_cache import synth_world
 
-    from tasks.providers.synthetic import SyntheticProvider
-    from tasks.reconstruct import PRESETS
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.reconstruct import PRESETS
 
     world = synth_world("tiny", 0)
     gt = json.loads((world / "ground_truth.json").read_text())

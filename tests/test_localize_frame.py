@@ -17,13 +17,13 @@ import numpy as np
 import pycolmap
 import pytest
 
-from tasks.camera import CameraIntrinsics
-from tasks.features import get_extractor
-from tasks.features.base import FeatureConfig, Features
-from tasks.gates import GateConfig, apply_gates
-from tasks.geo import EnuFrame, world_from_cam_rotation
-from tasks.localize import LocalizationConfig, localize_frame
-from tasks.retrieval import RetrievalConfig, RetrievalIndex
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
+from planetcal.tasks.localization.gates import GateConfig, apply_gates
+from planetcal.tasks.localization.localize import LocalizationConfig, localize_frame
+from planetcal.tasks.sfm.features import get_extractor
+from planetcal.tasks.sfm.features.base import FeatureConfig, Features
+from planetcal.tasks.sfm.retrieval import RetrievalConfig, RetrievalIndex
 
 FCFG = FeatureConfig(name="sift", max_keypoints=4000, resize_max=1600)
 ORIGIN = EnuFrame(40.4433, -79.9436, 260.0)
@@ -298,7 +298,7 @@ def test_gates_reject_frame_of_another_site(site):
 
 
 def test_calibrate_in_site_writes_an_accepted_record(site, frame_image, tmp_path):
-    from tasks.calibrate import calibrate_in_site, write_record
+    from planetcal.tasks.pipeline.calibrate import calibrate_in_site, write_record
 
     path = tmp_path / "cam.jpg"
     cv2.imwrite(str(path), frame_image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
@@ -323,7 +323,7 @@ def _no_calibration(rec):
 
 
 def test_bad_input_fails_with_a_reason(site, frame_image, tmp_path):
-    from tasks.calibrate import calibrate_in_site
+    from planetcal.tasks.pipeline.calibrate import calibrate_in_site
 
     junk = tmp_path / "junk.jpg"
     junk.write_bytes(b"not a jpeg at all")
@@ -352,7 +352,7 @@ class _RejectedSite(PlanarSite):
 
 
 def test_no_site_model_or_too_few_points(frame_image, tmp_path):
-    from tasks.calibrate import calibrate_in_site
+    from planetcal.tasks.pipeline.calibrate import calibrate_in_site
 
     good = tmp_path / "cam.png"
     cv2.imwrite(str(good), frame_image[..., ::-1])
@@ -379,7 +379,7 @@ def test_focal_jackknife_over_views_sees_one_view_with_wrong_points(site, frame_
     """The leave-one-view-out focal sigma: small for a consistent site, large when one
     view's 3D points are off (which the covariance, taking the points as exact, misses);
     the reported focal sigma is the larger of the two."""
-    from tasks.localize import (
+    from planetcal.tasks.localization.localize import (
         Correspondences,
         params_from_camera,
         project_params,
@@ -429,8 +429,8 @@ def test_fallbacks_match_each_frame_part_to_each_view_once(site, frame_image, mo
     every view, then every view with the tilts. The untilted part meets each view once."""
     import dataclasses
 
-    from tasks.features import get_matcher
-    from tasks.localize import frame_feature_config
+    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.sfm.features import get_matcher
 
     cfg = dataclasses.replace(LocalizationConfig(), retry_below_inliers=10**9)
     matcher = get_matcher(frame_feature_config(site.feature_config, cfg))
@@ -507,7 +507,7 @@ def test_fallback_tilts_are_for_sift_unless_asked():
     matching); SIFT keeps them, and a config can ask for them with learned features too."""
     import dataclasses
 
-    from tasks.localize import fallback_tilts_for
+    from planetcal.tasks.localization.localize import fallback_tilts_for
 
     cfg = LocalizationConfig()
     assert fallback_tilts_for(cfg, "sift") == (1.0, 2.0, 3.0)
@@ -524,7 +524,7 @@ def test_seeds_are_compared_after_the_guided_rounds(site, frame_image, monkeypat
     ends the guided rounds with more inliers; seeds with one inlier set are guided once."""
     import dataclasses
 
-    import tasks.localize as loc
+    import planetcal.tasks.localization.localize as loc
 
     real_seeds, real_round = loc._seed_solutions, loc._guided_round
     calls: list[float] = []
@@ -571,7 +571,7 @@ def test_prescreen_ranks_views_by_mutual_neighbours_of_their_points():
     first; a view with none is left out."""
     from types import SimpleNamespace
 
-    import tasks.localize as loc
+    import planetcal.tasks.localization.localize as loc
 
     rng = np.random.default_rng(3)
     desc = rng.normal(size=(300, 64)).astype(np.float32)
@@ -597,9 +597,9 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
     ``fallback_prescreen_views`` more, not every view; other features match every view."""
     import dataclasses
 
-    import tasks.localize as loc
-    from tasks.features import get_matcher
-    from tasks.localize import frame_feature_config
+    import planetcal.tasks.localization.localize as loc
+    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.sfm.features import get_matcher
 
     default = LocalizationConfig()
     assert not loc.prescreens(FCFG, default)
@@ -634,8 +634,8 @@ def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
     """Every feature's frame is extracted at its own size up to 1920 px, with 4,096
     keypoints (or its own budget, ``frame_max_keypoints_by_feature``); features left out
     of ``frame_resize_features`` at the views' size."""
-    from tasks.features.learned import network_size
-    from tasks.localize import frame_feature_config
+    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.sfm.features.learned import network_size
 
     cfg = LocalizationConfig()
     for name, budget in (("sift", 4096), ("xfeat", 4096), ("aliked", 4096)):
@@ -665,7 +665,7 @@ def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
 def test_frame_matcher_thresholds_come_from_the_config_per_feature() -> None:
     """``frame_matcher_confidence`` sets the frame's LightGlue / LighterGlue adaptive
     thresholds for the features it names; the others keep the site's (the model's own)."""
-    from tasks.localize import frame_feature_config
+    from planetcal.tasks.localization.localize import frame_feature_config
 
     cfg = LocalizationConfig()  # ALIKED's (0.9, 0.95) by default
     aliked = frame_feature_config(FeatureConfig(name="aliked"), cfg)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.camera import CameraIntrinsics
-from tasks.geo import world_from_cam_rotation
-from tasks.localize import (
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import world_from_cam_rotation
+from planetcal.tasks.localization.localize import (
     PARAM_NAMES,
     LocalizationConfig,
     LocalizationError,
@@ -212,7 +212,7 @@ def test_huber_on_the_data_and_squares_on_the_priors():
 def test_restarts_keep_the_seed_whose_camera_has_the_most_inliers(monkeypatch):
     import dataclasses
 
-    import tasks.localize as loc
+    import planetcal.tasks.localization.localize as loc
 
     uv, p, *_ = synthetic_scene(3, n=300, outlier_frac=0.5)
     cfg = LocalizationConfig()

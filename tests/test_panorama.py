@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.camera import CameraIntrinsics
-from tasks.geo import ray_from_equirect, world_from_pano_rotation
-from tasks.panorama import (
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import ray_from_equirect, world_from_pano_rotation
+from planetcal.tasks.imagery.panorama import (
     CUBE_FACES,
     PRESETS,
     PanoramaCutConfig,

@@ -10,7 +10,7 @@ import types
 import numpy as np
 import pytest
 
-from tasks.profiling import (
+from planetcal.tasks.pipeline.profiling import (
     Profiler,
     current_profiler,
     current_rss_bytes,

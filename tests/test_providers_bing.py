@@ -23,9 +23,15 @@ from test_providers_support import (
 )
 from werkzeug import Request, Response
 
-from tasks.providers.base import ProviderAuthError, ProviderUnavailable
-from tasks.providers.bing import FACE_IDS, RETIREMENT, BingStreetsideProvider, bubble_key, quadkey
-from tasks.providers.images import InvalidImageError
+from planetcal.tasks.imagery.providers.base import ProviderAuthError, ProviderUnavailable
+from planetcal.tasks.imagery.providers.bing import (
+    FACE_IDS,
+    RETIREMENT,
+    BingStreetsideProvider,
+    bubble_key,
+    quadkey,
+)
+from planetcal.tasks.imagery.providers.images import InvalidImageError
 
 KEY = "BingKey-TEST-AbCdEf0123456789xyz"
 LAT, LON = 47.668687, -122.384795

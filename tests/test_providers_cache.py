@@ -8,8 +8,8 @@ from typing import ClassVar
 import pytest
 from test_providers_support import jpeg_bytes, offset
 
-from tasks.providers.base import ImageryProvider, ImageryRecord, ProviderError
-from tasks.providers.cache import CachedProvider, ImageryCache, fetch_with_cache
+from planetcal.tasks.imagery.providers.base import ImageryProvider, ImageryRecord, ProviderError
+from planetcal.tasks.imagery.providers.cache import CachedProvider, ImageryCache, fetch_with_cache
 
 LAT, LON = 51.5, -0.12
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from flows.cli import app
+from planetcal.flows.cli import app
 
 
 def test_list_table_shows_credentials_and_opt_in(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -21,9 +21,13 @@ from test_providers_support import (
 )
 from werkzeug import Request, Response
 
-from tasks.providers.base import ProviderAuthError, ProviderError, ProviderUnavailable
-from tasks.providers.gsv import OPT_IN_ENV, GoogleStreetViewProvider
-from tasks.providers.images import InvalidImageError
+from planetcal.tasks.imagery.providers.base import (
+    ProviderAuthError,
+    ProviderError,
+    ProviderUnavailable,
+)
+from planetcal.tasks.imagery.providers.gsv import OPT_IN_ENV, GoogleStreetViewProvider
+from planetcal.tasks.imagery.providers.images import InvalidImageError
 
 KEY = "AIzaSyTEST-google-key-0123456789"
 LAT, LON = 37.7793, -122.4193

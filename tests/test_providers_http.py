@@ -18,8 +18,12 @@ from test_providers_support import (
 )
 from werkzeug import Response
 
-from tasks.providers.base import ProviderAuthError, ProviderError, ProviderUnavailable
-from tasks.providers.http import (
+from planetcal.tasks.imagery.providers.base import (
+    ProviderAuthError,
+    ProviderError,
+    ProviderUnavailable,
+)
+from planetcal.tasks.imagery.providers.http import (
     HttpClient,
     HttpConfig,
     RateLimiter,
@@ -28,7 +32,7 @@ from tasks.providers.http import (
     redact,
     register_secret,
 )
-from tasks.providers.images import ImageLimits, InvalidImageError
+from planetcal.tasks.imagery.providers.images import ImageLimits, InvalidImageError
 
 
 def test_parse_retry_after_seconds_and_date() -> None:

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tasks.geo import haversine_m
-from tasks.providers.base import ImageryProvider, ProviderError
-from tasks.providers.images import InvalidImageError
-from tasks.providers.local import CSV_COLUMNS, LocalProvider
-from tasks.providers.registry import get_provider, list_providers, open_provider
-from tasks.providers.synthetic import SyntheticProvider
+from planetcal.tasks.geo import haversine_m
+from planetcal.tasks.imagery.providers.base import ImageryProvider, ProviderError
+from planetcal.tasks.imagery.providers.images import InvalidImageError
+from planetcal.tasks.imagery.providers.local import CSV_COLUMNS, LocalProvider
+from planetcal.tasks.imagery.providers.registry import get_provider, list_providers, open_provider
+from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
 
 LAT0, LON0 = 40.4433, -79.9436
 

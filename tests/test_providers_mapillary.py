@@ -12,9 +12,13 @@ from pytest_httpserver import HTTPServer
 from test_providers_support import FAST, assert_secret_absent, capture_all_logs, jpeg_bytes, offset
 from werkzeug import Request, Response
 
-from tasks.providers.base import ProviderAuthError, ProviderError, ProviderUnavailable
-from tasks.providers.images import InvalidImageError
-from tasks.providers.mapillary import FIELDS, MapillaryProvider
+from planetcal.tasks.imagery.providers.base import (
+    ProviderAuthError,
+    ProviderError,
+    ProviderUnavailable,
+)
+from planetcal.tasks.imagery.providers.images import InvalidImageError
+from planetcal.tasks.imagery.providers.mapillary import FIELDS, MapillaryProvider
 
 TOKEN = "MLY|4242424242|0123456789abcdefSECRET"
 LAT, LON = 40.4433, -79.9436

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from test_providers_support import render_equirect, render_face
 
-from tasks.geo import equirect_from_ray, world_from_pano_rotation
-from tasks.providers.pano_math import (
+from planetcal.tasks.geo import equirect_from_ray, world_from_pano_rotation
+from planetcal.tasks.imagery.providers.pano_math import (
     FACES,
     cube_to_equirect,
     face_axes,

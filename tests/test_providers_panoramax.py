@@ -12,9 +12,13 @@ from pytest_httpserver import HTTPServer
 from test_providers_support import FAST, assert_secret_absent, capture_all_logs, jpeg_bytes, offset
 from werkzeug import Request, Response
 
-from tasks.providers.base import ProviderAuthError, ProviderError, ProviderUnavailable
-from tasks.providers.images import InvalidImageError
-from tasks.providers.panoramax import PanoramaxProvider
+from planetcal.tasks.imagery.providers.base import (
+    ProviderAuthError,
+    ProviderError,
+    ProviderUnavailable,
+)
+from planetcal.tasks.imagery.providers.images import InvalidImageError
+from planetcal.tasks.imagery.providers.panoramax import PanoramaxProvider
 
 LAT, LON = 48.8566, 2.3522
 

@@ -17,10 +17,10 @@ from test_providers_support import (
 )
 from typer.testing import CliRunner
 
-from tasks.providers.base import ImageryProvider
-from tasks.providers.cache import CachedProvider
-from tasks.providers.registry import get_provider, list_providers, provider_names
-from tasks.providers.selection import select_imagery
+from planetcal.tasks.imagery.providers.base import ImageryProvider
+from planetcal.tasks.imagery.providers.cache import CachedProvider
+from planetcal.tasks.imagery.providers.registry import get_provider, list_providers, provider_names
+from planetcal.tasks.imagery.providers.selection import select_imagery
 
 LAT, LON = 45.0, 7.0
 
@@ -66,7 +66,7 @@ def test_plugin_is_listed_and_usable(toy_installed: None, toy_folder: Path, tmp_
 
 
 def test_cli_lists_the_plugin(toy_installed: None) -> None:
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     res = CliRunner().invoke(app, ["providers", "list", "--json"])
     assert res.exit_code == 0, res.output
@@ -84,7 +84,7 @@ def test_planetcal_calibrate_uses_the_plugin(toy_installed: None, tmp_path: Path
 
     from synth_cache import synth_world
 
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     world = synth_world("tiny", 0)
     folder = tmp_path / "toy"

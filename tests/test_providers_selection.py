@@ -6,9 +6,13 @@ from datetime import UTC, datetime, timedelta
 
 from test_providers_support import offset
 
-from tasks.geo import haversine_m
-from tasks.providers.base import ImageryRecord
-from tasks.providers.selection import SelectionConfig, select_imagery, select_imagery_report
+from planetcal.tasks.geo import haversine_m
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.imagery.providers.selection import (
+    SelectionConfig,
+    select_imagery,
+    select_imagery_report,
+)
 
 LAT, LON = 40.0, -80.0
 T0 = datetime(2024, 1, 1, tzinfo=UTC)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tasks.providers.http import HttpConfig
+from planetcal.tasks.imagery.providers.http import HttpConfig
 
 # Fast retries so that a persistent 500 costs milliseconds, not minutes.
 FAST = HttpConfig(
@@ -78,7 +78,7 @@ def world_colour(rays: np.ndarray) -> np.ndarray:
 
 def render_face(face: str, size: int) -> np.ndarray:
     """An S x S cube face (H, W, 3) painted with :func:`world_colour` of its rays."""
-    from tasks.providers.pano_math import ray_from_cube_face
+    from planetcal.tasks.imagery.providers.pano_math import ray_from_cube_face
 
     u, v = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
     rays = ray_from_cube_face(face, np.stack([u.ravel(), v.ravel()], 1), size)
@@ -87,7 +87,7 @@ def render_face(face: str, size: int) -> np.ndarray:
 
 def render_equirect(width: int, R_world_from_pano: np.ndarray | None = None) -> np.ndarray:
     """A W x W/2 panorama painted with :func:`world_colour` of world rays."""
-    from tasks.geo import ray_from_equirect
+    from planetcal.tasks.geo import ray_from_equirect
 
     h = width // 2
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(h) + 0.5)
@@ -140,8 +140,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from tasks.geo import haversine_m
-from tasks.providers.base import ImageryRecord, ProviderError
+from planetcal.tasks.geo import haversine_m
+from planetcal.tasks.imagery.providers.base import ImageryRecord, ProviderError
 
 
 class ToyFolderProvider:

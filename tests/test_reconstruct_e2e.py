@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tasks.geo import EnuFrame
-from tasks.site_model import SiteModel
+from planetcal.tasks.geo import EnuFrame
+from planetcal.tasks.sfm.site_model import SiteModel
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +22,7 @@ def _gt_site(world: Path) -> dict:
 
 
 def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
-    from flows.cli import app
+    from planetcal.flows.cli import app
     from tests.synth_cache import synth_world
 
     world = synth_world("tiny", 0)
@@ -109,7 +109,7 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
     }
     print("tiny-world figures:", figures)
     # The benchmarks' site evaluation agrees with this independent computation.
-    from tasks.evaluate import evaluate_site
+    from planetcal.tasks.evaluate.metrics import evaluate_site
 
     ev = evaluate_site(model, gt)
     assert ev["scale_error_pct"] == pytest.approx(100 * scale_err, abs=1e-6)
@@ -142,9 +142,9 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
 
 
 def test_lund_photos_register_and_match_gps(tmp_path, shared_data):
-    from tasks.features.base import FeatureConfig
-    from tasks.providers.local import LocalProvider
-    from tasks.reconstruct import PRESETS, reconstruct_site
+    from planetcal.tasks.imagery.providers.local import LocalProvider
+    from planetcal.tasks.sfm.features.base import FeatureConfig
+    from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site
 
     prov = LocalProvider(shared_data / "opensfm-lund")
     images = [(r, Path(r.uri)) for r in prov.records]

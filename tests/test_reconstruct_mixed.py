@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tasks.geo import EnuFrame, equirect_from_ray
-from tasks.panorama import PRESETS as CUT_PRESETS
-from tasks.panorama import cut_equirectangular
-from tasks.providers.base import ImageryRecord
-from tasks.providers.pano_math import FACES, ray_from_cube_face
-from tasks.reconstruct import (
+from planetcal.tasks.geo import EnuFrame, equirect_from_ray
+from planetcal.tasks.imagery.panorama import PRESETS as CUT_PRESETS
+from planetcal.tasks.imagery.panorama import cut_equirectangular
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.imagery.providers.pano_math import FACES, ray_from_cube_face
+from planetcal.tasks.sfm.reconstruct import (
     _check_inputs,
     cube_face_order,
     cube_faces_from_strip,
@@ -50,7 +50,7 @@ def cube_faces_from_equirect(pano: np.ndarray, size: int) -> dict[str, np.ndarra
 
 
 def _records(folder: Path) -> list[tuple[ImageryRecord, Path]]:
-    from tasks.providers.local import LocalProvider
+    from planetcal.tasks.imagery.providers.local import LocalProvider
 
     prov = LocalProvider(folder)
     assert not prov.errors, prov.errors
@@ -90,7 +90,7 @@ def world_with_photos(n_photos: int, seed: int = 0) -> Path:
 def site_figures(site_dir: Path, world: Path) -> dict[str, Any]:
     """Panorama centre, scale and road-plane errors of a site model against the world's
     ground truth (as in test_reconstruct_e2e), plus the photos' registration."""
-    from tasks.site_model import SiteModel
+    from planetcal.tasks.sfm.site_model import SiteModel
 
     model = SiteModel.load(site_dir)
     gt = json.loads((world / "ground_truth.json").read_text())["sites"][0]
@@ -151,7 +151,7 @@ def site_figures(site_dir: Path, world: Path) -> dict[str, Any]:
 
 
 def _cfg() -> Any:
-    from tasks.reconstruct import PRESETS
+    from planetcal.tasks.sfm.reconstruct import PRESETS
 
     return PRESETS["small"]
 
@@ -256,7 +256,7 @@ def test_cube_strip_layout_and_bad_cube_maps(tmp_path: Path):
 
 @pytest.mark.slow
 def test_cubemap_site_registers_like_the_equirectangular_one(tmp_path: Path):
-    from tasks.reconstruct import reconstruct_site
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
     from tests.synth_cache import synth_world
 
     world = synth_world("tiny", 0)
@@ -279,8 +279,8 @@ def test_cubemap_site_registers_like_the_equirectangular_one(tmp_path: Path):
 
 @pytest.mark.slow
 def test_panoramas_and_street_photos_reconstruct_together(tmp_path: Path):
-    from tasks.providers.synthetic import SyntheticProvider
-    from tasks.reconstruct import reconstruct_site
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
 
     world = world_with_photos(6)
     prov = SyntheticProvider(world)
@@ -320,9 +320,9 @@ def test_tilted_ring_views_join_the_rig_and_register(tmp_path: Path):
     views apart by their registered pose."""
     import dataclasses
 
-    from tasks.providers.synthetic import SyntheticProvider
-    from tasks.reconstruct import reconstruct_site
-    from tasks.site_model import SiteModel
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
+    from planetcal.tasks.sfm.site_model import SiteModel
     from tests.synth_cache import synth_world
 
     world = synth_world("tiny", 0)

@@ -13,12 +13,18 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from tasks.camera import CameraIntrinsics
-from tasks.features import get_extractor, get_matcher, resolve_feature_config
-from tasks.features.base import FeatureConfig
-from tasks.geo import rot_z, world_from_cam_rotation
-from tasks.georegister import GeoRegistrationConfig, Sim3, register_to_enu, rotation_between
-from tasks.ground_plane import (
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import rot_z, world_from_cam_rotation
+from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.sfm.features import get_extractor, get_matcher, resolve_feature_config
+from planetcal.tasks.sfm.features.base import FeatureConfig
+from planetcal.tasks.sfm.georegister import (
+    GeoRegistrationConfig,
+    Sim3,
+    register_to_enu,
+    rotation_between,
+)
+from planetcal.tasks.sfm.ground_plane import (
     GroundPlaneConfig,
     TrackRoad,
     blended_scale_factor,
@@ -28,17 +34,16 @@ from tasks.ground_plane import (
     road_levels_under_track,
     road_plane_from_track,
 )
-from tasks.masks import MaskConfig, filter_inconsistent_points, geometric_mask
-from tasks.providers.base import ImageryRecord
-from tasks.reconstruct import PRESETS, reconstruct_site
-from tasks.retrieval import (
+from planetcal.tasks.sfm.masks import MaskConfig, filter_inconsistent_points, geometric_mask
+from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site
+from planetcal.tasks.sfm.retrieval import (
     RetrievalConfig,
     RetrievalIndex,
     ViewGeometry,
     frustum_overlap,
     select_pairs,
 )
-from tasks.site_model import SiteModel, SiteModelError
+from planetcal.tasks.sfm.site_model import SiteModel, SiteModelError
 
 # --- retrieval ------------------------------------------------------------------------
 
@@ -262,7 +267,7 @@ def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
     # Measured on synthcutc (s01, s02): the asphalt's level was a weak peak of 4-5 points
     # at 2.50-2.52 m, the paving's a strong one at 2.34-2.37 m. The strongest-peak rule
     # took the paving (plane 15 cm high, distances 1.5-2.7 % short).
-    from tasks.ground_plane import TrackRoad
+    from planetcal.tasks.sfm.ground_plane import TrackRoad
 
     road = TrackRoad(2.524, 0.02, 4, 200, 0.01, strength=0.10)
     paving = TrackRoad(2.369, 0.02, 31, 200, 0.01, strength=1.0)
@@ -277,7 +282,7 @@ def test_road_level_is_the_deepest_that_agrees_with_the_gps_scale():
 
 
 def test_a_weaker_level_below_the_road_that_the_gps_disfavours_is_noise():
-    from tasks.ground_plane import TrackRoad
+    from planetcal.tasks.sfm.ground_plane import TrackRoad
 
     # Held-out synthcutc (seed 2025) s02-mumbai, with single-run points: 18 points 9 cm
     # below the road (no surface there in the world) passed the GPS test at 2.4 sigma and
@@ -418,7 +423,7 @@ def test_sift_one_product_matcher_agrees_with_the_general_path_with_ties():
 
 
 def test_dispatch_falls_back_to_sift_with_a_log_line(monkeypatch, caplog):
-    import tasks.features as feats
+    import planetcal.tasks.sfm.features as feats
 
     monkeypatch.setattr(feats, "_learned_available", lambda name: (False, "models are not built"))
     feats.resolve_feature_config.cache_clear()
@@ -537,7 +542,7 @@ def test_per_run_gps_bias_is_estimated_so_it_cannot_distort_scale():
 def test_cli_help_and_bad_usage(tmp_path):
     from typer.testing import CliRunner
 
-    from flows.cli import app
+    from planetcal.flows.cli import app
 
     r = CliRunner().invoke(app, ["reconstruct", "--help"])
     assert r.exit_code == 0 and "--no-rig" in r.output
@@ -572,7 +577,7 @@ def test_cli_help_and_bad_usage(tmp_path):
 def test_site_cache_key_follows_the_image_bytes(tmp_path):
     """A provider that republishes a corrected image under the same id must not get the
     model built from the old one."""
-    from tasks.reconstruct import site_cache_key
+    from planetcal.tasks.sfm.reconstruct import site_cache_key
 
     path = tmp_path / "p.jpg"
     Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(path)
@@ -607,7 +612,7 @@ def test_registration_rejects_a_bent_model_but_not_a_few_wild_fixes():
 def test_work_in_threads_keeps_the_input_order():
     import time
 
-    from tasks.reconstruct import _in_threads
+    from planetcal.tasks.sfm.reconstruct import _in_threads
 
     def slow_square(x: int) -> int:
         time.sleep(0.02 * (5 - x))  # the first items finish last
@@ -658,7 +663,7 @@ def test_a_line_beside_the_track_does_not_outweigh_the_road():
 
 
 def test_a_level_under_the_road_of_near_equal_strength_is_not_noise():
-    from tasks.ground_plane import TrackRoad
+    from planetcal.tasks.sfm.ground_plane import TrackRoad
 
     # Two levels 6 cm apart, both within 3 sigma of a GPS scale good to 1.5 %: the upper is
     # closer to it and a little stronger (1.18x). Too little to call the deeper one noise.
@@ -669,7 +674,7 @@ def test_a_level_under_the_road_of_near_equal_strength_is_not_noise():
 
 
 def test_ply_points_round_trip(tmp_path):
-    from tasks.site_model import read_ply_xyz, write_ply
+    from planetcal.tasks.sfm.site_model import read_ply_xyz, write_ply
 
     xyz = np.random.default_rng(0).normal(size=(7, 3)) * 100
     write_ply(tmp_path / "p.ply", xyz, np.zeros((7, 3), np.uint8))
@@ -679,7 +684,11 @@ def test_ply_points_round_trip(tmp_path):
 
 
 def test_mapping_and_verification_options_come_from_the_config():
-    from tasks.reconstruct import ReconstructionConfig, mapping_options, verification_options
+    from planetcal.tasks.sfm.reconstruct import (
+        ReconstructionConfig,
+        mapping_options,
+        verification_options,
+    )
 
     cfg = ReconstructionConfig(
         ba_local_max_refinements=3,

@@ -11,8 +11,8 @@ import piexif
 import pytest
 from typer.testing import CliRunner
 
-from flows.cli import app
-from tasks.simulate import OutputExistsError, generate_world, preset_config
+from planetcal.flows.cli import app
+from planetcal.tasks.simulate import OutputExistsError, generate_world, preset_config
 
 runner = CliRunner()
 
@@ -117,8 +117,8 @@ def test_overwrite_refuses_a_folder_that_is_not_a_world(tmp_path: Path) -> None:
 def test_presets_are_what_the_issue_asks() -> None:
     import numpy as np
 
-    from tasks.simulate.config import PRESETS
-    from tasks.simulate.world import _cam_counts
+    from planetcal.tasks.simulate.config import PRESETS
+    from planetcal.tasks.simulate.world import _cam_counts
 
     assert set(PRESETS) == {"tiny", "easy", "standard", "hard", "synthcutc"}
     std, hard, cutc = preset_config("standard"), preset_config("hard"), preset_config("synthcutc")

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.simulate import generate_world, preset_config
-from tasks.simulate.mesh import Texture, quad
-from tasks.simulate.parallel import (
+from planetcal.tasks.simulate import generate_world, preset_config
+from planetcal.tasks.simulate.mesh import Texture, quad
+from planetcal.tasks.simulate.parallel import (
     WORKERS_ENV,
     RenderJob,
     RenderPool,
@@ -21,7 +21,7 @@ from tasks.simulate.parallel import (
     render_all,
     resolve_workers,
 )
-from tasks.simulate.render import Lighting, skip_noise, to_srgb8
+from planetcal.tasks.simulate.render import Lighting, skip_noise, to_srgb8
 
 
 def _srgb8_whole_image(

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tasks.camera import CameraIntrinsics
-from tasks.geo import equirect_from_ray, world_from_cam_rotation, world_from_pano_rotation
-from tasks.simulate.mesh import Texture, disc
-from tasks.simulate.render import Lighting, Renderer, render_camera, render_panorama
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import equirect_from_ray, world_from_cam_rotation, world_from_pano_rotation
+from planetcal.tasks.simulate.mesh import Texture, disc
+from planetcal.tasks.simulate.render import Lighting, Renderer, render_camera, render_panorama
 
 # A dark world: black sky, no sun; only the white marker discs are lit (by the ambient term).
 DARK = Lighting(
@@ -143,8 +143,8 @@ def test_renderer_rejects_empty_scene() -> None:
 def test_fast_ray_paths_match_the_camera_models() -> None:
     """The renderer's fast paths (separable equirect grid, few-step undistortion) give the
     same rays as tasks.geo and tasks.camera."""
-    from tasks.geo import ray_from_equirect
-    from tasks.simulate.render import CameraRays, PanoramaRays
+    from planetcal.tasks.geo import ray_from_equirect
+    from planetcal.tasks.simulate.render import CameraRays, PanoramaRays
 
     R = world_from_pano_rotation(211.0, 3.0, -2.0)
     pr = PanoramaRays(R, 256)

@@ -13,10 +13,10 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.spatial.transform import Rotation
 
-from catalog.cameras import read_cameras
-from tasks.camera import CameraIntrinsics
-from tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
-from tasks.simulate.world import MIN_OFF_AXIS_PAIRS, choose_marker_pairs, off_axis_pairs
+from planetcal.catalog.cameras import read_cameras
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
+from planetcal.tasks.simulate.world import MIN_OFF_AXIS_PAIRS, choose_marker_pairs, off_axis_pairs
 from tests.synth_cache import synth_world
 
 PANO_COLUMNS = [
@@ -195,7 +195,7 @@ def test_marker_pixels_sit_on_painted_marking_edges(world: Path, gt: dict) -> No
 def test_every_site_kind_gives_cameras_with_marker_pairs(tmp_path: Path, kind: str) -> None:
     """Straight streets and T-junctions (synthcutc mixes them) place cameras that see at
     least 8 genuine marker pairs. Small images and coarse textures keep this quick."""
-    from tasks.simulate import generate_world, preset_config
+    from planetcal.tasks.simulate import generate_world, preset_config
 
     cfg = preset_config(
         "tiny",
@@ -229,7 +229,7 @@ def test_every_site_kind_gives_cameras_with_marker_pairs(tmp_path: Path, kind: s
 def test_a_sloped_site_tilts_the_road_plane_and_everything_on_it(tmp_path: Path) -> None:
     """site_slope_deg tilts the road plane (ground truth normal and all the geometry with
     it); pano_tilt_sigma_deg leaves panoramas off level while images.csv reports them level."""
-    from tasks.simulate import generate_world, preset_config
+    from planetcal.tasks.simulate import generate_world, preset_config
 
     cfg = preset_config(
         "tiny", seed=3, n_panoramas=3, pano_width=128, n_cameras=(2, 2),

@@ -12,17 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tasks.geo import EnuFrame, haversine_m, wgs84_from_ecef
-from tasks.plan import (
+from planetcal.tasks.geo import EnuFrame, haversine_m, wgs84_from_ecef
+from planetcal.tasks.pipeline.plan import (
     DEFAULT_FIGURES,
     PlanConfig,
     format_duration,
     load_figures,
     makespan_s,
+    packaged_figures,
     plan_run,
     render_plan,
 )
-from tasks.sites import SitePlan, cameras_per_site, group_sites, site_id_for
+from planetcal.tasks.pipeline.sites import SitePlan, cameras_per_site, group_sites, site_id_for
 
 
 @dataclass(frozen=True)
@@ -182,7 +183,9 @@ def test_plan_counts_sites_searches_and_frames(tmp_path: Path) -> None:
     # Site a: mapillary+panoramax (default) and mapillary again = one search each; site b: local.
     assert plan.searches == {"local": 1, "mapillary": 1, "panoramax": 1}
     assert plan.frames == {"hls stream": 1, "http still": 1, "local file": 1}
-    d = DEFAULT_FIGURES
+    # Figures measured into the package where it ships them, stated defaults for the rest.
+    d = {**DEFAULT_FIGURES, **packaged_figures()[0]}
+    assert packaged_figures()[0]["reconstruct_s_per_site"] > 0
     per_site = d["imagery_s_per_site"] + d["reconstruct_s_per_site"] + d["overhead_s_per_site"]
     per_cam = d["frame_s_per_camera"] + d["localize_s_per_camera"]
     assert plan.total_worker_s == pytest.approx(2 * per_site + 3 * per_cam)
@@ -211,6 +214,7 @@ def test_plan_reads_benchmark_figures(tmp_path: Path) -> None:
         figs.values["frame_s_per_camera"] == 1.0 and figs.sources["frame_s_per_camera"] == "given"
     )
     assert figs.sources["imagery_s_per_site"].startswith("default")
+    assert load_figures(None).sources["reconstruct_s_per_site"].startswith("packaged")
     with pytest.raises(ValueError, match="unknown timing figure"):
         load_figures(results, overrides=[("nope", 1.0)])
 

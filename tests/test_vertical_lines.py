@@ -8,14 +8,19 @@ import numpy as np
 from PIL import Image, ImageDraw
 from scipy.spatial.transform import Rotation
 
-from tasks.joint_refinement import refine_with_site_points
-from tasks.localize import (
+from planetcal.tasks.localization.joint_refinement import refine_with_site_points
+from planetcal.tasks.localization.localize import (
     LocalizationConfig,
     params_from_camera,
     project_params,
     solve_camera,
 )
-from tasks.vertical_lines import angles_deg, detect_segments, residuals_px, select_vertical
+from planetcal.tasks.localization.vertical_lines import (
+    angles_deg,
+    detect_segments,
+    residuals_px,
+    select_vertical,
+)
 from tests.test_joint_refinement import (
     FRAME_CAM,
     FRAME_CENTRE,
@@ -126,7 +131,7 @@ def test_vertical_lines_pull_a_camera_that_biased_points_tilted_back():
 
 
 def test_segment_residuals_keep_the_undistortion_only_for_the_same_intrinsics(monkeypatch):
-    import tasks.vertical_lines as vl
+    import planetcal.tasks.localization.vertical_lines as vl
 
     p = params_from_camera(FRAME_CAM, R_FRAME, T_FRAME)
     segs = _vertical_segments(p, 100, 2)

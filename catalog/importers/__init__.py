@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from catalog.importers.base import Importer, ImportFileError, ImportReport, Rejection
-from catalog.importers.directions import heading_from_direction
-from catalog.importers.opentrafficcammap import OpenTrafficCamMapImporter
+from planetcal.catalog.importers.base import Importer, ImportFileError, ImportReport, Rejection
+from planetcal.catalog.importers.directions import heading_from_direction
+from planetcal.catalog.importers.opentrafficcammap import OpenTrafficCamMapImporter
 
 IMPORTERS: dict[str, type[Importer]] = {
     OpenTrafficCamMapImporter.name: OpenTrafficCamMapImporter,

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, NamedTuple, Protocol, runtime_checkable
 
-from catalog.cameras import CameraRow
+from planetcal.catalog.cameras import CameraRow
 
 
 class ImportFileError(ValueError):

@@ -25,12 +25,12 @@ from pathlib import Path
 from typing import Any, ClassVar
 from urllib.parse import quote, urlsplit
 
-from catalog.cameras import CameraRow, validate_row
-from catalog.importers.base import ImportFileError, ImportReport, Rejection
-from catalog.importers.directions import heading_from_direction
-from tasks.config import content_hash
-from tasks.geo import haversine_m
-from tasks.log import get_logger
+from planetcal.catalog.cameras import CameraRow, validate_row
+from planetcal.catalog.importers.base import ImportFileError, ImportReport, Rejection
+from planetcal.catalog.importers.directions import heading_from_direction
+from planetcal.tasks.config import content_hash
+from planetcal.tasks.geo import haversine_m
+from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
 

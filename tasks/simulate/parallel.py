@@ -37,10 +37,16 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
-from tasks.camera import CameraIntrinsics
-from tasks.log import get_logger
-from tasks.simulate.mesh import Mesh, Texture
-from tasks.simulate.render import Lighting, Renderer, render_camera, render_panorama, to_srgb8
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.log import get_logger
+from planetcal.tasks.simulate.mesh import Mesh, Texture
+from planetcal.tasks.simulate.render import (
+    Lighting,
+    Renderer,
+    render_camera,
+    render_panorama,
+    to_srgb8,
+)
 
 log = get_logger(__name__)
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tasks.camera import CameraIntrinsics
+from planetcal.tasks.camera import CameraIntrinsics
 
 U8 = NDArray[np.uint8]
 

@@ -22,9 +22,9 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from tasks.camera import CameraIntrinsics
-from tasks.geo import ray_from_equirect
-from tasks.simulate.mesh import Mesh, Texture
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.geo import ray_from_equirect
+from planetcal.tasks.simulate.mesh import Mesh, Texture
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]

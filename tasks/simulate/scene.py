@@ -14,10 +14,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tasks.geo import rot_z
-from tasks.simulate import textures as tx
-from tasks.simulate.config import SynthConfig
-from tasks.simulate.mesh import Mesh, Texture, box, box_faces, crown, quad
+from planetcal.tasks.geo import rot_z
+from planetcal.tasks.simulate import textures as tx
+from planetcal.tasks.simulate.config import SynthConfig
+from planetcal.tasks.simulate.mesh import Mesh, Texture, box, box_faces, crown, quad
 
 F64 = NDArray[np.float64]
 

@@ -28,22 +28,22 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from tasks.camera import CameraIntrinsics
-from tasks.config import config_dict, config_hash
-from tasks.geo import (
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.config import config_dict, config_hash
+from planetcal.tasks.geo import (
     EnuFrame,
     heading_tilt_roll_from_world_from_cam,
     world_from_cam_rotation,
     world_from_pano_rotation,
 )
-from tasks.log import get_logger
-from tasks.providers.local import CSV_COLUMNS
-from tasks.simulate.config import SynthConfig
-from tasks.simulate.mesh import Mesh, Texture, box
-from tasks.simulate.parallel import WORKERS_ENV, RenderJob, RenderPool, RenderResult
-from tasks.simulate.render import Lighting, Renderer, skip_noise
-from tasks.simulate.scene import KERB_M, Site, build_site, dynamic_objects
-from tasks.simulate.textures import painted_metal, sky_texture
+from planetcal.tasks.imagery.providers.local import CSV_COLUMNS
+from planetcal.tasks.log import get_logger
+from planetcal.tasks.simulate.config import SynthConfig
+from planetcal.tasks.simulate.mesh import Mesh, Texture, box
+from planetcal.tasks.simulate.parallel import WORKERS_ENV, RenderJob, RenderPool, RenderResult
+from planetcal.tasks.simulate.render import Lighting, Renderer, skip_noise
+from planetcal.tasks.simulate.scene import KERB_M, Site, build_site, dynamic_objects
+from planetcal.tasks.simulate.textures import painted_metal, sky_texture
 
 log = get_logger(__name__)
 
@@ -615,7 +615,7 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> W
     if n_photos:
         log.info("%d perspective street photos", n_photos)
     _write_csv(out / IMAGERY_DIR / "images.csv", csv_rows)
-    from catalog.cameras import write_cameras
+    from planetcal.catalog.cameras import write_cameras
 
     write_cameras(catalog_rows, out / "cameras.parquet")
     gt = {
@@ -637,7 +637,7 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> W
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     if preview:
-        from tasks.simulate.preview import contact_sheet
+        from planetcal.tasks.simulate.preview import contact_sheet
 
         contact_sheet(previews, out / "preview.png")
     return WorldSummary(

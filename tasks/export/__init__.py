@@ -1,0 +1,1 @@
+"""Export: a calibration record in the formats other tools read (OpenCV files)."""

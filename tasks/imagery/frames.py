@@ -1,0 +1,693 @@
+"""Grab a traffic camera's current still frame from its ``image_uri``, and refuse garbage.
+
+A camera's ``image_uri`` is one of
+
+* a local file (a path, relative to ``base_dir`` when not absolute, or a ``file://`` URI);
+* an http(s) URL that returns the latest still image (JPEG/PNG; the ``IMAGE_STREAM`` kind of
+  public camera lists);
+* an HLS stream (a URL or file whose path ends in ``.m3u8``, or a URL whose response turns out
+  to be a playlist): one frame is decoded with the ``ffmpeg`` binary (or, without it,
+  OpenCV's FFmpeg backend), under a hard time limit.
+
+Downloads get connect/read time-outs, retries with exponential back-off on time-outs,
+connection failures, 429 and 5xx (never on other 4xx), a byte limit enforced while streaming,
+and the image checks of the provider layer (:mod:`tasks.providers.images`: decodable, pixel
+limit). Then the frame itself is judged; a camera that is offline often still answers with
+*something*, and calibrating on it would produce confident nonsense:
+
+* ``html_page``: an HTML/text error page served with status 200;
+* ``blank``: black, grey or white (grey-level standard deviation below ``min_std``);
+* ``placeholder``: a "camera offline" card: most of the image uniform, with a little text
+  (fraction of flat blocks above ``max_flat_fraction``), or a known placeholder's sha256;
+* ``frozen``: byte-identical (sha256) to the previous fetch of this camera (live URLs and
+  streams only: a local file is the same on every run by nature).
+
+Every failure raises :class:`FrameError` with a short ``reason`` code (for the calibration
+record's reason) and a detail naming the camera's URL with credentials and query removed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+from urllib.parse import unquote, urljoin, urlsplit
+
+import cv2
+import httpx
+import numpy as np
+from numpy.typing import NDArray
+from tenacity import (
+    RetryCallState,
+    Retrying,
+    retry_if_exception,
+    stop_after_attempt,
+    wait_exponential,
+)
+
+from planetcal.tasks import __version__
+from planetcal.tasks.imagery.providers.images import (
+    ImageLimits,
+    InvalidImageError,
+    validate_image_bytes,
+)
+from planetcal.tasks.log import get_logger
+
+log = get_logger(__name__)
+
+FrameReason = Literal[
+    "unsupported_uri",
+    "missing_file",
+    "network",
+    "timeout",
+    "http_status",
+    "too_large",
+    "html_page",
+    "not_image",
+    "too_small",
+    "stream",
+    "blank",
+    "placeholder",
+    "frozen",
+]
+
+HLS_CONTENT_TYPES = (
+    "application/vnd.apple.mpegurl",
+    "application/x-mpegurl",
+    "audio/mpegurl",
+    "audio/x-mpegurl",
+)
+_STILL_CONTENT_TYPES = ("image/", "application/octet-stream", "binary/octet-stream")
+_TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
+
+
+def allowed_hosts_from_env() -> tuple[str, ...] | None:
+    """Hosts from ``PLANETCAL_ALLOWED_HOSTS`` (comma-separated), or None (any host) if unset."""
+    raw = os.environ.get("PLANETCAL_ALLOWED_HOSTS")
+    if raw is None:
+        return None
+    return tuple(h.strip() for h in raw.split(",") if h.strip())
+
+
+@dataclass(frozen=True)
+class FrameConfig:
+    """How frames are fetched and judged.
+
+    Times in seconds, sizes in bytes or pixels; grey levels are 0-255 on the frame shrunk so
+    its long side is ``analysis_px`` (so thresholds do not depend on resolution).
+    """
+
+    connect_timeout_s: float = 5.0
+    read_timeout_s: float = 15.0
+    attempts: int = 3  # total tries of one URL (1 = no retry)
+    backoff_s: float = 0.5  # first retry wait; doubles each time
+    max_backoff_s: float = 8.0
+    max_bytes: int = 25 * 1024 * 1024
+    max_pixels: int = 8192 * 8192
+    min_side_px: int = 64
+    stream_timeout_s: float = 30.0  # hard limit on decoding one frame from a stream
+    hls_backend: Literal["auto", "ffmpeg", "opencv"] = "auto"
+    ffmpeg_binary: str = "ffmpeg"
+    analysis_px: int = 320
+    min_std: float = 3.0
+    flat_block_px: int = 8
+    flat_block_std: float = 1.0
+    max_flat_fraction: float = 0.85
+    placeholder_sha256: tuple[str, ...] = ()
+    # None: any host. A tuple: only these host names/addresses may be contacted (tests and
+    # sandboxed runs pass ("127.0.0.1", "localhost") so that no worker process can reach
+    # the internet, whatever its socket policy).
+    # Default from PLANETCAL_ALLOWED_HOSTS (comma-separated), so a sandboxed run can fence
+    # every worker without passing a config through the flow.
+    allowed_hosts: tuple[str, ...] | None = field(default_factory=lambda: allowed_hosts_from_env())
+    user_agent: str = f"planetcal/{__version__} (traffic camera calibration)"
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """A fetched frame that passed every check.
+
+    ``path`` is the file written (the original bytes of a still image; a PNG for a stream
+    frame), ``sha256`` the hex digest of those bytes (pass it back as ``previous_sha256`` on
+    the next fetch), ``width``/``height`` in pixels, ``std`` and ``flat_fraction`` the
+    garbage-detection figures.
+    """
+
+    path: Path
+    sha256: str
+    width: int
+    height: int
+    kind: Literal["file", "http", "hls"]
+    content_type: str | None
+    n_bytes: int
+    fetched_at: datetime
+    std: float
+    flat_fraction: float
+    attempts: int = 1
+
+
+class FrameError(RuntimeError):
+    """A frame could not be fetched or is garbage. ``reason`` is a :data:`FrameReason` code."""
+
+    def __init__(self, reason: FrameReason, detail: str, uri: str = "") -> None:
+        self.reason: FrameReason = reason
+        self.detail = detail
+        self.uri = redact_uri(uri) if uri else ""
+        where = f" [{self.uri}]" if self.uri else ""
+        super().__init__(f"frame {reason}: {detail}{where}")
+
+
+def redact_uri(uri: str) -> str:
+    """``uri`` without user:password and query string (which may hold API keys)."""
+    try:
+        parts = urlsplit(uri)
+        if parts.scheme in ("http", "https", "rtsp", "rtmp", "ftp"):
+            host = parts.hostname or ""
+            port = f":{parts.port}" if parts.port else ""
+            return f"{parts.scheme}://{host}{port}{parts.path}" + ("?…" if parts.query else "")
+    except ValueError:
+        return "<malformed URL>"
+    return uri
+
+
+def is_hls_uri(uri: str) -> bool:
+    """True when the URI's path names an HLS playlist (``*.m3u8``)."""
+    return urlsplit(uri.strip()).path.lower().endswith(".m3u8")
+
+
+def fetch_frame(
+    image_uri: str,
+    dest: Path,
+    cfg: FrameConfig | None = None,
+    previous_sha256: str | None = None,
+    *,
+    base_dir: Path | None = None,
+) -> FrameResult:
+    """Fetch the current frame of ``image_uri`` into ``dest`` and check it.
+
+    ``dest`` is the output file; its suffix is replaced by the frame's format (``.jpg``,
+    ``.png``, ...) and it is written atomically. ``previous_sha256`` is the digest of this
+    camera's last frame (frozen-camera check). Relative paths resolve against ``base_dir``
+    (the catalog's folder). Raises :class:`FrameError`.
+    """
+    cfg = cfg or FrameConfig()
+    uri = image_uri.strip()
+    if not uri:
+        raise FrameError("unsupported_uri", "empty image_uri; give a file path or http(s) URL")
+    try:
+        parts = urlsplit(uri)
+        _ = parts.port  # raises on a malformed port
+    except ValueError as exc:
+        raise FrameError("unsupported_uri", f"malformed URL ({exc})", uri) from None
+    scheme = parts.scheme.lower()
+    # A Windows drive letter parses as a one-letter scheme.
+    if scheme in ("", "file") or (len(scheme) == 1 and os.name == "nt"):
+        path = Path(unquote(parts.path)) if scheme == "file" else Path(uri)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        if is_hls_uri(uri):
+            if not path.is_file():
+                raise FrameError("missing_file", f"no such playlist {path}", uri)
+            return _finish_stream(str(path), uri, dest, cfg, previous_sha256, local=True)
+        return _from_file(path, uri, dest, cfg, previous_sha256)
+    if scheme in ("http", "https"):
+        if not parts.hostname:
+            raise FrameError("unsupported_uri", "URL without a host name", uri)
+        if cfg.allowed_hosts is not None and parts.hostname not in cfg.allowed_hosts:
+            raise FrameError(
+                "network",
+                f"host {parts.hostname} is not in FrameConfig.allowed_hosts "
+                f"({', '.join(cfg.allowed_hosts) or 'none'}): network access is restricted",
+                uri,
+            )
+        if is_hls_uri(uri):
+            return _finish_stream(uri, uri, dest, cfg, previous_sha256, local=False)
+        return _from_http(uri, dest, cfg, previous_sha256)
+    raise FrameError(
+        "unsupported_uri",
+        f"scheme {scheme!r} is not supported; use a file path, an http(s) still-image URL "
+        "or an http(s) HLS (.m3u8) URL",
+        uri,
+    )
+
+
+# --- sources -------------------------------------------------------------------------------
+
+
+def _from_file(
+    path: Path, uri: str, dest: Path, cfg: FrameConfig, previous: str | None
+) -> FrameResult:
+    if not path.is_file():
+        raise FrameError("missing_file", f"no such file {path}; fix the catalog's image_uri", uri)
+    size = path.stat().st_size
+    if size > cfg.max_bytes:
+        raise FrameError("too_large", f"{size} bytes exceeds max_bytes={cfg.max_bytes}", uri)
+    data = path.read_bytes()
+    # A file is a snapshot someone saved; it is the same on every run by nature, so the
+    # frozen-camera check (meant for live URLs) does not apply.
+    del previous
+    return _finish_still(data, None, "file", uri, dest, cfg, None, attempts=1)
+
+
+class _TransientHTTPError(Exception):
+    def __init__(self, status: int) -> None:
+        super().__init__(f"HTTP {status}")
+        self.status = status
+
+
+# A host name that does not exist will not exist a second later: no retry.
+_PERMANENT_CONNECT_ERRORS = ("name or service not known", "nodename nor servname")
+
+
+def _is_transient(exc: BaseException) -> bool:
+    if isinstance(exc, httpx.ConnectError) and any(
+        s in str(exc).lower() for s in _PERMANENT_CONNECT_ERRORS
+    ):
+        return False
+    return isinstance(exc, (_TransientHTTPError, httpx.TimeoutException, httpx.TransportError))
+
+
+def _from_http(uri: str, dest: Path, cfg: FrameConfig, previous: str | None) -> FrameResult:
+    data, ctype, attempts = http_get(uri, cfg)
+    base_type = (ctype or "").split(";")[0].strip().lower()
+    if base_type in HLS_CONTENT_TYPES or data.lstrip().startswith(b"#EXTM3U"):
+        # A playlist behind a URL without the .m3u8 suffix.
+        return _finish_stream(uri, uri, dest, cfg, previous, local=False, playlist=data)
+    return _finish_still(data, ctype, "http", uri, dest, cfg, previous, attempts=attempts)
+
+
+def http_get(uri: str, cfg: FrameConfig) -> tuple[bytes, str | None, int]:
+    """GET ``uri`` with the config's time-outs, retries and byte limit.
+
+    Returns (body, content type, attempts made). Raises :class:`FrameError` with reason
+    ``timeout``, ``network``, ``http_status`` or ``too_large``.
+    """
+    timeout = httpx.Timeout(
+        connect=cfg.connect_timeout_s,
+        read=cfg.read_timeout_s,
+        write=cfg.read_timeout_s,
+        pool=cfg.connect_timeout_s,
+    )
+    headers = {"User-Agent": cfg.user_agent, "Accept": "image/*, */*;q=0.5"}
+    tries = {"n": 0}
+
+    def _log_retry(state: RetryCallState) -> None:
+        exc = state.outcome.exception() if state.outcome else None
+        log.debug("retrying %s after attempt %d: %r", redact_uri(uri), state.attempt_number, exc)
+
+    def _get() -> tuple[bytes, str | None]:
+        tries["n"] += 1
+        with (
+            httpx.Client(timeout=timeout, headers=headers, follow_redirects=True) as client,
+            client.stream("GET", uri) as resp,
+        ):
+            if resp.status_code in _TRANSIENT_STATUS:
+                raise _TransientHTTPError(resp.status_code)
+            if resp.status_code >= 400:
+                raise FrameError(
+                    "http_status",
+                    f"HTTP {resp.status_code} {resp.reason_phrase}; the camera URL is wrong "
+                    "or no longer served",
+                    uri,
+                )
+            ctype = resp.headers.get("content-type")
+            declared = resp.headers.get("content-length")
+            if declared and declared.isdigit() and int(declared) > cfg.max_bytes:
+                raise FrameError(
+                    "too_large", f"Content-Length {declared} exceeds max_bytes={cfg.max_bytes}", uri
+                )
+            chunks: list[bytes] = []
+            total = 0
+            for chunk in resp.iter_bytes():
+                total += len(chunk)
+                if total > cfg.max_bytes:
+                    raise FrameError(
+                        "too_large", f"body exceeds max_bytes={cfg.max_bytes} bytes", uri
+                    )
+                chunks.append(chunk)
+            return b"".join(chunks), ctype
+
+    retrying = Retrying(
+        stop=stop_after_attempt(max(1, cfg.attempts)),
+        wait=wait_exponential(multiplier=cfg.backoff_s, max=cfg.max_backoff_s),
+        retry=retry_if_exception(_is_transient),
+        before_sleep=_log_retry,
+        reraise=True,
+    )
+    # Raised ``from None``: httpx's exceptions carry the request URL, which may hold keys.
+    try:
+        data, ctype = retrying(_get)
+    except FrameError:
+        raise
+    except httpx.InvalidURL as exc:
+        raise FrameError("unsupported_uri", f"malformed URL: {exc}", uri) from None
+    except _TransientHTTPError as exc:
+        raise FrameError(
+            "http_status", f"HTTP {exc.status} after {tries['n']} attempts (server error)", uri
+        ) from None
+    except httpx.TimeoutException as exc:
+        raise FrameError(
+            "timeout",
+            f"no answer within {cfg.connect_timeout_s:g} s connect / {cfg.read_timeout_s:g} s "
+            f"read after {tries['n']} attempts ({type(exc).__name__})",
+            uri,
+        ) from None
+    except httpx.HTTPError as exc:
+        raise FrameError(
+            "network",
+            f"cannot reach {urlsplit(uri).hostname} after {tries['n']} attempts: {exc}",
+            uri,
+        ) from None
+    return data, ctype, tries["n"]
+
+
+def _looks_like_html(data: bytes) -> bool:
+    head = data[:512].lstrip().lower()
+    return head.startswith((b"<!doctype", b"<html", b"<?xml", b"<head", b"<body", b"{"))
+
+
+def _finish_still(
+    data: bytes,
+    ctype: str | None,
+    kind: Literal["file", "http"],
+    uri: str,
+    dest: Path,
+    cfg: FrameConfig,
+    previous: str | None,
+    attempts: int,
+) -> FrameResult:
+    base_type = (ctype or "").split(";")[0].strip().lower()
+    if base_type.startswith(("text/", "application/json", "application/xhtml")) or (
+        _looks_like_html(data)
+    ):
+        snippet = data[:80].decode("utf-8", "replace").replace("\n", " ").strip()
+        raise FrameError(
+            "html_page",
+            f"got {base_type or 'no content type'} instead of an image ({snippet!r}...); the "
+            "camera's server answered with an error page",
+            uri,
+        )
+    if base_type and not base_type.startswith(_STILL_CONTENT_TYPES):
+        raise FrameError("not_image", f"content type {base_type!r} is not an image", uri)
+    limits = ImageLimits(max_pixels=cfg.max_pixels, max_bytes=cfg.max_bytes)
+    try:
+        validate_image_bytes(data, redact_uri(uri), limits=limits, check_type=False)
+    except InvalidImageError as exc:
+        reason: FrameReason = "too_large" if "exceeds" in str(exc) else "not_image"
+        raise FrameError(reason, str(exc), uri) from exc
+    decoded = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if decoded is None:
+        raise FrameError("not_image", "OpenCV cannot decode the image", uri)
+    img = np.asarray(decoded, dtype=np.uint8)
+    ext = _extension(data)
+    return _judge_and_write(
+        img, data, ext, kind, base_type or None, uri, dest, cfg, previous, attempts
+    )
+
+
+def _extension(data: bytes) -> str:
+    if data.startswith(b"\xff\xd8"):
+        return ".jpg"
+    if data.startswith(b"\x89PNG"):
+        return ".png"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return ".webp"
+    if data[:2] in (b"II", b"MM"):
+        return ".tif"
+    if data[:2] == b"BM":
+        return ".bmp"
+    return ".img"
+
+
+def _finish_stream(
+    source: str,
+    uri: str,
+    dest: Path,
+    cfg: FrameConfig,
+    previous: str | None,
+    local: bool,
+    playlist: bytes | None = None,
+) -> FrameResult:
+    if not local:
+        # Fetch the playlist ourselves first: an unreachable host, an error page or a
+        # time-out is reported exactly as for still images (and goes through this process's
+        # network policy) before an ffmpeg process is started.
+        if playlist is None:
+            playlist, ctype, _ = http_get(uri, cfg)
+            base_type = (ctype or "").split(";")[0].strip().lower()
+            if base_type.startswith("text/html") or _looks_like_html(playlist):
+                raise FrameError(
+                    "html_page",
+                    "the stream URL answered with an HTML page, not an HLS playlist",
+                    uri,
+                )
+        if not playlist.lstrip().startswith(b"#EXTM3U"):
+            raise FrameError("stream", "not an HLS playlist (no #EXTM3U header)", uri)
+        if cfg.allowed_hosts is not None:
+            _check_playlist_hosts(playlist, uri, cfg.allowed_hosts)
+    img = grab_stream_frame(source, cfg, local=local, uri_for_errors=uri)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise FrameError("stream", "could not encode the decoded frame as PNG", uri)
+    data = buf.tobytes()
+    return _judge_and_write(img, data, ".png", "hls", None, uri, dest, cfg, previous, 1)
+
+
+def _check_playlist_hosts(playlist: bytes, uri: str, allowed: tuple[str, ...]) -> None:
+    """Refuse a playlist that names segments or variant playlists on hosts not allowed
+    (ffmpeg, not this process, would fetch them)."""
+    for line in playlist.decode("utf-8", "replace").splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        try:
+            host = urlsplit(urljoin(uri, line)).hostname
+        except ValueError:
+            host = None
+        if host not in allowed:
+            raise FrameError(
+                "network",
+                f"the playlist names media on host {host}, not in FrameConfig.allowed_hosts",
+                uri,
+            )
+
+
+def grab_stream_frame(
+    source: str, cfg: FrameConfig, local: bool = False, uri_for_errors: str = ""
+) -> NDArray[np.uint8]:
+    """Decode one frame (H, W, 3) BGR uint8 from an HLS playlist URL or file."""
+    uri = uri_for_errors or source
+    backend = cfg.hls_backend
+    if backend == "auto":
+        backend = "ffmpeg" if shutil.which(cfg.ffmpeg_binary) else "opencv"
+    if backend == "ffmpeg":
+        return _grab_ffmpeg(source, cfg, local, uri)
+    return _grab_opencv(source, cfg, uri)
+
+
+def _grab_ffmpeg(source: str, cfg: FrameConfig, local: bool, uri: str) -> NDArray[np.uint8]:
+    exe = shutil.which(cfg.ffmpeg_binary)
+    if exe is None:
+        raise FrameError(
+            "stream",
+            f"ffmpeg binary {cfg.ffmpeg_binary!r} not found; install ffmpeg (apt-get install "
+            "ffmpeg) or set hls_backend='opencv'",
+            uri,
+        )
+    # A playlist names further URLs; allow only what this kind of source needs, so a remote
+    # playlist cannot make ffmpeg read local files.
+    protocols = "file,crypto,data" if local else "http,https,tcp,tls,crypto,data"
+    rw_timeout_us = str(int(max(cfg.read_timeout_s, 0.1) * 1e6))
+    with tempfile.TemporaryDirectory(prefix="planetcal-hls-") as tmp:
+        out = Path(tmp) / "frame.png"
+        # Warnings name the failing segment ("Failed to open segment 0"), errors only the input.
+        cmd = [exe, "-nostdin", "-hide_banner", "-loglevel", "warning"]
+        cmd += ["-protocol_whitelist", protocols]
+        if not local:
+            cmd += ["-rw_timeout", rw_timeout_us, "-user_agent", cfg.user_agent]
+        cmd += ["-i", source, "-an", "-frames:v", "1", "-f", "image2", "-c:v", "png", "-y"]
+        cmd += [str(out)]
+        t0 = time.monotonic()
+        try:
+            proc = subprocess.run(  # noqa: S603 - fixed argv, no shell
+                cmd, capture_output=True, timeout=cfg.stream_timeout_s, check=False
+            )
+        except subprocess.TimeoutExpired as exc:
+            raise FrameError(
+                "timeout", f"no frame from the stream within {cfg.stream_timeout_s:g} s", uri
+            ) from exc
+        elapsed = time.monotonic() - t0
+        err = proc.stderr.decode("utf-8", "replace").strip().splitlines()
+        last = "; ".join(_strip_ffmpeg_prefix(line) for line in err[-3:])
+        if proc.returncode != 0 or not out.is_file():
+            lowered = " ".join(err).lower()
+            reason: FrameReason = "stream"
+            # ffmpeg's HLS demuxer reports a segment whose read hit -rw_timeout only as
+            # "Failed to open segment"; a refused connection fails at once, a timeout late.
+            segment_failed = "failed to open segment" in lowered or "error when loading" in lowered
+            http_error = re.search(r"http error (\d{3})|server returned (\d{3})", lowered)
+            if http_error:
+                reason = "http_status"
+            elif "timed out" in lowered or (segment_failed and elapsed >= 0.9 * cfg.read_timeout_s):
+                reason = "timeout"
+            elif any(
+                s in lowered
+                for s in ("connection refused", "failed to resolve", "network is unreachable")
+            ):
+                reason = "network"
+            if http_error:
+                # The first HTTP error names the cause; later lines only its consequences.
+                first = next(
+                    line for line in err if re.search(r"(?i)http error|server returned", line)
+                )
+                last = f"{_strip_ffmpeg_prefix(first)}; {last}"
+            raise FrameError(
+                reason,
+                f"ffmpeg could not decode a frame (exit {proc.returncode}, {elapsed:.1f} s): "
+                f"{last or 'no output'}",
+                uri,
+            )
+        img = cv2.imread(str(out), cv2.IMREAD_COLOR)
+        log.debug("grabbed a frame from %s in %.2f s", redact_uri(uri), time.monotonic() - t0)
+    if img is None:
+        raise FrameError("stream", "ffmpeg wrote a frame OpenCV cannot read", uri)
+    return np.asarray(img, dtype=np.uint8)
+
+
+def _strip_ffmpeg_prefix(line: str) -> str:
+    # "[hls @ 0x55d...] Failed to open segment 0" -> "hls: Failed to open segment 0"; URLs
+    # inside ffmpeg's messages lose credentials and query strings too.
+    if line.startswith("[") and "]" in line:
+        tag, rest = line[1:].split("]", 1)
+        line = f"{tag.split(' @ ')[0]}: {rest.strip()}"
+    return " ".join(redact_uri(w) if "://" in w else w for w in line.split())
+
+
+def _grab_opencv(source: str, cfg: FrameConfig, uri: str) -> NDArray[np.uint8]:
+    timeout_ms = int(cfg.stream_timeout_s * 1000)
+    params = [
+        cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
+        timeout_ms,
+        cv2.CAP_PROP_READ_TIMEOUT_MSEC,
+        int(cfg.read_timeout_s * 1000),
+    ]
+    cap = cv2.VideoCapture(source, cv2.CAP_FFMPEG, params)
+    try:
+        if not cap.isOpened():
+            raise FrameError("stream", "OpenCV's FFmpeg backend could not open the stream", uri)
+        ok, img = cap.read()
+    finally:
+        cap.release()
+    if not ok or img is None:
+        raise FrameError("stream", "OpenCV opened the stream but decoded no frame", uri)
+    return np.asarray(img, dtype=np.uint8)
+
+
+# --- judging -------------------------------------------------------------------------------
+
+
+def frame_statistics(img: NDArray[Any], cfg: FrameConfig) -> tuple[float, float, float]:
+    """(mean, std, flat_fraction) of a frame (H, W) grey or (H, W, 3) BGR, uint8.
+
+    The frame is shrunk so its long side is ``cfg.analysis_px``; ``flat_fraction`` is the
+    share of ``flat_block_px`` square blocks whose grey-level std is below ``flat_block_std``.
+    """
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    h, w = grey.shape[:2]
+    scale = cfg.analysis_px / max(h, w)
+    if scale < 1.0:
+        grey = cv2.resize(
+            grey, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA
+        )
+    g = grey.astype(np.float32)
+    b = cfg.flat_block_px
+    hh, ww = (g.shape[0] // b) * b, (g.shape[1] // b) * b
+    if hh == 0 or ww == 0:
+        return float(g.mean()), float(g.std()), 1.0
+    blocks = g[:hh, :ww].reshape(hh // b, b, ww // b, b).std(axis=(1, 3))
+    return float(g.mean()), float(g.std()), float((blocks < cfg.flat_block_std).mean())
+
+
+def judge_frame(
+    img: NDArray[Any],
+    sha256: str,
+    cfg: FrameConfig,
+    previous_sha256: str | None = None,
+    uri: str = "",
+) -> tuple[float, float]:
+    """Raise :class:`FrameError` for a garbage frame; return (std, flat_fraction)."""
+    h, w = img.shape[:2]
+    if min(h, w) < cfg.min_side_px:
+        raise FrameError("too_small", f"{w}x{h} pixels is below min_side_px={cfg.min_side_px}", uri)
+    if w * h > cfg.max_pixels:
+        raise FrameError("too_large", f"{w}x{h} pixels exceeds max_pixels={cfg.max_pixels}", uri)
+    if sha256 in cfg.placeholder_sha256:
+        raise FrameError("placeholder", "the frame is a known placeholder image", uri)
+    if previous_sha256 is not None and sha256 == previous_sha256:
+        raise FrameError(
+            "frozen",
+            f"identical to the previous fetch (sha256 {sha256[:12]}...): camera frozen",
+            uri,
+        )
+    mean, std, flat = frame_statistics(img, cfg)
+    if std < cfg.min_std:
+        tone = "black" if mean < 40 else "white" if mean > 215 else "grey"
+        raise FrameError(
+            "blank", f"{tone} frame (grey mean {mean:.0f}, std {std:.2f} < {cfg.min_std:g})", uri
+        )
+    if flat > cfg.max_flat_fraction:
+        raise FrameError(
+            "placeholder",
+            f"{flat:.0%} of the frame is uniform (limit {cfg.max_flat_fraction:.0%}): a 'camera "
+            "offline' card or a lens covered by snow or fog",
+            uri,
+        )
+    return std, flat
+
+
+def _judge_and_write(
+    img: NDArray[np.uint8],
+    data: bytes,
+    ext: str,
+    kind: Literal["file", "http", "hls"],
+    ctype: str | None,
+    uri: str,
+    dest: Path,
+    cfg: FrameConfig,
+    previous: str | None,
+    attempts: int,
+) -> FrameResult:
+    sha = hashlib.sha256(data).hexdigest()
+    std, flat = judge_frame(img, sha, cfg, previous, uri)
+    out = Path(dest).with_suffix(ext)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    h, w = img.shape[:2]
+    return FrameResult(
+        path=out,
+        sha256=sha,
+        width=int(w),
+        height=int(h),
+        kind=kind,
+        content_type=ctype,
+        n_bytes=len(data),
+        fetched_at=datetime.now(UTC),
+        std=std,
+        flat_fraction=flat,
+        attempts=attempts,
+    )
