@@ -5,17 +5,17 @@ pycolmap 4.2.1 ships ``pycolmap.panorama`` (the ``panorama_sfm`` example as a mo
 the paper-like recipe -- 12 yaw views at pitch 0, 90 degrees FoV -- is assembled from the
 same module's pieces, step for step as ``run_perspective`` does: render the views with
 ``PanoProcessor`` (which also writes COLMAP's wedge masks: each panorama pixel is
-extracted in one view only, the +-15 degree wedge nearest the view's axis -- DESIGN.md
-notes that this leaves views few shared features), SIFT extraction per rig sensor folder,
+extracted in one view only, the +-15 degree wedge nearest the view's axis, so that
+neighbouring views share few features), SIFT extraction per rig sensor folder,
 ``apply_rig_config``, sequential (or exhaustive) matching with rig verification and no
 pairs inside one frame, incremental mapping with fixed rig and intrinsics.
 
 Then what a user adds to get metres: a plain Sim3 to the panoramas' reported GPS with
 ``pycolmap.align_reconstruction_to_locations`` (targets shifted away from the origin
 first: it can fail with few positions centred on the origin), and the road plane with
-our :func:`tasks.ground_plane.fit_ground_plane` (with a wider tilt and height band than
+our :func:`tasks.sfm.ground_plane.fit_ground_plane` (with a wider tilt and height band than
 ours: see ``PeerConfig.ground``). The result is written as a site model
-(:mod:`tasks.site_model` layout, COLMAP's own keypoints and descriptors), so the SAME
+(:mod:`tasks.sfm.site_model` layout, COLMAP's own keypoints and descriptors), so the SAME
 localization and evaluation as ours run on it unchanged.
 
     .venv/bin/python -m benchmarks.colmap_peer --world DIR --out DIR [--matcher exhaustive]
@@ -48,7 +48,7 @@ from planetcal.tasks.sfm.retrieval import RetrievalConfig, RetrievalIndex
 log = get_logger("benchmarks.colmap_peer")
 
 # COLMAP stores SIFT descriptors as uint8 of the unit-norm RootSIFT vector times 512; our
-# SIFT (tasks.features.sift) uses the float unit-norm RootSIFT vector: divide to compare.
+# SIFT (tasks.sfm.features.sift) uses the float unit-norm RootSIFT vector: divide to compare.
 COLMAP_DESCRIPTOR_SCALE = 512.0
 
 
@@ -70,8 +70,8 @@ class PeerConfig:
     # If the plain-Sim3 model yields no road plane, level it with gravity and retry.
     level_fallback: bool = True
     # Relaxed against ours (10 deg, +-1 m, 30 inliers): a plain GPS Sim3 tilts the model
-    # (DESIGN.md), and a user would take the road plane the points give; the tilt then
-    # shows in the distance errors instead of rejecting the site outright.
+    # (GPS altitude is the worst coordinate), and a user would take the road plane the
+    # points give; the tilt then shows in the distance errors instead of rejecting the site.
     ground: GroundPlaneConfig = field(
         default_factory=lambda: GroundPlaneConfig(
             max_tilt_deg=30.0, height_band_m=2.5, min_inliers=15
@@ -153,7 +153,7 @@ def run_peer(
     """COLMAP's panorama pipeline on ``images`` (spherical ones; others are skipped), then
     GPS Sim3 + road plane, written as a site model in ``out_dir`` (atomically).
 
-    Stages are recorded in the current :class:`~tasks.profiling.Profiler`, if any, as
+    Stages are recorded in the current :class:`~tasks.pipeline.profiling.Profiler`, if any, as
     cutting, extraction, matching, mapping, registration, plane, write. Never raises for
     the site's own failure: returns status ``rejected`` with the reason.
     """

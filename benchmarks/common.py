@@ -1,12 +1,18 @@
-"""Shared benchmark helpers: machine description, atomic JSON and Markdown writing into
-``benchmarks/results/``, and small table/number formatting."""
+"""Shared benchmark helpers: a result's ``meta`` (commit, config hash, machine, date,
+command) and its atomic JSON and Markdown files (:func:`write_result`), machine
+description, and small table/number formatting."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 import os
 import platform
+import re
+import shlex
+import subprocess
 import sys
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -51,11 +57,14 @@ def _atomic_write(path: Path, text: str) -> Path:
     return path
 
 
+def _plain(obj: Any) -> Any:
+    """``obj`` as plain JSON values: numpy and paths converted, non-finite floats None."""
+    return _clean(json.loads(json.dumps(obj, default=_json_default)))
+
+
 def write_json(path: Path, obj: Any) -> Path:
     """Write ``obj`` as indented strict JSON (NaN/inf -> null), atomically."""
-    text = json.dumps(
-        _clean(json.loads(json.dumps(obj, default=_json_default))), indent=2, allow_nan=False
-    )
+    text = json.dumps(_plain(obj), indent=2, allow_nan=False)
     return _atomic_write(path, text + "\n")
 
 
@@ -111,6 +120,180 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
+def cpu_model() -> str | None:
+    """The CPU's model name (``/proc/cpuinfo``, else :func:`platform.processor`), or None."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip() or None
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def machine_summary() -> dict[str, Any]:
+    """The machine of a result's ``meta``: CPU model, cores, memory (GiB) and GPU ("none":
+    onnxruntime runs on its CPU provider and pycolmap's wheel has no CUDA), OS, Python."""
+    try:
+        import psutil
+
+        memory: float | None = round(psutil.virtual_memory().total / (1 << 30), 1)
+    except Exception:
+        memory = None
+    return {
+        "cpu_model": cpu_model(),
+        "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "memory_gib": memory,
+        "gpu": "none",
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+    }
+
+
+def _git(*args: str) -> str | None:
+    try:
+        proc = subprocess.run(
+            ["git", *args], cwd=REPO, capture_output=True, text=True, check=True, timeout=60
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return proc.stdout.strip()
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str | None:
+    """The commit a benchmark measures: ``git rev-parse HEAD``, with ``-dirty`` when the
+    checkout differs from it outside ``benchmarks/results`` (results a run writes are not
+    code); None outside a git checkout. The first call fixes it for the process: benchmarks
+    call it when they start, so a commit made during a long run does not relabel it."""
+    head = _git("rev-parse", "HEAD")
+    if not head:
+        return None
+    changes = _git("status", "--porcelain", "--", ".", ":(exclude)benchmarks/results")
+    return head + ("-dirty" if changes else "")
+
+
+def bench_command(module: str, argv: Sequence[str] | None = None) -> str:
+    """The command line of benchmark ``module`` (``site_speed``) run with ``argv`` (default:
+    this process's arguments), as a user would type it."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    return shlex.join(["python", "-m", f"benchmarks.{module}", *args])
+
+
+def config_hashes(config: Any) -> Any:
+    """``config`` as it goes into ``meta``: a dataclass config -> its hash
+    (:func:`tasks.config.config_hash`); a dict -> the same per value; a string (a hash
+    already) or None as given."""
+    from planetcal.tasks.config import config_hash
+
+    if config is None or isinstance(config, str):
+        return config
+    if isinstance(config, dict):
+        return {str(k): config_hashes(v) for k, v in config.items()}
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return config_hash(config)
+    raise TypeError(f"not a config: {type(config).__name__}")
+
+
+PATHS_NOTE = "relative to this file's folder; one outside the checkout is cut to .../<last part>"
+
+# An absolute POSIX path of two or more parts, not inside a word or a relative path.
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~/-])/(?:[\w.@+-]+/)+[\w.@+-]*")
+
+
+def result_meta(config: Any = None, command: str | None = None) -> dict[str, Any]:
+    """A result's ``meta``: the commit it was measured on (:func:`code_version`), the hash
+    of its config, the machine (:func:`machine_summary`), the date (UTC) and the command."""
+    return {
+        "commit": code_version(),
+        "config_hash": config_hashes(config),
+        "machine": machine_summary(),
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "command": command,
+        "paths": PATHS_NOTE,
+    }
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.relative_to(folder)
+    except ValueError:
+        return False
+    return True
+
+
+def strip_machine_paths(obj: Any, out_dir: Path) -> Any:
+    """``obj`` (plain JSON values, or a string) with each absolute path in its strings made
+    relative to ``out_dir`` when it lies in ``out_dir`` or in the same checkout, else cut
+    to ``.../<last part>``: a result names no folder of the machine it was measured on."""
+    out = Path(os.path.abspath(out_dir))
+    repo = Path(os.path.abspath(REPO))
+
+    def fix(match: re.Match[str]) -> str:
+        p = Path(os.path.normpath(match.group(0)))
+        if _inside(p, out) or (_inside(p, repo) and _inside(out, repo)):
+            return os.path.relpath(p, out)
+        return f".../{p.name}"
+
+    if isinstance(obj, str):
+        return _ABSOLUTE_PATH.sub(fix, obj)
+    if isinstance(obj, dict):
+        return {
+            strip_machine_paths(k, out_dir): strip_machine_paths(v, out_dir) for k, v in obj.items()
+        }
+    if isinstance(obj, list):
+        return [strip_machine_paths(v, out_dir) for v in obj]
+    return obj
+
+
+def meta_line(meta: dict[str, Any]) -> str:
+    """One Markdown paragraph naming the commit, machine, date and command of ``meta``."""
+    m = meta.get("machine") or {}
+    commit = str(meta.get("commit") or "unknown")
+    head, dirty, _ = commit.partition("-dirty")
+    commit = head[:12] + dirty
+    parts = [
+        m.get("cpu_model"),
+        f"{m['cores']} cores" if m.get("cores") else None,
+        f"{m['memory_gib']} GiB" if m.get("memory_gib") else None,
+    ]
+    machine = ", ".join(p for p in parts if p) or "a machine not recorded"
+    if m.get("note"):
+        machine += f" ({m['note']})"
+    gpu = m.get("gpu") or "none"
+    machine += ", no GPU" if gpu == "none" else f", GPU {gpu}"
+    text = (
+        f"Measured at commit `{commit}`"
+        + (f" ({meta['commit_note']})" if meta.get("commit_note") else "")
+        + f" on {machine}, {str(meta.get('date') or '')[:10] or 'date unknown'}"
+    )
+    if meta.get("command"):
+        text += f": `{meta['command']}`"
+    return text + "."
+
+
+def write_result(
+    out_dir: Path,
+    name: str,
+    data: dict[str, Any],
+    markdown: str,
+    config: Any = None,
+    command: str | None = None,
+) -> tuple[Path, Path]:
+    """Write a benchmark's result as ``OUT/NAME.json`` (``data`` with ``meta`` first, see
+    :func:`result_meta`) and ``OUT/NAME.md`` (``markdown`` and a line naming the commit,
+    machine and command), atomically; absolute paths in both become relative
+    (:func:`strip_machine_paths`). ``config``: the benchmark's config dataclass, a dict of
+    them (per variant), or None where it has none. Returns the two paths."""
+    out_dir = Path(out_dir)
+    meta = result_meta(config, command)
+    body = {k: v for k, v in _plain(data).items() if k != "meta"}
+    doc = strip_machine_paths({"meta": meta, **body}, out_dir)
+    md = strip_machine_paths(markdown, out_dir).rstrip("\n") + "\n\n" + meta_line(doc["meta"])
+    return write_json(out_dir / f"{name}.json", doc), write_markdown(out_dir / f"{name}.md", md)
+
+
 def load_note(
     before: Sequence[float] | None, after: Sequence[float] | None, cpus: int | None
 ) -> str:
@@ -151,7 +334,7 @@ def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
 
 
 def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -> Any:
-    """``tasks.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
+    """``tasks.sfm.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
     (per view), ``resize_max`` (longest side the extractor sees, px), ``views`` (per
     panorama), ``view_px`` (square view size), ``view_pitch`` (degrees, up +),

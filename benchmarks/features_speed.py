@@ -17,7 +17,7 @@ on a few pairs.
 
 The pairs are what the site pipeline matches: views cut from the panoramas of a synthetic
 ``standard`` site (1024x1024, 12 per panorama), masked, features extracted, pairs selected
-by geometry + retrieval (tasks.retrieval), then ``--pairs`` of them drawn at random. Every
+by geometry + retrieval (tasks.sfm.retrieval), then ``--pairs`` of them drawn at random. Every
 mode runs on every pair, interleaved pair by pair, so load from other users of the box
 falls on all modes alike. Per pair: process CPU seconds (the load-robust figure), wall
 seconds, matches, RANSAC-fundamental inliers, and the overlap with the full-depth matches
@@ -29,8 +29,10 @@ costs, not a site run.
 
     .venv/bin/python -m benchmarks.features_speed [--pairs 20] [--panoramas 4] [--world DIR]
 
-Writes benchmarks/results/features_speed.json and .md. Needs the models built (the split
-graphs for ``adaptive+reuse``: ``planetcal models build``).
+Writes ``features_speed.json`` and ``.md`` into ``--out`` (default benchmarks/results).
+Needs the models built (the split graphs for ``adaptive+reuse``: ``planetcal models
+build``). One module over 600 lines because the modes, the per-view timing, the projection
+and the report all read one result document.
 """
 
 from __future__ import annotations
@@ -56,11 +58,12 @@ if str(REPO) not in sys.path:
 
 from benchmarks.common import (  # noqa: E402
     RESULTS_DIR,
+    bench_command,
+    code_version,
     load_note,
     machine_info,
     markdown_table,
-    write_json,
-    write_markdown,
+    write_result,
 )
 from planetcal.tasks.log import get_logger  # noqa: E402
 from planetcal.tasks.sfm.features.base import FeatureConfig, Features  # noqa: E402
@@ -167,7 +170,7 @@ def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str
 
 
 def select_site_pairs(views: list[dict[str, Any]], feats: list[Features]) -> list[tuple[int, int]]:
-    """The pipeline's pairs (geometry + retrieval, tasks.retrieval) as view index pairs."""
+    """The pipeline's pairs (geometry + retrieval, tasks.sfm.retrieval) as view index pairs."""
     from planetcal.tasks.sfm.retrieval import (
         RetrievalConfig,
         RetrievalIndex,
@@ -514,7 +517,7 @@ def markdown(report: dict[str, Any]) -> str:
     args = report["args"]
     md = [
         "# Learned features on the CPU (onnxruntime), on a synthetic site's view pairs\n",
-        f"{report['machine'].get('cpu_count')}-core CPU dev box, {report['ort']['threads']} "
+        f"{report['machine'].get('cpu_count')}-core CPU, {report['ort']['threads']} "
         f"intra-op threads; {report['load_note']}. World: `{report['world']}` "
         f"({args['panoramas']} panoramas, 1024x1024 views). Every mode ran on the same "
         f"{args['pairs']} pairs drawn from the site's geometry+retrieval pairs, interleaved "
@@ -709,6 +712,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     args = ap.parse_args(argv)
     args.budgets = args.budgets or [2048, 1024]
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
 
     from planetcal.tasks.sfm.features.models import models_available, models_dir, ort_settings
 
@@ -741,8 +745,10 @@ def main(argv: list[str] | None = None) -> int:
             kind: project(r, args.site_views, args.site_pairs) for kind, r in results.items()
         },
     }
-    out_json = write_json(args.out / "features_speed.json", report)
-    write_markdown(args.out / "features_speed.md", markdown(report))
+    out_json, _ = write_result(
+        args.out, "features_speed", report, markdown(report),
+        command=bench_command("features_speed", argv),
+    )  # fmt: skip
     log.info("wrote %s", out_json)
     return 0
 

@@ -3,25 +3,27 @@
     .venv/bin/python -m benchmarks.lund_holdout [--n 5] [--features sift[,aliked]]
         [--learned-holdouts 1] [--work build/lund-holdout] [--out benchmarks/results]
 
-The Lund street (``../shared/data/opensfm-lund``, 29 phone photos 1024x768 with EXIF GPS
+The Lund street (OpenSfM's ``lund`` data set, ``--data``, by default
+``../shared/data/opensfm-lund`` beside the checkout; 29 phone photos 1024x768 with EXIF GPS
 and focal) is reconstructed once with all 29 photos (the reference) by the project's own
-:func:`tasks.reconstruct.reconstruct_site`, with the configuration of the Lund test in
+:func:`tasks.sfm.reconstruct.reconstruct_site`, with the configuration of the Lund test in
 ``tests/test_reconstruct_e2e.py`` (the ``default`` preset with SIFT, 4096 keypoints at
 1024 px, Lowe ratio 0.85). Five photos spread along the street (centres of five equal
 bins of the registered photos in capture order, i.e. file-name order: the photos carry no
 capture time) are then held out in turn: the site is rebuilt from the other 28 and the
-held-out photo is localized with :func:`tasks.localize.localize_frame` from its pixels
-alone (a decoded RGB array: no EXIF, so focal, principal point and distortion are all
-unknown) and gated with :func:`tasks.gates.apply_gates`, as ``tasks/calibrate.py`` does,
+held-out photo is localized with :func:`tasks.localization.localize.localize_frame` from
+its pixels alone (a decoded RGB array: no EXIF, so focal, principal point and distortion
+are all unknown) and gated with :func:`tasks.localization.gates.apply_gates`, as
+``tasks/pipeline/calibrate.py`` does,
 with its EXIF GPS as the catalog location (the position gate's prior; it does not enter
 the estimate).
 
 Every model uses the same ENU origin (the mean EXIF position of the 29 photos, the rule of
-``tasks.reconstruct.default_origin`` for a photo-only site), so figures compare directly:
+``tasks.sfm.reconstruct.default_origin`` for a photo-only site), so figures compare directly:
 
 * focal error (%) of the mean of fx and fy against the EXIF focal, 995.6 px: EXIF
   ``FocalLengthIn35mmFilm`` 35 mm on the 36 mm film width, 35 / 36 x 1024 (the rule of
-  ``tasks.providers.local``; ``FocalLength`` 4.3 mm has no ``FocalPlaneXResolution`` to
+  ``tasks.imagery.providers.local``; ``FocalLength`` 4.3 mm has no ``FocalPlaneXResolution`` to
   give the sensor width, so the 35 mm figure is the only route to pixels); and against the
   photo's focal as the full model's bundle adjustment refined it;
 * position error (m, horizontal and vertical, ENU) against the photo's EXIF GPS (a phone
@@ -36,7 +38,8 @@ observed intrinsics (see :func:`localization_variants`). Site models are written
 config, origin, features) is unchanged; their build time is kept beside them. Learned
 features are measured on ``--learned-holdouts`` photos (the middle ones), against a full
 model built with the same features. Writes ``lund_holdout.json`` and ``lund_holdout.md``
-into ``--out``.
+into ``--out``. One module over 600 lines because the hold-out loop, the model alignment
+and the report share one result document.
 """
 
 from __future__ import annotations
@@ -60,12 +63,14 @@ from benchmarks.colmap_peer import _umeyama
 from benchmarks.common import (
     REPO,
     RESULTS_DIR,
+    bench_command,
+    code_version,
     fmt,
     load_note,
     machine_info,
     markdown_table,
     write_json,
-    write_markdown,
+    write_result,
 )
 from planetcal.tasks.log import get_logger
 
@@ -85,7 +90,7 @@ def exif_focal(path: Path, width: int, height: int) -> dict[str, Any]:
     """The photo's EXIF focal in pixels.
 
     ``focal_px``: ``FocalLengthIn35mmFilm`` (mm) / 36 mm x the longer image side (px), the
-    film-width rule ``tasks.providers.local`` uses; ``focal_px_diagonal``: the same figure
+    film-width rule ``tasks.imagery.providers.local`` uses; ``focal_px_diagonal``: the same figure
     on the 43.3 mm film diagonal x the image diagonal (px), the other common reading;
     ``sensor_width_mm``: the width implied by ``FocalLength`` and the 35 mm figure.
     """
@@ -127,7 +132,7 @@ def choose_holdouts(names_in_order: list[str], registered: set[str], n: int) -> 
 
 def common_origin(records: list[Any]) -> Any:
     """ENU origin of every model: mean EXIF lat/lon/alt of the photos (metres, WGS84),
-    as ``tasks.reconstruct.default_origin`` places a photo-only site."""
+    as ``tasks.sfm.reconstruct.default_origin`` places a photo-only site."""
     from planetcal.tasks.geo import EnuFrame
 
     alts = [r.alt for r in records if r.alt is not None]
@@ -157,7 +162,7 @@ def localization_variants() -> dict[str, Any]:
     the usual phone camera (principal point at the centre, fx = fy, p1 = p2 = 0; k1, k2
     free), ``focal_only`` also drops distortion (pose and one focal: P4Pf refined), and
     ``fixed_points`` leaves out the joint refinement (the site's points held)."""
-    from planetcal.tasks.localization.localize import LocalizationConfig
+    from planetcal.tasks.localization.config import LocalizationConfig
 
     return {
         "default": LocalizationConfig(),
@@ -341,12 +346,14 @@ def localize_holdout(
     """Localize one photo (pixels only) in ``site``, gate it and compare with EXIF, GPS and
     the reference model (directly, and after ``align`` maps the hold-out model onto the
     reference). Lengths in metres (ENU), angles in degrees, focal in pixels."""
+    from planetcal.tasks.localization.config import LocalizationConfig
+    from planetcal.tasks.localization.frame import read_frame
     from planetcal.tasks.localization.gates import (
         GateConfig,
         apply_gates,
         camera_height_above_plane,
     )
-    from planetcal.tasks.localization.localize import LocalizationConfig, localize_frame, read_frame
+    from planetcal.tasks.localization.localize import localize_frame
 
     image = read_frame(Path(record.uri))  # decoded RGB: EXIF (focal, GPS) is gone
     prior = (float(record.lat), float(record.lon))
@@ -420,18 +427,21 @@ def localize_holdout(
 # --- report ---------------------------------------------------------------------------
 
 
-PROVENANCE_FILES = (
-    "tasks/localize.py",
-    "tasks/reconstruct.py",
-    "tasks/gates.py",
-    "tasks/features/base.py",
-    "tasks/features/sift.py",
-    "tasks/features/learned.py",
-)
+# The packages measured: a module moved or split within them keeps its package's hash key.
+PROVENANCE_PACKAGES = ("tasks/localization", "tasks/sfm")
+
+
+def _package_digest(folder: Path) -> str:
+    """sha256 (16 hex) over the names and bytes of the ``.py`` files under ``folder``."""
+    h = hashlib.sha256()
+    for f in sorted(folder.rglob("*.py")):
+        h.update(f.relative_to(folder).as_posix().encode())
+        h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()[:16]
 
 
 def _provenance() -> dict[str, Any]:
-    """Git commit, the modified tracked files, and sha256 (16 hex) of the modules measured."""
+    """Git commit, the modified tracked files, and sha256 (16 hex) of the packages measured."""
     out: dict[str, Any] = {}
     try:
         out["git_commit"] = subprocess.run(
@@ -444,9 +454,7 @@ def _provenance() -> dict[str, Any]:
         out["git_modified"] = [ln[3:] for ln in dirty.splitlines()]
     except (OSError, subprocess.CalledProcessError):
         out["git_commit"] = None
-    out["sha256"] = {
-        m: hashlib.sha256((REPO / m).read_bytes()).hexdigest()[:16] for m in PROVENANCE_FILES
-    }
+    out["sha256"] = {m: _package_digest(REPO / m) for m in PROVENANCE_PACKAGES}
     return out
 
 
@@ -537,7 +545,7 @@ def markdown(doc: dict[str, Any]) -> str:
     hold = doc["holdouts"]
     lines = [
         "# Lund hold-out: real photos localized with unknown intrinsics\n",
-        f"{len(hold)} hold-out(s) of the 29 Lund photos (`../shared/data/opensfm-lund`); "
+        f"{len(hold)} hold-out(s) of the 29 Lund photos (OpenSfM's `lund` data set); "
         "each localized from its pixels alone (no EXIF) with `localize_frame` defaults in a "
         "model of the other 28 built by `reconstruct_site`, then gated (`GateConfig()` "
         "defaults, its EXIF GPS as the catalog location). "
@@ -682,6 +690,7 @@ def main(argv: list[str] | None = None) -> int:
     from planetcal.tasks.log import configure
 
     configure()
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     # Import the measured modules now, so the provenance hashes below are of the code run
     # (others edit the tree; a module imported later could differ from the hash).
     import planetcal.tasks.localization.gates
@@ -735,7 +744,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{c.features.resize_max} px" + (f", ratio {c.features.ratio}" if f == "sift" else "")
             for f, c in configs.items()
         },
-        "localization": "tasks.localize.LocalizationConfig() defaults; gates GateConfig()",
+        "localization": "LocalizationConfig() defaults; gates GateConfig()",
         "references": refs,
         "chosen": chosen,
         "holdouts": [],
@@ -762,8 +771,10 @@ def main(argv: list[str] | None = None) -> int:
         doc["provenance"]["changed_during_run"] = [
             m for m, h in now.items() if h != doc["provenance"]["sha256"].get(m)
         ]
-        write_json(args.out / "lund_holdout.json", doc)
-        write_markdown(args.out / "lund_holdout.md", markdown(doc))
+        write_result(
+            args.out, "lund_holdout", doc, markdown(doc), config=configs,
+            command=bench_command("lund_holdout", argv),
+        )  # fmt: skip
         return doc
 
     for feats, photo in plan:

@@ -1,7 +1,7 @@
 """The paper's ablation: reconstruction errors for N panoramas, with and without the
 panoramic (rig) constraint, on a synthetic world's site.
 
-    .venv/bin/python benchmarks/reconstruction_ablation.py --world DIR [--site ID]
+    .venv/bin/python -m benchmarks.reconstruction_ablation [--world DIR] [--site ID]
         [--n 2,4,8,12] [--preset small] [--features sift] [--out benchmarks/results]
 
 For each N (up to the panoramas the site has) the N panoramas nearest the site's centre
@@ -27,7 +27,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import RESULTS_DIR, machine_info, markdown_table, write_json, write_markdown  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    RESULTS_DIR,
+    bench_command,
+    code_version,
+    machine_info,
+    markdown_table,
+    write_result,
+)
 from planetcal.tasks.evaluate.metrics import evaluate_site  # noqa: E402
 from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider  # noqa: E402
 from planetcal.tasks.log import configure, get_logger  # noqa: E402
@@ -70,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     configure(logging.INFO)
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     if args.world is None:
         args.world = _default_world()
     gt = json.loads((args.world / "ground_truth.json").read_text())
@@ -106,7 +114,6 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "rows": rows,
     }
-    write_json(args.out / "reconstruction_ablation.json", doc)
     headers = [
         "N",
         "rig",
@@ -132,11 +139,14 @@ def main(argv: list[str] | None = None) -> int:
         ]
         for r in rows
     ]
-    write_markdown(
-        args.out / "reconstruction_ablation.md",
+    write_result(
+        args.out,
+        "reconstruction_ablation",
+        doc,
         f"# Reconstruction ablation ({site['site_id']}, {args.features}, preset {args.preset})\n\n"
-        + markdown_table(headers, table, digits=2)
-        + "\n",
+        + markdown_table(headers, table, digits=2),
+        config=base,
+        command=bench_command("reconstruction_ablation", argv),
     )
     try:
         import matplotlib

@@ -1,13 +1,14 @@
 """Fraction of a site model's 3D points on moving objects, before and after the
-consistency filter (tasks.masks), on a synthetic world.
+consistency filter (tasks.sfm.masks), on a synthetic world.
 
-    .venv/bin/python benchmarks/reconstruction_dynamic.py --world DIR --site-dir SITE_DIR
+    .venv/bin/python -m benchmarks.reconstruction_dynamic --world DIR --site-dir SITE_DIR
 
 The synthetic world's static geometry is rebuilt from its config and seed (the same
 generator call the world used), and a point counts as "off the static scene" (on a moving
 car or pedestrian, or a bad triangulation) when it lies more than ``--tol`` metres from
 every static surface. Kept points are ``points.ply``; the filter's removals are
-``points_removed.ply``; before = kept + removed.
+``points_removed.ply``; before = kept + removed. Writes ``reconstruction_dynamic.json``
+and ``.md`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -16,19 +17,27 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    RESULTS_DIR,
+    bench_command,
+    code_version,
+    machine_info,
+    markdown_table,
+    write_result,
+)
 from planetcal.tasks.geo import EnuFrame  # noqa: E402
 from planetcal.tasks.sfm.georegister import GeoRegistrationConfig, register_to_enu  # noqa: E402
 from planetcal.tasks.sfm.site_model import SiteModel  # noqa: E402
 
 
 def read_ply_xyz(path: Path) -> np.ndarray:
-    """Points (N, 3) of a PLY written by tasks.site_model.write_ply."""
+    """Points (N, 3) of a PLY written by tasks.sfm.site_model.write_ply."""
     data = path.read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
     n = int(
@@ -68,6 +77,22 @@ def static_distance(world: Path, site_index: int, p_in_gt_enu: np.ndarray) -> np
     return np.asarray(d.numpy(), dtype=np.float64)
 
 
+def markdown(res: dict[str, Any]) -> str:
+    """The result as a Markdown table: points off the static scene, before and after."""
+    rows = [
+        ["before the filter", res["points_before"], res["off_static_before"],
+         100 * res["fraction_before"]],
+        ["after the filter", res["points_after"], res["off_static_after"],
+         100 * res["fraction_after"]],
+    ]  # fmt: skip
+    return (
+        "# Points on moving objects, before and after the consistency filter\n\n"
+        f"Site model `{res['site_dir']}`; a point is off the static scene when it lies more "
+        f"than {res['tolerance_m']} m from every static surface.\n\n"
+        + markdown_table(["points", "count", "off the static scene", "share %"], rows, digits=1)
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--world", type=Path, required=True)
@@ -76,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tol", type=float, default=0.3)
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     args = ap.parse_args(argv)
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     model = SiteModel.load(args.site_dir)
     gt = json.loads((args.world / "ground_truth.json").read_text())["sites"][args.site_index]
     o = gt["origin"]
@@ -132,7 +158,10 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
     }
     sys.stdout.write(json.dumps({k: v for k, v in res.items() if k != "machine"}) + "\n")
-    write_json(args.out / "reconstruction_dynamic.json", res)
+    write_result(
+        args.out, "reconstruction_dynamic", res, markdown(res),
+        command=bench_command("reconstruction_dynamic", argv),
+    )  # fmt: skip
     return 0
 
 

@@ -1,18 +1,17 @@
 """Renderer speed: one synthetic site, 10 panoramas at 4096 x 2048 and 4 traffic cameras
-(issue 3, item 8: target under 60 s on the 2-core dev box).
+(issue 3, item 8: target under 60 s on a 2-core CPU).
 
 Times the site build (geometry + procedural textures) once, then renders the same jobs
 (the same moving objects, lighting and noise) once per worker setting, side by side in one
 run: serial in-process (``1``) and the default process pool (``0``), by default. For each
 setting it records wall-clock seconds (worker start-up included), CPU seconds of this
-process and its workers, and the 1-minute load average before and after, since the dev box
-is shared and wall time alone overstates the renderer's cost when others compete for the
-cores. It also checks that every setting gives the same image bytes.
+process and its workers, and the 1-minute load average before and after, since on a shared
+machine wall time alone overstates the renderer's cost when others compete for the cores. It also checks that every setting gives the same image bytes.
 
     .venv/bin/python -m benchmarks.render_speed [--panoramas 10] [--width 4096] [--cameras 4]
-        [--workers 1,0]
+        [--workers 1,0] [--out benchmarks/results]
 
-Writes benchmarks/results/render_speed.json and .md.
+Writes ``render_speed.json`` and ``.md`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -23,25 +22,28 @@ import os
 import resource
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from benchmarks.common import (
     RESULTS_DIR,
+    bench_command,
+    code_version,
     load_note,
     machine_info,
     markdown_table,
-    write_json,
-    write_markdown,
+    write_result,
 )
 from planetcal.tasks.geo import world_from_cam_rotation, world_from_pano_rotation
 from planetcal.tasks.simulate import preset_config
+from planetcal.tasks.simulate.cameras import sample_intrinsics
+from planetcal.tasks.simulate.captures import sample_lighting
 from planetcal.tasks.simulate.parallel import RenderJob, RenderPool, resolve_workers
-from planetcal.tasks.simulate.render import skip_noise
 from planetcal.tasks.simulate.scene import Site, build_site, dynamic_objects
+from planetcal.tasks.simulate.sensor import skip_noise
 from planetcal.tasks.simulate.textures import sky_texture
-from planetcal.tasks.simulate.world import sample_intrinsics, sample_lighting
 
 CAMERA_SIZE = (1920, 1080)
 
@@ -55,8 +57,8 @@ def _children_cpu_s() -> float:
 def _jobs(
     site: Site, n_panoramas: int, width: int, n_cameras: int, rng: np.random.Generator
 ) -> list[RenderJob]:
-    """The benchmark's render jobs; the random draws follow the order of the serial loop
-    this benchmark timed before the process pool (same scenes, same images)."""
+    """The benchmark's render jobs, with the random draws in the order of a serial render
+    loop, so every worker setting renders the same scenes to the same images."""
     cfg = preset_config("standard", seed=0)
     light = sample_lighting(rng, cfg.lighting_gap, cfg.shadows)
     sky = sky_texture(rng, 512, light.cloudiness)
@@ -163,7 +165,7 @@ def run(
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--panoramas", type=int, default=10)
     ap.add_argument("--width", type=int, default=4096)
@@ -174,10 +176,11 @@ def main() -> None:
         default="1,0",
         help="comma-separated worker counts to time side by side (0 = the default count)",
     )
-    a = ap.parse_args()
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    a = ap.parse_args(argv)
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     workers = tuple(int(w) for w in a.workers.split(","))
     res = run(a.panoramas, a.width, a.cameras, a.seed, workers)
-    write_json(RESULTS_DIR / "render_speed.json", res)
     rows: list[list[Any]] = [
         ["site build (geometry + textures)", "–", res["site_build_wall_s"], res["site_build_cpu_s"]]
         + ["–", "–"],
@@ -207,9 +210,13 @@ def main() -> None:
         f"Load is the 1-minute load average; {res['load_note']}.\n"
         f"Machine: {res['machine']['cpu_count']} CPUs, {res['machine']['platform']}.\n"
     )
-    write_markdown(RESULTS_DIR / "render_speed.md", md)
+    write_result(
+        a.out, "render_speed", res, md, config=preset_config("standard", seed=a.seed),
+        command=bench_command("render_speed", argv),
+    )  # fmt: skip
     sys.stdout.write(md)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,16 +1,20 @@
 """Replay the metric scale's road level on site models already built, under other settings of
 the road-level search (``GroundPlaneConfig``), against the worlds' ground truth.
 
-A change to :func:`tasks.ground_plane.road_levels_under_track` or
-:func:`tasks.ground_plane.road_level` changes every site's scale, and measuring it end to end
+A change to :func:`tasks.sfm.ground_plane.road_levels_under_track` or
+:func:`tasks.sfm.ground_plane.road_level` changes every site's scale, and measuring it end to end
 means rebuilding every site model (over an hour here). The scale cue needs only the site's
 points, its panorama centres and the capture track, all in the stored model: undo the
 applied height factor, search the levels again with each setting, combine with the GPS scale
 as the pipeline does, and read the new scale error off the stored one.
 
     .venv/bin/python -m benchmarks.road_level_replay \\
-        --set synthcutc='build/bench/synthcutc/work/sift/sites/*':build/bench/worlds/synthcutc-2024 \\
-        --variant narrow=road_bandwidth_m=0.015,road_window_m=0.025
+        --set synthcutc='SITES_GLOB':build/bench/worlds/synthcutc-2024 \\
+        --variant narrow=road_bandwidth_m=0.015,road_window_m=0.025 [--out benchmarks/results]
+
+``SITES_GLOB`` names stored site model folders, e.g. those of a synthcutc run: under its
+``--out``, ``work`` / variant / ``sites/*``. Writes ``road_level_replay.json`` and ``.md``
+into ``--out``.
 
 Approximations, named: sites whose stored scale came from the fitted plane are skipped, and
 so are those whose level took the single-run points when the site folder predates
@@ -36,14 +40,20 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from benchmarks.common import RESULTS_DIR, markdown_table, write_json, write_markdown  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    RESULTS_DIR,
+    bench_command,
+    code_version,
+    markdown_table,
+    write_result,
+)
 from planetcal.tasks.log import configure, get_logger  # noqa: E402
 
 log = get_logger("benchmarks.road_level_replay")
 
 
-# What a setting did before it existed, for site models built before it: their "now" must
-# replay the choice they made.
+# The value of a setting that does nothing, for site models stored without it: their "now"
+# must replay the choice they made.
 _BEFORE_FIELD = {"road_line_tol_m": 0.0, "road_yield_ratio": 1.0}
 
 
@@ -154,9 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="NAME=key=value,key=value (GroundPlaneConfig overrides); 'now' is always run",
     )
-    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "road_level_replay")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     args = ap.parse_args(argv)
     configure(logging.INFO)
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     variants: dict[str, dict[str, float]] = {"now": {}}
     for v in args.variant:
         name, _, spec = v.partition("=")
@@ -180,7 +191,6 @@ def main(argv: list[str] | None = None) -> int:
             results[f"{name}/{sid}"] = rep
             log.info("%s %s: stored %+.2f %%, %s", name, sid, 100 * rep["stored"], ", ".join(
                 f"{k} {100 * r['scale_error']:+.2f} %" for k, r in rep["variants"].items()))  # fmt: skip
-    args.out.mkdir(parents=True, exist_ok=True)
     rows = [
         [key, 100 * r["stored"], *(100 * r["variants"][v]["scale_error"] for v in variants)]
         for key, r in results.items()
@@ -198,9 +208,11 @@ def main(argv: list[str] | None = None) -> int:
     md = "# Road level replayed on stored site models\n\n"
     md += "Variants: " + "; ".join(f"`{k}` {v or 'as built'}" for k, v in variants.items())
     md += "\n\n" + markdown_table(headers, rows + summary, digits=2) + "\n"
-    write_json(args.out / "road_level_replay.json", {"variants": variants, "sites": results})
-    write_markdown(args.out / "road_level_replay.md", md)
-    log.info("wrote %s", args.out / "road_level_replay.md")
+    _, md_path = write_result(
+        args.out, "road_level_replay", {"variants": variants, "sites": results}, md,
+        command=bench_command("road_level_replay", argv),
+    )  # fmt: skip
+    log.info("wrote %s", md_path)
     return 0
 
 

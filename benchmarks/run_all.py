@@ -1,5 +1,8 @@
-"""Run the benchmark suite one after another (``make bench``); each writes its own JSON and
-Markdown under ``benchmarks/results/`` (synthcutc under ``build/bench/synthcutc``).
+"""Run the benchmark suite one after another (``make bench``).
+
+Each benchmark writes its own JSON and Markdown under ``benchmarks/results/`` (synthcutc
+under ``build/bench/synthcutc``; docs/benchmarks.md gives the command of each current
+result).
 
     .venv/bin/python -m benchmarks.run_all [--suite quick|accuracy|all] [--only a,b]
 
@@ -8,8 +11,8 @@ Markdown under ``benchmarks/results/`` (synthcutc under ``build/bench/synthcutc`
 against COLMAP's panorama pipeline; the Lund hold-out; the reconstruction ablation.
 The benchmarks run in sequence because they time themselves: two at once on a 2-core
 box would halve each other's figures. One failing benchmark does not stop the others;
-the exit status says whether all passed, and ``benchmarks/results/run_all.json`` lists
-each one's status and wall time.
+the exit status says whether all passed, and ``build/bench/run_all.json`` lists each one's
+status and wall time (a log of the run, not a result).
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", choices=sorted(SUITES), default="quick")
     ap.add_argument("--only", default="", help="comma list of benchmark names of the suite")
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "run_all.json")
+    ap.add_argument("--out", type=Path, default=REPO / "build" / "bench" / "run_all.json")
     args = ap.parse_args(argv)
     configure(logging.INFO)
     plan = SUITES[args.suite]

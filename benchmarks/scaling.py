@@ -3,13 +3,13 @@
 For each worker count the flow runs from scratch (fresh database and artifact store, so
 every site model is reconstructed) on a LocalCluster of that many single-threaded worker
 processes; then the last store is run again with ``all_cameras`` to measure a re-run whose
-site models all come from the cache. Writes ``benchmarks/results/scaling.json`` (with the
-per-stage figures ``tasks/plan.py`` reads: ``reconstruct_s_per_site``,
-``localize_s_per_camera``, ``frame_s_per_camera``, ``imagery_s_per_site``,
-``overhead_s_per_site``) and ``benchmarks/results/scaling.md`` with a prediction for 100
-workers and 10,000 cameras.
+site models all come from the cache. Writes ``scaling.json`` into ``--out`` (default
+benchmarks/results; with the per-stage figures the planner reads from a folder of results,
+``planetcal plan --benchmarks DIR``: ``reconstruct_s_per_site``, ``localize_s_per_camera``,
+``frame_s_per_camera``, ``imagery_s_per_site``, ``overhead_s_per_site``) and ``scaling.md``
+with a prediction for 100 workers and 10,000 cameras.
 
-    .venv/bin/python benchmarks/scaling.py [--preset tiny --sites 2 --workers 1,2]
+    .venv/bin/python -m benchmarks.scaling [--preset tiny --sites 2 --workers 1,2]
 """
 
 from __future__ import annotations
@@ -30,11 +30,14 @@ if str(REPO) not in sys.path:  # run as a script: the dash wheel shadows "benchm
 
 from benchmarks.common import (  # noqa: E402
     RESULTS_DIR,
+    bench_command,
+    code_version,
     load_note,
     machine_info,
     markdown_table,
-    write_json,
+    meta_line,
     write_markdown,
+    write_result,
 )
 
 STAGE_METRICS = {
@@ -63,7 +66,7 @@ def run_once(
     t0 = time.perf_counter()
     summary: dict[str, Any] = flow(
         catalog=str(catalog),
-        db=str(work / "planetcal.catalog.duckdb"),
+        db=str(work / "catalog.duckdb"),
         store=str(work / "store"),
         all_cameras=all_cameras,
         reconstruction_preset=preset,
@@ -96,7 +99,7 @@ def predict(
     figures: dict[str, float], efficiency: float, workers: int = 100, cameras: int = 10_000
 ) -> dict[str, Any]:
     """Wall time for ``cameras`` on ``workers``, with the site-size distribution of the
-    real US camera list (G's grouping benchmark) scaled to ``cameras``."""
+    real US camera list (the site-grouping benchmark's result) scaled to ``cameras``."""
     from planetcal.tasks.pipeline.plan import makespan_s
 
     dist = {1: 5185, 2: 358, 3: 195, 4: 44, 5: 2, 6: 1, 7: 4, 8: 34}  # 6,978 cameras
@@ -164,7 +167,7 @@ def render(result: dict[str, Any]) -> str:
     )
     p = result["prediction_100_workers_10000_cameras"]
     return (
-        f"## Scaling: recalibrate flow, {w['preset']} world x {w['sites']} sites (2-core CPU dev box)\n\n"
+        f"## Scaling: recalibrate flow, {w['preset']} world x {w['sites']} sites\n\n"
         + table
         + f"\nRe-run of every camera on the same store ({rerun['workers']} workers): "
         f"{rerun['seconds']:.1f} s = {100 * result['cached_rerun']['fraction_of_first']:.0f} % "
@@ -194,7 +197,7 @@ def render(result: dict[str, Any]) -> str:
     )
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--preset", default="tiny", help="synthetic world preset")
     ap.add_argument("--sites", type=int, default=2)
@@ -205,11 +208,13 @@ def main() -> None:
     ap.add_argument(
         "--render-only", action="store_true", help="rewrite scaling.md from scaling.json"
     )
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.render_only:
         result = json.loads((args.out / "scaling.json").read_text())
-        write_markdown(args.out / "scaling.md", render(result))
-        return
+        meta = f"\n\n{meta_line(result['meta'])}" if "meta" in result else ""
+        write_markdown(args.out / "scaling.md", render(result).rstrip("\n") + meta)
+        return 0
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     counts = [int(w) for w in args.workers.split(",")]
 
     load_before = list(os.getloadavg())
@@ -224,7 +229,7 @@ def main() -> None:
             work.mkdir()
             s = run_once(catalog, work, w, args.reconstruction)
             figs = stage_figures(
-                work / "planetcal.catalog.duckdb", s["run_id"], s["cameras_due"], s["sites"]
+                work / "catalog.duckdb", s["run_id"], s["cameras_due"], s["sites"]
             )
             runs.append(
                 {
@@ -280,12 +285,14 @@ def main() -> None:
         "prediction_100_workers_10000_cameras": prediction,
         "load_note": load_note(load_before, load_after, os.cpu_count()),
     }
-    write_json(args.out / "scaling.json", result)
     md = render(result)
-    write_markdown(args.out / "scaling.md", md)
-    print(md)  # noqa: T201 - a benchmark's report for people
+    write_result(
+        args.out, "scaling", result, md, command=bench_command("scaling", argv),
+    )  # fmt: skip
+    sys.stdout.write(md)
     shutil.rmtree(tmp_root, ignore_errors=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

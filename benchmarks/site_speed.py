@@ -1,7 +1,7 @@
 """Speed of one calibrated site, stage by stage, against COLMAP's panorama pipeline (issue 8).
 
-    .venv/bin/python -m benchmarks.site_speed --preset standard --features sift,xfeat,aliked \
-        --out benchmarks/results/
+    .venv/bin/python -m benchmarks.site_speed --preset standard --features sift \
+        [--out benchmarks/results] [--name site_speed_sift]
 
 On one site of a synthetic world (``planetcal synth``; generated once under ``--cache``,
 or ``--world DIR``), for each feature preset: wall time, CPU time and peak RSS of every
@@ -9,9 +9,9 @@ stage -- imagery (search, select, fetch), decode, cutting, masks, extraction, re
 (index, pairs), matching, database, mapping, consistency, registration, plane, write, and
 per camera the localization (its own extraction and matching nested) -- with pairs
 matched, registered fraction, the registered panorama centres against the truth and the
-localization issue's accuracy figures (:func:`tasks.evaluate.evaluate`). Timings come
-from :mod:`tasks.profiling` wrapped around the other areas' functions
-(:func:`tasks.profiling.instrument`), not from edits to them; the site's own
+localization issue's accuracy figures (:func:`tasks.evaluate.metrics.evaluate`). Timings come
+from :mod:`tasks.pipeline.profiling` wrapped around the pipeline's functions
+(:func:`tasks.pipeline.profiling.instrument`), not from edits to them; the site's own
 ``stats.timings`` are kept beside them as a cross-check.
 
 Then, in the same run: the peer (:mod:`benchmarks.colmap_peer`, COLMAP's panorama recipe
@@ -22,12 +22,16 @@ retrieval only vs geometry only vs geometry + retrieval -- with pairs and regist
 fractions (reusing the views and matches of the run with ``--pairs-features``). Unit
 costs -- seconds per view extracted and per pair matched, for ``--cost-features`` --
 project the site time of presets too slow to run in full on a shared box (marked as
-projections). Writes ``OUT/site_speed.json`` and ``OUT/site_speed.md`` after every part;
-``--deadline HH:MM`` (UTC) skips the parts not started by then.
+projections). Writes ``OUT/NAME.json`` and ``OUT/NAME.md`` (``NAME`` by default
+``site_speed_<features>``, e.g. ``site_speed_sift``) after every part; ``--deadline HH:MM``
+(UTC) skips the parts not started by then.
 
 Targets (issue 8): standard site end to end <= 5 min ALIKED, <= 2 min XFeat, >= 3x faster
 than the peer at equal or better ground-distance accuracy, peak RSS <= 4 GiB, re-run
 <= 2 % of the first run.
+
+One module over 600 lines because every part -- the timing taps, ours, the peer, pair
+selection, unit costs and the report -- fills and reads one result document.
 """
 
 from __future__ import annotations
@@ -55,12 +59,13 @@ if str(REPO) not in sys.path:
 from benchmarks.common import (  # noqa: E402
     RESULTS_DIR,
     add_pair_matcher_confidence_arg,
+    bench_command,
+    code_version,
     config_overrides,
     load_note,
     machine_info,
     markdown_table,
-    write_json,
-    write_markdown,
+    write_result,
 )
 from planetcal.tasks.geo import EnuFrame  # noqa: E402
 from planetcal.tasks.imagery.providers.base import ImageryRecord  # noqa: E402
@@ -241,14 +246,14 @@ def instrumented(feature_cfg: Any) -> Iterator[None]:
         for owner, attr, name in hooks:
             if hasattr(owner, attr):
                 stack.enter_context(instrument(owner, attr, name))
-            else:  # another area renamed a stage: time what remains, say so
+            else:  # a stage's function was renamed: time what remains, say so
                 log.warning("cannot time stage %s: %s has no %s", name, owner, attr)
         yield
 
 
 @dataclasses.dataclass
 class Tap:
-    """What a run of ours leaves for the pair comparison: its views (D's make_views
+    """What a run of ours leaves for the pair comparison: its views (``make_views``
     output, features included) and every match it computed, keyed by the two Features
     objects' ids, with its seconds -- so the comparison re-extracts and re-matches nothing."""
 
@@ -385,7 +390,7 @@ def _dir_name(spec: str) -> str:
 
 
 def recon_config(recon_preset: str, feature: str, tuning: dict[str, Any] | None = None) -> Any:
-    """D's reconstruction preset with ``feature`` (a name, or ``name:pair_matcher``, e.g.
+    """The reconstruction preset with ``feature`` (a name, or ``name:pair_matcher``, e.g.
     ``aliked:mnn``) and optional smaller cuts/keypoints (``views``, ``view_px``,
     ``max_keypoints``: for smoke runs) or pair budgets (``top_k``, ``gps_pairs``); see
     :func:`benchmarks.common.tuned_recon_config`."""
@@ -410,6 +415,7 @@ def run_ours(
     tap: Tap | None = None,
 ) -> dict[str, Any]:
     """Imagery -> reconstruct_site -> every camera localized -> evaluation, profiled."""
+    from planetcal.tasks.config import config_hash
     from planetcal.tasks.pipeline.calibrate import CalibrateConfig
     from planetcal.tasks.sfm.features import resolve_feature_config
     from planetcal.tasks.sfm.reconstruct import reconstruct_site
@@ -424,15 +430,15 @@ def run_ours(
             images = site_images(world, site_id, work / "imagery")[:max_panoramas]
         with prof.stage("reconstruct"), tapped(tap, cfg.features):
             res = reconstruct_site(images, site_dir, cfg)
-        records, cam_rows = localize_cameras(
-            site_dir, cams, world, prof, CalibrateConfig(reconstruction=cfg), run_id
-        )
+        calibrate_cfg = CalibrateConfig(reconstruction=cfg)
+        records, cam_rows = localize_cameras(site_dir, cams, world, prof, calibrate_cfg, run_id)
     total = time.perf_counter() - t0
     pd = prof.to_dict()
     st = res.stats
     return {
         "features_requested": feature,
         "features_used": used,
+        "config_hash": config_hash(calibrate_cfg),
         "site_status": res.status,
         "site_reason": res.reason,
         "cached": res.cached,
@@ -534,7 +540,7 @@ def pair_selection(
 ) -> dict[str, Any]:
     """Exhaustive vs retrieval only vs geometry only vs geometry + retrieval on one site:
     pairs, matching seconds (each pair matched once, its time charged to every variant that
-    uses it) and the registered fraction after D's verification and mapping."""
+    uses it) and the registered fraction after the verification and mapping."""
     import planetcal.tasks.sfm.reconstruct as rc
     from planetcal.tasks.sfm.features import get_matcher
     from planetcal.tasks.sfm.retrieval import RetrievalIndex, select_pairs
@@ -766,7 +772,7 @@ def to_markdown(doc: dict[str, Any]) -> str:
         f"# Site speed: `{doc['preset']}` world, site `{doc['site_id']}`",
         "",
         f"{doc['n_panoramas']} panoramas, {doc['n_cameras']} cameras. Machine: "
-        f"{m.get('cpu_count')}-core CPU dev box, {m.get('memory_total_gib')} GiB; "
+        f"{m.get('cpu_count')}-core CPU, {m.get('memory_total_gib')} GiB; "
         f"{doc['load_note']}. Started {m.get('time_utc')}.",
         "",
         "## Seconds per stage: wall (CPU, all threads) and peak RSS",
@@ -1023,7 +1029,7 @@ def run_benchmark(args: argparse.Namespace, out: Path | None = None) -> dict[str
         )
         _finish(doc, m0)
         if out is not None:
-            write_results(doc, out)
+            write_results(doc, out, args)
     _finish(doc, m0)
     return doc
 
@@ -1036,9 +1042,22 @@ def _finish(doc: dict[str, Any], m0: dict[str, Any]) -> None:
     doc["summary"] = summarize(doc)
 
 
-def write_results(doc: dict[str, Any], out: Path) -> None:
-    write_json(Path(out) / "site_speed.json", doc)
-    write_markdown(Path(out) / "site_speed.md", to_markdown(doc))
+def result_name(args: argparse.Namespace) -> str:
+    """``--name``, else ``site_speed_<features>`` (``site_speed_sift``; ``:`` -> ``-``)."""
+    if args.name:
+        return str(args.name)
+    feats = [f.strip().replace(":", "-") for f in args.features.split(",") if f.strip()]
+    return "_".join(["site_speed", *feats])
+
+
+def write_results(doc: dict[str, Any], out: Path, args: argparse.Namespace) -> None:
+    """The result so far: ``OUT/NAME.json`` (with ``meta``; the config hash of each
+    feature set's calibration) and ``OUT/NAME.md``."""
+    hashes = {f: r["config_hash"] for f, r in doc["ours"].items() if r.get("config_hash")}
+    write_result(
+        Path(out), result_name(args), doc, to_markdown(doc), config=hashes or None,
+        command=bench_command("site_speed", args.argv),
+    )  # fmt: skip
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -1055,8 +1074,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "mutual nearest neighbours, NAME:features by the features' own matcher (NAME alone: "
         "ReconstructionConfig.pair_matcher's default, nearest neighbours for ALIKED)",
     )
-    ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
+    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.reconstruct.PRESETS name")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    ap.add_argument(
+        "--name", default=None, help="result files NAME.json/.md (default: site_speed_FEATURES)"
+    )
     ap.add_argument("--cache", type=Path, default=REPO / "build" / "bench" / "worlds")
     ap.add_argument("--work", type=Path, default=REPO / "build" / "bench" / "site_speed")
     ap.add_argument("--keep-work", action="store_true", help="don't clear the work folder first")
@@ -1091,6 +1113,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "'ba_global_growth_ratio=1.1' (Python literals; applied after the knobs above)",
     )
     args = ap.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
 
     args.reconstruction = config_overrides(
@@ -1104,6 +1127,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(argv)
     configure(logging.INFO)
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     for f in args.features.split(","):
         if f.strip():
             try:
@@ -1113,8 +1137,9 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
     out = Path(args.out)
     doc = run_benchmark(args, out)
-    write_results(doc, out)
-    log.info("wrote %s and %s", out / "site_speed.json", out / "site_speed.md")
+    write_results(doc, out, args)
+    name = result_name(args)
+    log.info("wrote %s and %s", out / f"{name}.json", out / f"{name}.md")
     return 0
 
 

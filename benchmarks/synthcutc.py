@@ -1,14 +1,18 @@
 """The synthcutc accuracy benchmark (issue 5): calibrate every camera of a synthetic world
 and score it with the paper's metrics; JSON + a Markdown table.
 
-    .venv/bin/python benchmarks/synthcutc.py --out build/bench/synthcutc \
-        [--variants default,sift,hard,no-rig] [--world DIR] [--recon-preset default]
+    .venv/bin/python -m benchmarks.synthcutc --out build/bench/synthcutc \
+        [--variants default,sift,hard,no-rig] [--world DIR] [--recon-preset default] \
+        [--results benchmarks/results --name synthcutc_sift]
 
 Variants: ``default`` (the synthcutc world, default reconstruction: learned features, or
 SIFT where their models are not built -- the table says which ran), ``sift``, ``no-rig``
 (no panoramic constraint) and ``hard`` (the hard world). Each site is reconstructed once
 (imagery found around the site's anchor, selected as for any camera) and every camera of
-the site is localized in it. Worlds are generated once under ``--cache``.
+the site is localized in it. Worlds are generated once under ``--cache``. ``--out`` holds
+the work (site models, records, each variant's ``eval.json``, ``summary.json`` and
+``table.md``); the result -- every variant's summary and per-camera errors, with its
+``meta`` -- is ``NAME.json`` and ``NAME.md`` in ``--results`` (default: ``--out``).
 """
 
 from __future__ import annotations
@@ -27,7 +31,13 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from benchmarks.common import add_pair_matcher_confidence_arg, config_overrides  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    add_pair_matcher_confidence_arg,
+    bench_command,
+    code_version,
+    config_overrides,
+    write_result,
+)
 from planetcal.tasks.evaluate.metrics import (  # noqa: E402
     evaluate,
     evaluate_site,
@@ -71,6 +81,16 @@ def recon_config(base_preset: str, changes: dict[str, Any]) -> Any:
     return tuned_recon_config(base_preset, changes)
 
 
+def calibrate_config(recon: Any, localization: dict[str, Any] | None = None) -> Any:
+    """The ``CalibrateConfig`` of a variant: its reconstruction, localization overrides."""
+    cfg = CalibrateConfig(reconstruction=recon)
+    if localization:
+        cfg = dataclasses.replace(
+            cfg, localization=dataclasses.replace(cfg.localization, **localization)
+        )
+    return cfg
+
+
 def catalog_positions(world: Path) -> dict[str, tuple[float, float]]:
     import pyarrow.parquet as pq
 
@@ -112,11 +132,7 @@ def run_variant(
     gt = json.loads((world / "ground_truth.json").read_text())
     cat = catalog_positions(world)
     provider = SyntheticProvider(world)
-    cfg = CalibrateConfig(reconstruction=recon)
-    if localization:
-        cfg = dataclasses.replace(
-            cfg, localization=dataclasses.replace(cfg.localization, **localization)
-        )
+    cfg = calibrate_config(recon, localization)
     records: list[CalibrationRecord] = []
     site_info: dict[str, Any] = {}
     t0 = time.perf_counter()
@@ -251,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--world", type=Path, default=None, help="use this world for synthcutc variants"
     )
-    ap.add_argument("--recon-preset", default="default", help="tasks.reconstruct.PRESETS name")
+    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.reconstruct.PRESETS name")
     ap.add_argument(
         "--features",
         default=None,
@@ -302,15 +318,23 @@ def main(argv: list[str] | None = None) -> int:
         help="localize in any site model under the variant's work folder built from the "
         "same images (whatever its config hash), instead of rebuilding on a cache miss",
     )
+    ap.add_argument(
+        "--results", type=Path, default=None, help="folder of the result files (default: --out)"
+    )
+    ap.add_argument(
+        "--name", default="results", help="the result files' name: NAME.json and NAME.md"
+    )
     args = ap.parse_args(argv)
     configure(logging.INFO)
+    code_version()  # the commit measured, fixed now (see benchmarks.common.code_version)
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
     args.out.mkdir(parents=True, exist_ok=True)
     summaries: dict[str, dict[str, Any]] = {}
-    from planetcal.tasks.localization.localize import LocalizationConfig
+    configs: dict[str, Any] = {}
+    from planetcal.tasks.localization.config import LocalizationConfig
     from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
 
     localization = config_overrides(args.localization, LocalizationConfig, "--localization", ap)
@@ -334,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
                 changes[key] = getattr(args, key)
         recon = recon_config(args.recon_preset, {**changes, **recon_fields})
         work = args.out / "work" / name
+        configs[name] = calibrate_config(recon, localization)
         summaries[name] = run_variant(
             name, world, recon, work, args.out, args.max_sites, args.reuse_sites,
             {c.strip() for c in args.cameras.split(",") if c.strip()} or None,
@@ -342,8 +367,19 @@ def main(argv: list[str] | None = None) -> int:
     md = markdown_table(summaries) + "".join(
         f"\n`{n}` site models:\n\n" + site_table(s.get("sites", {})) for n, s in summaries.items()
     )
-    (args.out / "results.json").write_text(json.dumps(summaries, indent=2, default=str))
-    (args.out / "results.md").write_text(md)
+    cameras = {
+        n: json.loads(ev.read_text())["cameras"]
+        for n in summaries
+        if (ev := args.out / n / "eval.json").is_file()
+    }
+    write_result(
+        args.results or args.out,
+        args.name,
+        {"variants": summaries, "cameras": cameras},
+        md,
+        config=configs,
+        command=bench_command("synthcutc", argv),
+    )
     sys.stdout.write(md)
     return 0
 

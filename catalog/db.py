@@ -6,8 +6,8 @@ from the numbered SQL files in ``catalog/migrations/``; ``schema_version`` recor
 were applied. Opening a database for writing migrates it; opening a newer one refuses.
 
 DuckDB allows one writer process, so Dask workers never open the database: they call
-:func:`write_part` (a Parquet file under ``RUN_DIR/parts/<table>/``) and one flow step
-calls :func:`ingest_run`, which lands all of a run's parts in one transaction or none.
+:func:`planetcal.catalog.parts.write_part` (a Parquet file under ``RUN_DIR/parts/<table>/``)
+and one flow step calls :func:`ingest_run`, which lands all of a run's parts in one transaction or none.
 People read with :func:`query`, which opens the file read-only and runs only SELECTs.
 """
 
@@ -17,8 +17,6 @@ import hashlib
 import json
 import os
 import re
-import types
-import typing
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -31,94 +29,13 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from planetcal.catalog._atomic import atomic_write
 from planetcal.catalog.cameras import CameraCatalog, CameraRow, cameras_table
-from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.catalog.parts import NAME_RE, PART_SCHEMAS, PART_TABLES, utc_timestamp
 from planetcal.tasks.log import get_logger
-from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
 log = get_logger(__name__)
 
-PART_TABLES: tuple[str, ...] = ("calibrations", "metrics", "imagery")
-"""Tables a run writes as Parquet parts."""
-
-_NAME_RE = re.compile(r"[A-Za-z0-9_.-]{1,200}")
 _MIGRATION_RE = re.compile(r"(\d{4})_([a-z0-9_]+)\.sql")
-
-_TS = pa.timestamp("us", tz="UTC")
-_SCALARS: dict[Any, pa.DataType] = {
-    int: pa.int32(),
-    float: pa.float64(),
-    str: pa.string(),
-    bool: pa.bool_(),
-}
-
-
-def _arrow_type(name: str, hint: Any) -> pa.DataType:
-    """The part column type of a :class:`CalibrationRecord` field, from its annotation
-    (``X | None`` -> X, ``list[X]`` -> list<X>). ``created_at`` is an ISO string in the
-    record and a UTC timestamp in the table."""
-    if name == "created_at":
-        return _TS
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
-        if len(args) != 1:
-            raise TypeError(f"CalibrationRecord.{name}: cannot store {hint!r}")
-        return _arrow_type(name, args[0])
-    if typing.get_origin(hint) is list:
-        return pa.list_(_arrow_type(name, args[0]))
-    if typing.get_origin(hint) is typing.Literal:
-        return pa.string()
-    if hint in _SCALARS:
-        return _SCALARS[hint]
-    # A new kind of field needs a decision here and a migration for its column.
-    raise TypeError(f"CalibrationRecord.{name}: no part column type for {hint!r}")
-
-
-_RECORD_HINTS = typing.get_type_hints(CalibrationRecord)
-
-
-PART_SCHEMAS: dict[str, pa.Schema] = {
-    "calibrations": pa.schema([(n, _arrow_type(n, _RECORD_HINTS[n])) for n in RECORD_FIELDS]),
-    "metrics": pa.schema(
-        [
-            ("run_id", pa.string()),
-            ("camera_id", pa.string()),
-            ("name", pa.string()),
-            ("value", pa.float64()),
-        ]
-    ),
-    "imagery": pa.schema(
-        [
-            ("provider", pa.string()),
-            ("image_id", pa.string()),
-            ("lat", pa.float64()),
-            ("lon", pa.float64()),
-            ("alt", pa.float64()),
-            ("captured_at", _TS),
-            ("camera_type", pa.string()),
-            ("heading_deg", pa.float64()),
-            ("pitch_deg", pa.float64()),
-            ("roll_deg", pa.float64()),
-            ("sequence_id", pa.string()),
-            ("licence", pa.string()),
-            ("attribution", pa.string()),
-            ("run_id", pa.string()),
-            ("site_id", pa.string()),
-            ("camera_id", pa.string()),
-        ]
-    ),
-}
-"""Arrow schemas of the Parquet parts, matching the DuckDB tables' columns."""
-
-REQUIRED_PART_COLUMNS: dict[str, tuple[str, ...]] = {
-    "calibrations": ("camera_id", "run_id", "status"),
-    "metrics": ("run_id", "name"),
-    "imagery": ("provider", "image_id", "run_id"),
-}
-"""Part columns that may not be NULL (NOT NULL in the DDL): checked where parts are written."""
-
-_STATUSES = ("accepted", "rejected", "failed")
 
 RUN_FIELDS: tuple[str, ...] = (
     "run_id",
@@ -349,90 +266,6 @@ def import_cameras(
 # --- parts and ingest --------------------------------------------------------------------
 
 
-def _timestamp(value: Any, where: str) -> datetime | None:
-    if value is None:
-        return None
-    if isinstance(value, str):
-        try:
-            value = datetime.fromisoformat(value)
-        except ValueError as exc:
-            raise ValueError(f"{where}: not an ISO 8601 time ({value!r})") from exc
-    if not isinstance(value, datetime):
-        raise ValueError(f"{where}: not a time ({value!r})")
-    # Naive times are taken as UTC: every planetcal stage writes UTC.
-    return value if value.tzinfo else value.replace(tzinfo=UTC)
-
-
-def imagery_row(
-    record: ImageryRecord, run_id: str, site_id: str | None, camera_id: str | None
-) -> dict[str, Any]:
-    """An ``imagery`` part row for one image a run used."""
-    return {
-        "provider": record.provider,
-        "image_id": record.image_id,
-        "lat": record.lat,
-        "lon": record.lon,
-        "alt": record.alt,
-        "captured_at": record.captured_at,
-        "camera_type": record.camera_type,
-        "heading_deg": record.heading_deg,
-        "pitch_deg": record.pitch_deg,
-        "roll_deg": record.roll_deg,
-        "sequence_id": record.sequence_id,
-        "licence": record.licence,
-        "attribution": record.attribution,
-        "run_id": run_id,
-        "site_id": site_id,
-        "camera_id": camera_id,
-    }
-
-
-def write_part(
-    run_dir: str | os.PathLike[str],
-    table: str,
-    rows: Iterable[Mapping[str, Any] | CalibrationRecord],
-    part_name: str,
-) -> Path:
-    """Write rows for ``table`` as ``RUN_DIR/parts/<table>/<part_name>.parquet``, atomically
-    (temp file + rename), replacing a part of that name. Keys must be columns of the table
-    (:data:`PART_SCHEMAS`); missing ones are NULL. Safe to call from any process."""
-    if table not in PART_SCHEMAS:
-        raise ValueError(f"unknown part table {table!r}; use one of {', '.join(PART_TABLES)}")
-    name = part_name.removesuffix(".parquet")
-    if not _NAME_RE.fullmatch(name):
-        raise ValueError(f"part name {part_name!r} must match [A-Za-z0-9_.-]{{1,200}}")
-    schema = PART_SCHEMAS[table]
-    columns = set(schema.names)
-    ts_cols = [f.name for f in schema if f.type == _TS]
-    clean: list[dict[str, Any]] = []
-    for i, r in enumerate(rows):
-        d = r.to_row() if isinstance(r, CalibrationRecord) else dict(r)
-        unknown = sorted(set(d) - columns)
-        if unknown:
-            raise ValueError(
-                f"{table} part {name!r} row {i}: unknown column(s) {', '.join(unknown)} "
-                f"(columns: {', '.join(schema.names)})"
-            )
-        missing = [c for c in REQUIRED_PART_COLUMNS[table] if d.get(c) is None]
-        if missing:
-            raise ValueError(f"{table} part {name!r} row {i}: {', '.join(missing)} missing")
-        if table == "calibrations" and d["status"] not in _STATUSES:
-            raise ValueError(
-                f"calibrations part {name!r} row {i}: status {d['status']!r} is not one of "
-                f"{', '.join(_STATUSES)}"
-            )
-        for c in ts_cols:
-            d[c] = _timestamp(d.get(c), f"{table} part {name!r} row {i} column {c}")
-        clean.append(d)
-    try:
-        arrow = pa.Table.from_pylist(clean, schema=schema)
-    except (pa.ArrowException, TypeError, ValueError) as exc:
-        raise ValueError(f"{table} part {name!r}: rows do not fit the schema: {exc}") from exc
-    dest = Path(run_dir) / "parts" / table / f"{name}.parquet"
-    atomic_write(dest, lambda tmp: pq.write_table(arrow, tmp))
-    return dest
-
-
 def list_parts(run_dir: str | os.PathLike[str]) -> dict[str, list[Path]]:
     """The finished parts of a run by table (temp files of writers still busy are skipped)."""
     root = Path(run_dir) / "parts"
@@ -487,13 +320,13 @@ def _run_row(run_dir: Path, run_row: Mapping[str, Any] | None) -> dict[str, Any]
             f"run row has unknown key(s) {', '.join(unknown)} (allowed: {', '.join(RUN_FIELDS)})"
         )
     rid = row.get("run_id")
-    if not isinstance(rid, str) or not _NAME_RE.fullmatch(rid):
+    if not isinstance(rid, str) or not NAME_RE.fullmatch(rid):
         raise IngestError(f"run row needs a run_id matching [A-Za-z0-9_.-]{{1,200}}, got {rid!r}")
     if isinstance(row.get("config_json"), dict | list):
         row["config_json"] = json.dumps(row["config_json"], sort_keys=True)
     for c in ("started_at", "finished_at"):
         try:
-            row[c] = _timestamp(row.get(c), f"run row {c}")
+            row[c] = utc_timestamp(row.get(c), f"run row {c}")
         except ValueError as exc:
             raise IngestError(str(exc)) from exc
     row.setdefault("run_dir", str(run_dir.resolve()))

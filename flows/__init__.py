@@ -2,9 +2,10 @@
 
 import os
 
-# Without PREFECT_API_URL Prefect starts an ephemeral API server and waits 20 s for it by
-# default. Its first start in a fresh environment (bytecode to compile, a database to
-# migrate) took longer on a 2-core box and failed `make demo`; the tests' harness waits
-# 180 s. Set here, before Prefect is imported and reads its settings; a user's own value
-# wins.
-os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
+from planetcal.tasks.settings import PREFECT_DEFAULTS
+
+# Set before Prefect is imported and reads its settings; a user's own value wins. The
+# reasons are beside the values (a longer wait for the ephemeral API server to start,
+# Prefect's telemetry off).
+for _name, _value in PREFECT_DEFAULTS.items():
+    os.environ.setdefault(_name, _value)

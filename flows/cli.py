@@ -1,5 +1,6 @@
 """The ``planetcal`` command line. Each command group lives in its own ``flows/cli_*.py``
-module, which registers itself on :data:`app` through ``register(app)``."""
+module, which registers itself on ``app`` through ``register(app)``; what the commands
+share (options, formats, errors) is in ``flows/cli_options.py``."""
 
 from __future__ import annotations
 
@@ -9,6 +10,11 @@ import sys
 
 import typer
 
+# Exit codes scripts can rely on: 0 ok, 1 the command ran and found problems (bad rows,
+# failed cameras), 2 bad arguments or input that cannot be read.
+from planetcal.flows.cli_options import EXIT_FAILURE as EXIT_FAILURE
+from planetcal.flows.cli_options import EXIT_OK as EXIT_OK
+from planetcal.flows.cli_options import EXIT_USAGE as EXIT_USAGE
 from planetcal.tasks import __version__
 from planetcal.tasks.log import configure
 
@@ -20,11 +26,6 @@ app = typer.Typer(
     pretty_exceptions_show_locals=False,
 )
 
-# Exit codes scripts can rely on.
-EXIT_OK = 0
-EXIT_FAILURE = 1  # the command ran and found problems (bad rows, failed cameras)
-EXIT_USAGE = 2  # bad arguments or input that cannot be read
-
 COMMAND_MODULES: tuple[str, ...] = (
     "planetcal.flows.cli_catalog",
     "planetcal.flows.cli_catalog_lists",
@@ -34,6 +35,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "planetcal.flows.cli_providers",
     "planetcal.flows.cli_reconstruct",
     "planetcal.flows.cli_models",
+    "planetcal.flows.cli_env",
 )
 
 

@@ -1,77 +1,202 @@
 """``planetcal calibrate`` (one camera, end to end) and ``planetcal evaluate`` (the paper's
-metrics against a synthetic world's ground truth)."""
+metrics against a synthetic world's ground truth).
+
+``calibrate`` runs the same site job as ``planetcal run`` (a site of one camera) against
+the store every command shares, so that a site model or a calibration one of them built
+is reused by the others; the record, the OpenCV files and the resolved configuration
+(``config.toml``) go to ``--out``.
+
+Exit codes: 0 accepted, 1 rejected or failed (the reason is printed), 2 bad usage.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import json
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import typer
 
+from planetcal.flows.cli_options import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    IMAGERY_HELP,
+    PROVIDER_HELP,
+    OutputFormat,
+    check_features,
+    config_option,
+    emit_json,
+    emit_rows,
+    fail,
+    features_option,
+    format_option,
+    given,
+    overrides_or_exit,
+    resolve_or_exit,
+    set_option,
+    store_option,
+)
+from planetcal.tasks.config_file import (
+    CALIBRATION_SECTIONS,
+    CalibrateOptions,
+    calibrate_config,
+    resolved_header,
+    write_resolved,
+)
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+def _provider_names() -> str:
+    from planetcal.tasks.imagery.providers.registry import list_providers
+
+    return ", ".join(i.name for i in list_providers())
 
 
-def _recon_config(features: str | None) -> Any:
-    """The reconstruction config, with the feature choice applied if given."""
-    if features is None:
-        return None
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
+def _new_run_id() -> str:
+    import uuid
 
-    cfg = ReconstructionConfig()
-    return cfg.with_(features=dataclasses.replace(cfg.features, name=features))  # type: ignore[arg-type]
+    return f"calibrate-{datetime.now(UTC):%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex[:6]}"
 
 
 def calibrate_cmd(
+    ctx: typer.Context,
     image: Path = typer.Option(..., "--image", help="The camera's still frame (JPEG/PNG)."),
     lat: float = typer.Option(..., "--lat", help="Camera latitude from the catalog, degrees."),
     lon: float = typer.Option(..., "--lon", help="Camera longitude from the catalog, degrees."),
-    provider: str = typer.Option(
-        "synthetic",
-        "--provider",
-        help="Any registered imagery provider (planetcal providers list): synthetic, local, ...",
-    ),
-    imagery: Path | None = typer.Option(
-        None, "--imagery", help="Imagery folder, for folder-based providers (local, synthetic)."
-    ),
-    out: Path = typer.Option(..., "--out", help="Output folder for the record and work files."),
+    provider: str | None = typer.Option(None, "--provider", help=PROVIDER_HELP),
+    imagery: Path | None = typer.Option(None, "--imagery", help=IMAGERY_HELP),
+    out: Path = typer.Option(..., "--out", help="Output folder for the record and its config."),
+    store: str | None = store_option(),
     camera_id: str = typer.Option("", "--camera-id", help="Camera id (default: frame name)."),
-    features: str | None = typer.Option(None, "--features", help="aliked, xfeat or sift."),
+    features: str | None = features_option(),
+    preset: str | None = typer.Option(
+        None, "--preset", help="Reconstruction preset: default, paper, fast or small."
+    ),
     radius_m: float = typer.Option(40.0, "--radius", help="Imagery search radius, metres."),
-    run_id: str = typer.Option("adhoc", "--run-id", help="Run id written into the record."),
+    run_id: str | None = typer.Option(
+        None, "--run-id", help="Run id written into the record (default: a new one)."
+    ),
+    config: Path | None = config_option(),
+    sets: list[str] = set_option(),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """Calibrate one camera: imagery -> site model -> localization -> gates -> record."""
     from planetcal.tasks.export.opencv import write_opencv_json, write_opencv_yaml
     from planetcal.tasks.imagery.providers.base import ProviderError
     from planetcal.tasks.imagery.providers.registry import open_provider
-    from planetcal.tasks.pipeline.calibrate import CalibrateConfig, calibrate_camera, write_record
+    from planetcal.tasks.pipeline.calibrate import write_record
 
+    if provider is None:
+        fail(
+            "name the imagery provider with --provider (one of "
+            f"{_provider_names()}; --provider local --imagery DIR for a folder of your own)"
+        )
     if not image.is_file():
-        typer.echo(f"--image {image} does not exist", err=True)
-        raise typer.Exit(EXIT_USAGE)
+        fail(f"--image {image} does not exist")
+    check_features(features)
     try:
-        # Options a provider's class does not take (root for HTTP ones) are not passed.
-        prov = open_provider(provider, root=imagery)
+        # Opened here only to report a bad name or folder before any work; the site job
+        # opens its own. Options a provider's class does not take are not passed.
+        open_provider(provider, root=imagery)
     except (ProviderError, KeyError, ValueError, TypeError) as e:
-        typer.echo(str(e), err=True)
-        raise typer.Exit(EXIT_USAGE) from e
-    if features is not None and features not in ("aliked", "xfeat", "sift"):
-        typer.echo(f"--features must be aliked, xfeat or sift, got {features!r}", err=True)
-        raise typer.Exit(EXIT_USAGE)
-    cfg = CalibrateConfig(search_radius_m=radius_m, reconstruction=_recon_config(features))
+        fail(str(e))
+    pairs: list[tuple[str, Any]] = []
+    if given(ctx, "radius_m"):
+        pairs.append(("calibrate.search_radius_m", radius_m))
+    if features is not None:
+        pairs.append(("reconstruction.features.name", features))
+    overrides = overrides_or_exit(config, sets, pairs)
+    sections = resolve_or_exit(CalibrateOptions(), overrides, preset, "calibrate")
+    options: CalibrateOptions = sections["calibrate"]
+    cal = calibrate_config(
+        {k: sections[k] for k in CALIBRATION_SECTIONS}, preset, options.search_radius_m
+    )
     cid = camera_id or image.stem
-    rec = calibrate_camera(cid, image, lat, lon, prov, out / "work", cfg, run_id=run_id)
+    rid = run_id or _new_run_id()
+    rec = _calibrate(cid, image, lat, lon, provider, imagery, store, rid, cal, options)
+    out.mkdir(parents=True, exist_ok=True)
     path = write_record(rec, out)
-    typer.echo(f"{cid}: {rec.status}{' (' + rec.reason + ')' if rec.reason else ''}")
-    typer.echo(f"record: {path}")
+    write_resolved(out / "config.toml", sections, resolved_header(sections, cal))
+    files = [str(path), str(out / "config.toml")]
     if rec.fx is not None:
         write_opencv_yaml(rec, out / f"{cid}.opencv.yaml")
         write_opencv_json(rec, out / f"{cid}.opencv.json")
+        files += [str(out / f"{cid}.opencv.yaml"), str(out / f"{cid}.opencv.json")]
+    _print_record(rec, files, fmt)
+    raise typer.Exit(EXIT_OK if rec.status == "accepted" else EXIT_FAILURE)
+
+
+def _calibrate(
+    cid: str,
+    image: Path,
+    lat: float,
+    lon: float,
+    provider: str,
+    imagery: Path | None,
+    store: str | None,
+    run_id: str,
+    cal: Any,
+    options: CalibrateOptions,
+) -> Any:
+    """The camera's record from the site job of a one-camera site in the shared store."""
+    import pyarrow.parquet as pq
+
+    from planetcal.tasks.pipeline.site_job import run_site_job
+    from planetcal.tasks.pipeline.site_task import (
+        CameraTask,
+        SiteJobConfig,
+        SiteTask,
+        SiteTransientError,
+        site_marker_key,
+    )
+    from planetcal.tasks.pipeline.sites import group_sites
+    from planetcal.tasks.pipeline.store import open_store
+    from planetcal.tasks.record import CalibrationRecord
+
+    cam = CameraTask(
+        camera_id=cid,
+        lat=lat,
+        lon=lon,
+        image_uri=str(image.resolve()),
+        radius_m=options.search_radius_m,
+        providers=(provider,),
+        imagery_uri=str(imagery.resolve()) if imagery is not None else None,
+    )
+    # The site as `planetcal run` makes it for this camera alone (its centre computed the
+    # same way), so that both find the same imagery and the same cached site model.
+    (plan,) = group_sites([cam])
+    site = SiteTask(plan.site_id, plan.lat, plan.lon, plan.radius_m, (cam,))
+    job = SiteJobConfig(
+        default_providers=(provider,),
+        calibrate=cal,
+        offline=options.offline,
+        reconstruct_timeout_s=options.reconstruct_timeout_s,
+        localize_timeout_s=options.localize_timeout_s,
+    )
+    art = open_store(store)
+    art.delete(site_marker_key(run_id, site.site_id))  # a named run id is calibrated again
+    try:
+        result = run_site_job(site, art, run_id, job)
+    except SiteTransientError as e:
+        fail(f"{cid}: {e} (try again later)", EXIT_FAILURE)
+    rows = pq.read_table(result.parts[0]).to_pylist()
+    log.info("camera %s: run folder %s", cid, art.uri(f"runs/{run_id}"))
+    return CalibrationRecord.from_row(rows[0])
+
+
+def _print_record(rec: Any, files: list[str], fmt: OutputFormat) -> None:
+    if fmt is OutputFormat.json:
+        emit_json({"record": rec.to_row(), "files": files})
+        return
+    if fmt is OutputFormat.csv:
+        emit_rows([rec.to_row()], fmt)
+        return
+    typer.echo(f"{rec.camera_id}: {rec.status}{' (' + rec.reason + ')' if rec.reason else ''}")
+    typer.echo(f"record: {files[0]}  (config: {files[1]})")
+    if rec.fx is not None:
         typer.echo(
             f"fx={rec.fx:.1f} fy={rec.fy:.1f} cx={rec.cx:.1f} cy={rec.cy:.1f} "
             f"k1={rec.k1:.4f} k2={rec.k2:.4f} p1={rec.p1:.5f} p2={rec.p2:.5f}"
@@ -80,7 +205,6 @@ def calibrate_cmd(
             f"lat={rec.lat:.7f} lon={rec.lon:.7f} alt={rec.alt:.2f} heading={rec.heading_deg:.1f} "
             f"tilt={rec.tilt_deg:.1f} roll={rec.roll_deg:.1f} height={rec.camera_height_m}"
         )
-    raise typer.Exit(EXIT_OK if rec.status == "accepted" else EXIT_FAILURE)
 
 
 def evaluate_cmd(
@@ -90,27 +214,42 @@ def evaluate_cmd(
     records: Path | None = typer.Option(None, "--records", help="Folder of record JSON files."),
     out: Path = typer.Option(Path("eval.json"), "--out", help="Output JSON (Markdown beside)."),
     include_rejected: bool = typer.Option(False, help="Also score rejected cameras."),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """The paper's metrics: intrinsic % errors, ground distances, pose errors, coverage."""
     from planetcal.tasks.evaluate.metrics import evaluate, records_from_db, records_from_dir
 
     if (db is None) == (records is None):
-        typer.echo("give exactly one of --db CATALOG.duckdb or --records DIR", err=True)
-        raise typer.Exit(EXIT_USAGE)
+        fail("give exactly one of --db CATALOG.duckdb or --records DIR")
     try:
         recs = records_from_db(db, run) if db is not None else records_from_dir(records)  # type: ignore[arg-type]
         report = evaluate(ground_truth, recs, include_rejected=include_rejected)
     except ValueError as e:
-        typer.echo(str(e), err=True)
-        raise typer.Exit(EXIT_USAGE) from e
+        fail(str(e))
     report.write_json(out)
     md = out.with_suffix(".md")
     md.write_text(report.to_markdown())
-    typer.echo(report.to_markdown())
-    typer.echo(f"wrote {out} and {md}")
     s = report.summary
-    typer.echo(json.dumps({k: s[k] for k in ("num_cameras", "num_accepted", "num_evaluated")}))
+    if fmt is OutputFormat.json:
+        emit_json(s)
+    elif fmt is OutputFormat.csv:
+        emit_rows([{"metric": k, "value": v} for k, v in _flat(s).items()], fmt)
+    else:
+        typer.echo(report.to_markdown())
+        typer.echo(f"wrote {out} and {md}")
+        typer.echo(json.dumps({k: s[k] for k in ("num_cameras", "num_accepted", "num_evaluated")}))
     raise typer.Exit(EXIT_OK)
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested summary figures as ``a.b`` keys."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def register(app: typer.Typer) -> None:

@@ -36,6 +36,7 @@ from planetcal.catalog.db import (
     schema_version,
 )
 from planetcal.catalog.example import write_example_catalog
+from planetcal.flows.cli_options import OutputFormat, emit_rows, format_option
 
 # Same values as flows.cli (not imported from there: flows.cli imports this module).
 EXIT_OK = 0
@@ -94,16 +95,36 @@ def _report(cat: CameraCatalog, console: Console) -> None:
     )
 
 
+def _emit_report(
+    cat: CameraCatalog, fmt: OutputFormat, extra: dict[str, Any] | None = None
+) -> None:
+    """The bad rows as JSON (with the counts) or CSV (row, camera_id, reason)."""
+    rows = [{"row": e.row, "camera_id": e.camera_id, "reason": e.reason} for e in cat.errors]
+    doc = {
+        "source": str(cat.source),
+        "rows": cat.n_rows,
+        "good": len(cat.rows),
+        "bad": len(cat.errors),
+        "errors": rows,
+        **(extra or {}),
+    }
+    emit_rows(rows, fmt, columns=["row", "camera_id", "reason"], json_doc=doc)
+
+
 @catalog_app.command("validate")
 def validate_command(
     path: str = typer.Argument(..., help=PATH_HELP),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """Check a camera catalog and list every bad row with its reason.
 
     Exit 0 when all rows are good, 1 when any row is bad, 2 when the file cannot be read or
     lacks a required column."""
     cat = _read(path)
-    _report(cat, _stdout())
+    if fmt is OutputFormat.table:
+        _report(cat, _stdout())
+    else:
+        _emit_report(cat, fmt)
     raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)
 
 
@@ -111,17 +132,21 @@ def validate_command(
 def import_command(
     path: str = typer.Argument(..., help=PATH_HELP),
     db: Path = typer.Option(..., "--db", help=DB_HELP),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """Import (upsert by camera_id) the good rows of a camera catalog; report the bad ones.
 
     Exit 0 when all rows were imported, 1 when bad rows were skipped, 2 when the file or the
     database cannot be used."""
     cat = _read(path)
-    console = _stdout()
     try:
         result = import_cameras(db, cat)
     except CatalogDBError as exc:
         raise _fail(str(exc)) from exc
+    if fmt is not OutputFormat.table:
+        _emit_report(cat, fmt, {"inserted": result.inserted, "updated": result.updated})
+        raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)
+    console = _stdout()
     _report(cat, console)
     console.print(
         Text(f"imported into {db}: {result.inserted} new, {result.updated} updated cameras")
@@ -170,7 +195,9 @@ def example_command(
     _stdout().print(Text(f"wrote {out}"))
 
 
-class OutputFormat(enum.StrEnum):
+class QueryFormat(enum.StrEnum):
+    """A query's result: a table, CSV, JSON, or a Parquet file."""
+
     table = "table"
     csv = "csv"
     json = "json"
@@ -221,8 +248,8 @@ def _cell(value: Any) -> str:
 def query_command(
     sql: str = typer.Argument(..., help="One read-only SQL statement (SELECT ...)."),
     db: Path = typer.Option(..., "--db", help=DB_HELP),
-    format: OutputFormat = typer.Option(
-        OutputFormat.table, "--format", "-f", help="Output format."
+    format: QueryFormat = typer.Option(
+        QueryFormat.table, "--format", "-f", help="Output format: table, json, csv or parquet."
     ),
     out: Path | None = typer.Option(
         None, "--out", "-o", help="Write to this file instead of stdout (required for parquet)."
@@ -232,18 +259,18 @@ def query_command(
 
     Tables: cameras, runs, calibrations, metrics, imagery, schema_version; view
     latest_calibrations. Writes (DELETE, UPDATE, COPY, ATTACH, ...) are refused with exit 2."""
-    if format is OutputFormat.parquet and out is None:
+    if format is QueryFormat.parquet and out is None:
         raise _fail("--format parquet needs --out FILE")
     try:
         result = query(db, sql)
     except CatalogDBError as exc:
         raise _fail(str(exc)) from exc
-    if format is OutputFormat.parquet:
+    if format is QueryFormat.parquet:
         assert out is not None
         pq.write_table(result, out)
         _stderr().print(Text(f"wrote {result.num_rows} rows to {out}"))
         return
-    if format is OutputFormat.table:
+    if format is QueryFormat.table:
         console = Console(file=out.open("w", encoding="utf-8")) if out else _stdout()
         table = Table(show_lines=False)
         for name in result.column_names:
@@ -256,7 +283,7 @@ def query_command(
             console.file.close()
         return
     buf = io.StringIO()
-    if format is OutputFormat.csv:
+    if format is QueryFormat.csv:
         writer = csv.writer(buf, lineterminator="\n")
         writer.writerow(result.column_names)
         for rec in _records(result, json_safe=False):

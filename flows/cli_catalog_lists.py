@@ -7,6 +7,7 @@ These commands join the ``catalog`` group of :mod:`flows.cli_catalog`. Exit code
 from __future__ import annotations
 
 import csv
+import enum
 import json
 import time
 from dataclasses import asdict
@@ -26,7 +27,8 @@ from planetcal.catalog.cameras import (
 )
 from planetcal.catalog.importers import IMPORTERS, ImportFileError, ImportReport, get_importer
 from planetcal.flows.cli_catalog import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, PATH_HELP, catalog_app
-from planetcal.tasks.pipeline.plan import PlanConfig, plan_run, render_plan
+from planetcal.flows.cli_options import OutputFormat, emit_json, emit_rows, format_option
+from planetcal.tasks.pipeline.plan import PlanConfig, RunPlan, plan_run, render_plan
 from planetcal.tasks.pipeline.sites import (
     DEFAULT_MAX_GAP_M,
     DEFAULT_MAX_SPAN_M,
@@ -68,6 +70,27 @@ def _print_report(report: ImportReport, console: Console, show: int) -> None:
         console.print(rej)
 
 
+class PlanFormat(enum.StrEnum):
+    """A plan as a rendered table, JSON, the cost table as CSV, or raw Markdown."""
+
+    table = "table"
+    json = "json"
+    csv = "csv"
+    markdown = "markdown"
+
+
+def print_plan(plan: RunPlan, fmt: str) -> None:
+    """A dry run's plan on stdout in the format ``fmt`` (a :class:`PlanFormat` value)."""
+    if fmt == PlanFormat.markdown:
+        typer.echo(render_plan(plan), nl=False)
+    elif fmt == PlanFormat.json:
+        emit_json(asdict(plan))
+    elif fmt == PlanFormat.csv:
+        emit_rows([asdict(e) for e in plan.estimates], OutputFormat.csv)
+    else:
+        _stdout().print(Markdown(render_plan(plan)))
+
+
 @catalog_app.command("import-list")
 def import_list_command(
     fmt: str = typer.Argument(..., help=f"List format: {', '.join(sorted(IMPORTERS))}."),
@@ -77,6 +100,7 @@ def import_list_command(
         None, "--rejected", help="Also write every rejected entry with its reason (CSV)."
     ),
     show: int = typer.Option(20, "--show", help="How many rejected entries to print."),
+    out_format: OutputFormat = format_option(),
 ) -> None:
     """Import a public camera list into a camera catalog; report every entry not imported.
 
@@ -97,9 +121,24 @@ def import_list_command(
             w = csv.writer(fh)
             w.writerow(["source_ref", "code", "reason"])
             w.writerows((r.source_ref, r.code, r.reason) for r in report.rejected)
-    console = _stdout()
-    _print_report(report, console, show)
-    console.print(Text(f"wrote {len(report.rows):,} cameras to {out}", style="green"))
+    if out_format is OutputFormat.table:
+        console = _stdout()
+        _print_report(report, console, show)
+        console.print(Text(f"wrote {len(report.rows):,} cameras to {out}", style="green"))
+    else:
+        rows = [{"outcome": k, "entries": v} for k, v in report.counts.items()]
+        doc = {
+            "importer": report.importer,
+            "source": str(report.source),
+            "out": out,
+            "counts": report.counts,
+            "details": report.details,
+            "rejected": [
+                {"source_ref": r.source_ref, "code": r.code, "reason": r.reason}
+                for r in report.rejected[:show]
+            ],
+        }
+        emit_rows(rows, out_format, json_doc=doc)
     raise typer.Exit(EXIT_FAILURE if report.rejected else EXIT_OK)
 
 
@@ -113,6 +152,7 @@ def sites_command(
         DEFAULT_MAX_SPAN_M, help="Split sites wider than this (metres)."
     ),
     out: Path | None = typer.Option(None, "--out", help="Write the sites as JSON."),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """Group a catalog's enabled cameras into sites and print cameras per site.
 
@@ -128,6 +168,13 @@ def sites_command(
     except ValueError as exc:
         raise _fail(str(exc)) from exc
     elapsed = time.perf_counter() - t0
+    if out is not None:
+        out.write_text(json.dumps([asdict(s) for s in sites], indent=1))
+    if fmt is not OutputFormat.table:
+        cols = ["site_id", "lat", "lon", "radius_m", "n_cameras"]
+        rows = [{c: getattr(s, c) for c in cols} for s in sites]
+        emit_rows(rows, fmt, columns=cols, json_doc=[asdict(s) for s in sites])
+        raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)
     console = _stdout()
     table = Table(title=f"{len(cams):,} cameras in {len(sites):,} sites")
     table.add_column("cameras per site", justify="right")
@@ -150,7 +197,6 @@ def sites_command(
             Text(f"{len(cat.errors)} bad row(s) left out (see catalog validate)", style="red")
         )
     if out is not None:
-        out.write_text(json.dumps([asdict(s) for s in sites], indent=1))
         console.print(Text(f"wrote {len(sites):,} sites to {out}"))
     raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)
 
@@ -169,7 +215,12 @@ def plan_command(
         "--figure",
         help="Override a timing figure, e.g. --figure reconstruct_s_per_site=420 (repeatable).",
     ),
-    markdown: bool = typer.Option(False, "--markdown", help="Print raw Markdown."),
+    fmt: PlanFormat = typer.Option(
+        PlanFormat.table,
+        "--format",
+        "-f",
+        help="Output format: table, json, csv (the cost table) or markdown.",
+    ),
 ) -> None:
     """What a run over this catalog would do and cost (nothing is fetched).
 
@@ -195,14 +246,11 @@ def plan_command(
         plan = plan_run(cat.rows, cfg)
     except (CatalogFileError, ValueError) as exc:
         raise _fail(str(exc)) from exc
-    text = render_plan(plan)
-    console = _stdout()
-    if markdown:
-        typer.echo(text, nl=False)
-    else:
-        console.print(Markdown(text))
+    print_plan(plan, fmt)
     if cat.errors:
-        console.print(Text(f"{len(cat.errors)} bad row(s) left out of the plan", style="red"))
+        Console(stderr=True, highlight=False).print(
+            Text(f"{len(cat.errors)} bad row(s) left out of the plan", style="red")
+        )
     raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)
 
 

@@ -40,7 +40,7 @@ def build_command(
     if unknown:
         typer.echo(f"unknown model set(s) {unknown}; choose from {sorted(MODEL_SETS)}", err=True)
         raise typer.Exit(EXIT_USAGE)
-    from planetcal.tasks.model_build.export import ExportError, build_models
+    from planetcal.tasks.model_build.build import ExportError, build_models
 
     target = out if out is not None else models_dir()
     started = time.perf_counter()

@@ -2,7 +2,8 @@
 
 * ``planetcal providers list``: name, class, whether credentials are configured, opt-in.
 * ``planetcal providers search NAME --lat --lon``: what a provider finds around a point,
-  and which images :func:`tasks.providers.selection.select_imagery` would use.
+  and which images :func:`planetcal.tasks.imagery.providers.selection.select_imagery`
+  would use.
 
 Exit codes: 0 ok, 1 the command ran and found problems (a provider that cannot be
 imported, a search that failed), 2 bad usage.
@@ -10,13 +11,13 @@ imported, a search that failed), 2 bad usage.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
+from planetcal.flows.cli_options import IMAGERY_HELP, OutputFormat, emit_rows, format_option
 from planetcal.tasks.imagery.providers.base import ProviderError
 from planetcal.tasks.imagery.providers.registry import list_providers, open_provider
 from planetcal.tasks.imagery.providers.selection import SelectionConfig, select_imagery_report
@@ -35,13 +36,14 @@ def _console() -> Console:
 
 
 @providers_app.command("list")
-def list_cmd(
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
-) -> None:
-    """List the providers registered under the entry-point group ``planetcal.providers``."""
+def list_cmd(fmt: OutputFormat = format_option()) -> None:
+    """List the providers registered under the entry-point group planetcal.providers."""
     infos = list_providers()
-    if as_json:
-        typer.echo(json.dumps([i.__dict__ for i in infos], indent=2, default=list))
+    if fmt is not OutputFormat.table:
+        rows = [dict(i.__dict__) for i in infos]
+        for r in rows:
+            r["credential_env"] = list(r["credential_env"])
+        emit_rows(rows, fmt)
     else:
         table = Table(title="planetcal imagery providers")
         table.add_column("name", no_wrap=True)
@@ -76,15 +78,15 @@ def search_cmd(
     lat: float = typer.Option(..., help="Latitude, degrees WGS84."),
     lon: float = typer.Option(..., help="Longitude, degrees WGS84."),
     radius_m: float = typer.Option(40.0, "--radius", help="Search radius in metres."),
-    root: Path | None = typer.Option(None, help="Folder for folder providers (local, synthetic)."),
+    imagery: Path | None = typer.Option(None, "--imagery", help=IMAGERY_HELP),
     cache_dir: Path | None = typer.Option(None, help="Cache folder for network providers."),
     offline: bool = typer.Option(False, "--offline", help="Answer from the cache only."),
     max_images: int = typer.Option(12, help="Selection cap."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """Search one provider around a point and show the selection."""
     try:
-        provider = open_provider(name, root=root, cache_dir=cache_dir, offline=offline or None)
+        provider = open_provider(name, root=imagery, cache_dir=cache_dir, offline=offline or None)
         records = provider.search(lat, lon, radius_m)
     except ProviderError as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -96,27 +98,28 @@ def search_cmd(
         records, lat, lon, SelectionConfig(radius_m=radius_m, max_images=max_images)
     )
     chosen = {r.image_id for r in rep.selected}
-    if as_json:
-        typer.echo(
-            json.dumps(
-                {"records": [r.to_dict() for r in records], "selection": rep.to_dict()}, indent=2
-            )
-        )
+    rows = [
+        {
+            "image": r.image_id,
+            "type": r.camera_type,
+            "lat": f"{r.lat:.6f}",
+            "lon": f"{r.lon:.6f}",
+            "heading": "" if r.heading_deg is None else f"{r.heading_deg:.1f}",
+            "captured": r.captured_at.isoformat() if r.captured_at else "",
+            "used": "yes" if r.image_id in chosen else "",
+        }
+        for r in records
+    ]
+    if fmt is OutputFormat.table:
+        table = Table(title=f"{name}: {len(records)} images within {radius_m:g} m")
+        for col in ("image", "type", "lat", "lon", "heading", "captured", "used"):
+            table.add_column(col)
+        for row in rows:
+            table.add_row(*row.values())
+        _console().print(table)
         return
-    table = Table(title=f"{name}: {len(records)} images within {radius_m:g} m")
-    for col in ("image", "type", "lat", "lon", "heading", "captured", "used"):
-        table.add_column(col)
-    for r in records:
-        table.add_row(
-            r.image_id,
-            r.camera_type,
-            f"{r.lat:.6f}",
-            f"{r.lon:.6f}",
-            "" if r.heading_deg is None else f"{r.heading_deg:.1f}",
-            r.captured_at.isoformat() if r.captured_at else "",
-            "yes" if r.image_id in chosen else "",
-        )
-    _console().print(table)
+    doc = {"records": [r.to_dict() for r in records], "selection": rep.to_dict()}
+    emit_rows(rows, fmt, json_doc=doc)
 
 
 def register(app: typer.Typer) -> None:

@@ -1,23 +1,45 @@
 """``planetcal reconstruct``: build a site model from a provider folder and print its stats.
 
+The model is built in the store every command shares, under the same key as the site job
+of ``planetcal run`` gives it (:func:`planetcal.tasks.pipeline.site_task.site_model_key`:
+the imagery ids and the reconstruction config), so that ``run`` and ``calibrate`` reuse it
+for the same images, and a second ``reconstruct`` does no work; ``--out`` gets a copy,
+with the resolved configuration in ``SITE_DIR/config.toml``.
+
 Exit codes: 0 the site model is ``ok``; 1 it ran and the site was ``rejected`` (the reason
-is printed and written to SITE_DIR/site.json); 2 bad usage or an unreadable folder.
+is printed and written to SITE_DIR/site.json) or its reconstruction failed; 2 bad usage
+or an unreadable folder.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
+import shutil
+import tempfile
+import uuid
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import typer
 
-from planetcal.tasks.sfm.features.base import FeatureName
-
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
+from planetcal.flows.cli_options import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    IMAGERY_HELP,
+    OutputFormat,
+    check_features,
+    config_option,
+    emit_json,
+    emit_rows,
+    fail,
+    features_option,
+    format_option,
+    given,
+    overrides_or_exit,
+    resolve_or_exit,
+    set_option,
+    store_option,
+)
+from planetcal.tasks.config_file import ReconstructOptions, resolved_header, write_resolved
 
 
 def _fmt(x: Any, unit: str = "", nd: int = 2) -> str:
@@ -71,12 +93,26 @@ def summary_lines(status: str, reason: str, stats: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _replace_dir(src: Path, dest: Path) -> None:
+    """Copy the folder ``src`` to ``dest``, replacing an earlier site model there whole."""
+    if dest.exists() and any(dest.iterdir()) and not (dest / "site.json").is_file():
+        fail(f"--out {dest} exists and is not a site model folder: give a new or empty folder")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
+    shutil.copytree(src, tmp)
+    if dest.exists():
+        old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+        dest.rename(old)
+        shutil.rmtree(old, ignore_errors=True)
+    tmp.rename(dest)
+
+
 def reconstruct_command(
-    imagery: Path = typer.Option(
-        ..., "--imagery", help="Provider folder (images/ + images.csv, or a synth world)."
-    ),
+    ctx: typer.Context,
+    imagery: Path = typer.Option(..., "--imagery", help=IMAGERY_HELP),
     out: Path = typer.Option(..., "--out", help="Site model folder to write (SITE_DIR)."),
-    provider: str = typer.Option("local", "--provider", help="synthetic or local."),
+    provider: str = typer.Option("local", "--provider", help="local or synthetic."),
+    store: str | None = store_option(),
     lat: float | None = typer.Option(
         None, "--lat", help="Centre latitude (with --lon): search around it."
     ),
@@ -84,49 +120,68 @@ def reconstruct_command(
     radius: float = typer.Option(
         40.0, "--radius", help="Search radius in metres around --lat/--lon."
     ),
-    features: str = typer.Option("aliked", "--features", help="aliked, xfeat or sift."),
+    features: str | None = features_option(),
     no_rig: bool = typer.Option(
         False, "--no-rig", help="Turn the panoramic rig constraint off (ablation)."
     ),
     preset: str = typer.Option(
-        "default", "--preset", help="Reconstruction preset: default, paper, fast, small."
+        "default", "--preset", help="Reconstruction preset: default, paper, fast or small."
     ),
-    as_json: bool = typer.Option(False, "--json", help="Print the statistics as JSON."),
+    config: Path | None = config_option(),
+    sets: list[str] = set_option(),
+    fmt: OutputFormat = format_option(),
 ) -> None:
     """Build a metric, geo-registered site model from street-level imagery."""
     from planetcal.tasks.imagery.providers.base import ProviderError
     from planetcal.tasks.imagery.providers.local import LocalProvider
     from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
-    from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site
+    from planetcal.tasks.pipeline.calibrate import CalibrateConfig
+    from planetcal.tasks.pipeline.children import ChildCrashed, build_site_model
+    from planetcal.tasks.pipeline.site_task import SiteJobConfig
+    from planetcal.tasks.pipeline.store import open_store
 
     if provider not in ("synthetic", "local"):
-        typer.echo(f"error: --provider must be synthetic or local, got {provider!r}", err=True)
-        raise typer.Exit(EXIT_USAGE)
-    if features not in ("aliked", "xfeat", "sift"):
-        typer.echo(f"error: --features must be aliked, xfeat or sift, got {features!r}", err=True)
-        raise typer.Exit(EXIT_USAGE)
+        fail(f"--provider must be synthetic or local, got {provider!r}")
+    check_features(features)
     if (lat is None) != (lon is None):
-        typer.echo("error: give both --lat and --lon, or neither", err=True)
-        raise typer.Exit(EXIT_USAGE)
-    if preset not in PRESETS:
-        typer.echo(
-            f"error: unknown --preset {preset!r}; choose one of {', '.join(PRESETS)}", err=True
-        )
-        raise typer.Exit(EXIT_USAGE)
+        fail("give both --lat and --lon, or neither")
+    pairs: list[tuple[str, Any]] = []
+    if given(ctx, "radius"):
+        pairs.append(("reconstruct.radius_m", radius))
+    if features is not None:
+        pairs.append(("reconstruction.features.name", features))
+    if no_rig:
+        pairs.append(("reconstruction.use_rig", False))
+    overrides = overrides_or_exit(config, sets, pairs)
+    sections = resolve_or_exit(ReconstructOptions(), overrides, preset, "reconstruct")
+    sections = {k: sections[k] for k in ("reconstruct", "reconstruction")}
+    options: ReconstructOptions = sections["reconstruct"]
     try:
         prov = SyntheticProvider(imagery) if provider == "synthetic" else LocalProvider(imagery)
-        records = prov.records if lat is None or lon is None else prov.search(lat, lon, radius)
+        records = (
+            prov.records if lat is None or lon is None else prov.search(lat, lon, options.radius_m)
+        )
     except (ProviderError, OSError) as exc:
-        typer.echo(f"error: cannot read imagery folder {imagery}: {exc}", err=True)
-        raise typer.Exit(EXIT_USAGE) from exc
-    base = PRESETS[preset]
-    cfg = base.with_(
-        features=dataclasses.replace(base.features, name=cast(FeatureName, features)),
-        use_rig=not no_rig,
-    )
+        fail(f"cannot read imagery folder {imagery}: {exc}")
+    art = open_store(store)
     images = [(r, Path(r.uri)) for r in records if r.uri]
-    result = reconstruct_site(images, out, cfg)
-    stats = dict(result.stats)
+    job = SiteJobConfig(
+        calibrate=CalibrateConfig(reconstruction=sections["reconstruction"]),
+        reconstruct_timeout_s=options.reconstruct_timeout_s,
+    )
+    work = Path(tempfile.mkdtemp(prefix="reconstruct-", dir=_work_root(art)))
+    try:
+        key, site_dir, cached, info = build_site_model(art, images, job, work)
+    except (ChildCrashed, TimeoutError, RuntimeError) as exc:
+        fail(f"reconstruction failed: {exc}", EXIT_FAILURE)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    out = out.resolve()
+    _replace_dir(site_dir, out)
+    config_path = out / "config.toml"
+    write_resolved(config_path, sections, resolved_header(sections, None))
+    status, reason = str(info.get("status", "")), str(info.get("reason", ""))
+    stats = dict(info.get("stats") or {})
     provider_errors = [
         {"image_id": e.name, "reason": e.reason} for e in getattr(prov, "errors", [])
     ]
@@ -134,17 +189,34 @@ def reconstruct_command(
         stats["skipped"] = provider_errors + list(stats.get("skipped", []))
         stats["images_skipped"] = stats.get("images_skipped", 0) + len(provider_errors)
         stats["images_total"] = stats.get("images_total", 0) + len(provider_errors)
-    if as_json:
-        typer.echo(
-            json.dumps(
-                {"status": result.status, "reason": result.reason, "stats": stats}, default=str
-            )
-        )
+    doc = {
+        "status": status,
+        "reason": reason,
+        "stats": stats,
+        "site_dir": str(out),
+        "store_key": key,
+        "store": art.url,
+        "cached": cached,
+        "config": str(config_path),
+    }
+    if fmt is OutputFormat.json:
+        emit_json(doc)
+    elif fmt is OutputFormat.csv:
+        flat = {k: v for k, v in doc.items() if k != "stats"}
+        flat.update({k: v for k, v in stats.items() if not isinstance(v, dict | list)})
+        emit_rows([{"what": k, "value": v} for k, v in flat.items()], fmt)
     else:
-        for line in summary_lines(result.status, result.reason, stats):
+        for line in summary_lines(status, reason, stats):
             typer.echo(line)
-        typer.echo(f"site model: {out}" + (" (cached)" if result.cached else ""))
-    raise typer.Exit(EXIT_OK if result.status == "ok" else EXIT_FAILURE)
+        typer.echo(f"site model: {out}" + (" (from the store)" if cached else ""))
+        typer.echo(f"store: {art.url} ({key}); config: {config_path}")
+    raise typer.Exit(EXIT_OK if status == "ok" else EXIT_FAILURE)
+
+
+def _work_root(art: Any) -> Path:
+    root = Path(art.cache_dir) / "work"
+    root.mkdir(parents=True, exist_ok=True)
+    return root
 
 
 def register(app: typer.Typer) -> None:

@@ -8,7 +8,6 @@ Exit codes: 0 ok, 1 the run finished but some cameras failed (or catalog rows we
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -26,35 +25,35 @@ from rich.progress import (
 )
 from rich.table import Table
 
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
+from planetcal.flows.cli_options import (
+    EXIT_FAILURE,
+    OutputFormat,
+    check_features,
+    config_option,
+    emit_json,
+    emit_rows,
+    fail,
+    features_option,
+    format_option,
+    given,
+    overrides_or_exit,
+    resolve_or_exit,
+    set_option,
+    stderr,
+    stdout,
+    store_option,
+)
+from planetcal.flows.task_runner import set_cluster_env
+from planetcal.tasks.config_file import CALIBRATION_SECTIONS, Overrides, RunOptions
+from planetcal.tasks.log import get_logger
 
-# Read by flows.recalibrate when it builds the flow's default task runner, so that runs
-# started by `planetcal serve` (in child processes) use the same cluster options.
-ENV_ADDRESS = "PLANETCAL_DASK_ADDRESS"
-ENV_WORKERS = "PLANETCAL_DASK_WORKERS"
-ENV_THREADS = "PLANETCAL_DASK_THREADS"
-ENV_CLUSTER = "PLANETCAL_DASK_CLUSTER"
+log = get_logger(__name__)
 
 DEMO_QUERY = (
     "SELECT camera_id, status, round(fx, 1) AS fx, round(heading_deg, 1) AS heading, "
     "round(tilt_deg, 1) AS tilt, round(camera_height_m, 2) AS height_m, num_inliers "
     "FROM calibrations WHERE run_id = '{run_id}' ORDER BY camera_id"
 )
-
-
-def _out() -> Console:
-    return Console(highlight=False)
-
-
-def _err() -> Console:
-    return Console(stderr=True, highlight=False)
-
-
-def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
-    _err().print(f"[red]error:[/red] {message}")
-    return typer.Exit(code)
 
 
 def _fmt_s(seconds: float | None) -> str:
@@ -69,7 +68,7 @@ def _fmt_s(seconds: float | None) -> str:
 
 
 class _ProgressView:
-    """A rich progress display fed by :data:`flows.recalibrate.PROGRESS_LISTENERS`."""
+    """A rich progress display (on stderr) fed by the flow's ``PROGRESS_LISTENERS``."""
 
     def __init__(self, console: Console) -> None:
         self.progress = Progress(
@@ -102,13 +101,10 @@ class _ProgressView:
         )
 
 
-def summary_table(summary: dict[str, Any]) -> Table:
-    """The run summary as a rich table."""
-    t = Table(title=f"run {summary['run_id']}", show_header=True)
-    t.add_column("what")
-    t.add_column("value", justify="right")
+def summary_rows(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """The run summary as (what, value) rows."""
     counts = summary["counts"]
-    rows = [
+    rows: list[tuple[str, Any]] = [
         ("cameras in catalog", summary["cameras_in_catalog"]),
         ("bad catalog rows", summary["bad_rows"]),
         ("cameras due", summary["cameras_due"]),
@@ -123,28 +119,29 @@ def summary_table(summary: dict[str, Any]) -> Table:
         ("time", _fmt_s(summary["seconds"])),
         ("cameras / hour", f"{summary['cameras_per_hour']:.0f}"),
     ]
-    for k, v in rows:
-        t.add_row(k, str(v))
-    for why, n in summary.get("due_reasons", {}).items():
-        t.add_row(f"due: {why}", str(n))
-    for why, n in summary.get("failure_reasons", {}).items():
-        t.add_row(f"[dim]{why}[/dim]", str(n))
+    rows += [(f"due: {why}", n) for why, n in summary.get("due_reasons", {}).items()]
+    rows += list(summary.get("failure_reasons", {}).items())
+    return [{"what": k, "value": v} for k, v in rows]
+
+
+def summary_table(summary: dict[str, Any]) -> Table:
+    """The run summary as a rich table."""
+    t = Table(title=f"run {summary['run_id']}", show_header=True)
+    t.add_column("what")
+    t.add_column("value", justify="right")
+    for row in summary_rows(summary):
+        t.add_row(str(row["what"]), str(row["value"]))
     return t
 
 
-def _set_cluster_env(
-    workers: int | None, threads: int, address: str | None, cluster: str | None
-) -> None:
-    for k, v in (
-        (ENV_ADDRESS, address),
-        (ENV_WORKERS, str(workers) if workers else None),
-        (ENV_THREADS, str(threads)),
-        (ENV_CLUSTER, cluster),
-    ):
-        if v:
-            os.environ[k] = v
-        else:
-            os.environ.pop(k, None)
+def _print_summary(summary: dict[str, Any], fmt: OutputFormat) -> None:
+    if fmt is OutputFormat.table:
+        stdout().print(summary_table(summary))
+        stdout().print(f"run folder: {summary['run_dir']}  (log: run.log, config: config.toml)")
+    elif fmt is OutputFormat.json:
+        emit_json(summary)
+    else:
+        emit_rows(summary_rows(summary), fmt)
 
 
 def run_flow(
@@ -159,7 +156,7 @@ def run_flow(
     from planetcal.flows import recalibrate as rc
 
     runner = rc.make_task_runner(workers, threads, address, cluster)
-    view = _ProgressView(_out()) if progress else None
+    view = _ProgressView(stderr()) if progress else None
     if view is not None:
         rc.PROGRESS_LISTENERS.append(view)
     try:
@@ -176,46 +173,86 @@ def run_flow(
 def _check_catalog(catalog: str) -> None:
     """Refuse a local catalog path that does not exist before starting Prefect and Dask."""
     if "://" not in catalog and not Path(catalog).expanduser().is_file():
-        raise _fail(f"camera catalog {catalog!r} does not exist (give a Parquet file or URL)")
+        fail(f"camera catalog {catalog!r} does not exist (give a Parquet file or URL)")
 
 
-def _params(
+# The run section's keys of the options `run` and `serve` share, by parameter name.
+_RUN_KEYS = {
+    "all_cameras": "run.all_cameras",
+    "max_age_days": "run.max_age_days",
+    "retry_after_hours": "run.retry_after_hours",
+    "retries": "run.site_retries",
+    "offline": "run.offline",
+    "resume": "run.resume",
+}
+
+
+def _option_pairs(ctx: typer.Context, features: str | None, providers: str | None) -> list[Any]:
+    """The options given on the command line as config overrides (key, value)."""
+    pairs: list[tuple[str, Any]] = [
+        (key, ctx.params[name])
+        for name, key in _RUN_KEYS.items()
+        if name in ctx.params and given(ctx, name)
+    ]
+    if providers:
+        pairs.append(("run.providers", [p.strip() for p in providers.split(",") if p.strip()]))
+    if features is not None:
+        check_features(features)
+        pairs.append(("reconstruction.features.name", features))
+    return pairs
+
+
+def flow_params(
     catalog: str,
     db: Path,
-    out: str | None,
-    all_cameras: bool,
-    max_age_days: float,
-    retry_after_hours: float,
-    retries: int,
+    store: str | None,
+    options: RunOptions,
     preset: str | None,
-    providers: str | None,
-    offline: bool,
-    resume: bool,
+    overrides: Overrides,
 ) -> dict[str, Any]:
+    """The recalibrate flow's parameters (JSON-able): the run section as parameters, the
+    calibration sections' overrides as ``config``."""
     return {
         "catalog": catalog,
         "db": str(db),
-        "store": out,
-        "all_cameras": all_cameras,
-        "max_age_days": max_age_days,
-        "retry_after_hours": retry_after_hours,
-        "site_retries": retries,
+        "store": store,
+        "all_cameras": options.all_cameras,
+        "max_age_days": options.max_age_days,
+        "retry_after_hours": options.retry_after_hours,
+        "max_gap_m": options.max_gap_m,
+        "site_retries": options.site_retries,
+        "retry_delay_s": options.retry_delay_s,
         "reconstruction_preset": preset,
-        "default_providers": [p.strip() for p in providers.split(",")] if providers else None,
-        "offline": offline,
-        "resume": resume,
+        "default_providers": list(options.providers) or None,
+        "offline": options.offline,
+        "reconstruct_timeout_s": options.reconstruct_timeout_s,
+        "localize_timeout_s": options.localize_timeout_s,
+        "resume": options.resume,
+        "config": overrides.for_sections(CALIBRATION_SECTIONS).to_doc(),
     }
+
+
+def _store(store: str | None, out: str | None) -> str | None:
+    if out is not None:
+        if store is not None:
+            fail("give --store only (--out is its old name)")
+        log.warning("run --out is deprecated: use --store (the store every command shares)")
+        return out
+    return store
 
 
 CATALOG_HELP = "Parquet camera catalog (path or fsspec URL)."
 DB_HELP = "DuckDB results catalog (created when missing)."
-OUT_HELP = "Artifact store: folder or fsspec URL (s3://...). Default: <db>.store/ beside --db."
+PRESET_HELP = "Reconstruction preset: default, paper, fast or small."
+PROVIDERS_HELP = "Default imagery providers of cameras that name none (comma list)."
 
 
 def run_command(
+    ctx: typer.Context,
     catalog: str = typer.Option(..., "--catalog", help=CATALOG_HELP),
     db: Path = typer.Option(..., "--db", help=DB_HELP),
-    out: str | None = typer.Option(None, "--out", help=OUT_HELP),
+    store: str | None = store_option(),
+    out: str | None = typer.Option(None, "--out", hidden=True, help="Old name of --store."),
     workers: int | None = typer.Option(
         None, "--workers", min=1, help="Local Dask worker processes (default: CPUs / threads)."
     ),
@@ -233,100 +270,106 @@ def run_command(
         24.0, help="Wait before retrying a failed camera (doubles per failure)."
     ),
     retries: int = typer.Option(1, "--retries", min=0, help="Retries of a failing site task."),
-    preset: str | None = typer.Option(None, "--preset", help="Reconstruction preset."),
-    providers: str | None = typer.Option(
-        None, "--providers", help="Default providers for cameras naming none (comma list)."
-    ),
+    preset: str | None = typer.Option(None, "--preset", help=PRESET_HELP),
+    features: str | None = features_option(),
+    providers: str | None = typer.Option(None, "--providers", help=PROVIDERS_HELP),
     offline: bool = typer.Option(False, "--offline", help="Imagery from the cache only."),
     resume: bool = typer.Option(
         True, "--resume/--no-resume", help="Finish an interrupted run first."
     ),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    config: Path | None = config_option(),
+    sets: list[str] = set_option(),
+    fmt: OutputFormat = format_option(),
 ) -> None:
-    """Recalibrate the cameras that are due, on Dask, and ingest into the DuckDB catalog."""
+    """Recalibrate the cameras that are due, on Dask, and ingest into the DuckDB catalog.
+
+    The run folder STORE/runs/RUN_ID holds config.toml (the resolved configuration).
+    """
     from planetcal.catalog.cameras import CatalogFileError
 
     if dask_address and cluster:
-        raise _fail("give either --dask-address or --cluster, not both")
+        fail("give either --dask-address or --cluster, not both")
+    store = _store(store, out)
+    overrides = overrides_or_exit(config, sets, _option_pairs(ctx, features, providers))
+    sections = resolve_or_exit(RunOptions(), overrides, preset)
+    options: RunOptions = sections["run"]
     _check_catalog(catalog)
     if dry_run:
-        _dry_run(catalog, workers, providers)
+        _dry_run(catalog, workers, options, fmt)
         return
-    params = _params(
-        catalog, db, out, all_cameras, max_age_days, retry_after_hours, retries, preset,
-        providers, offline, resume,
-    )  # fmt: skip
+    params = flow_params(catalog, db, store, options, preset, overrides)
     try:
         summary = run_flow(params, workers, threads, dask_address, cluster, not no_progress)
     except (CatalogFileError, ValueError) as e:
-        raise _fail(str(e)) from e
-    _out().print(summary_table(summary))
-    _out().print(f"run folder: {summary['run_dir']}  (log: run.log)")
+        fail(str(e))
+    _print_summary(summary, fmt)
     if summary["counts"].get("failed") or summary["bad_rows"]:
         raise typer.Exit(EXIT_FAILURE)
 
 
-def _dry_run(catalog: str, workers: int | None, providers: str | None) -> None:
+def _dry_run(catalog: str, workers: int | None, options: RunOptions, fmt: OutputFormat) -> None:
     from planetcal.catalog.cameras import CatalogFileError, read_cameras
+    from planetcal.flows.cli_catalog_lists import print_plan
+    from planetcal.tasks.pipeline.plan import PlanConfig, plan_run
 
-    try:
-        from planetcal.tasks.pipeline.plan import PlanConfig, plan_run, render_plan
-    except ImportError as e:
-        raise _fail(f"the dry-run planner (tasks.plan) is not available: {e}") from e
     try:
         cat = read_cameras(catalog)
     except CatalogFileError as e:
-        raise _fail(str(e)) from e
-    kw: dict[str, Any] = {}
+        fail(str(e))
+    kw: dict[str, Any] = {"max_gap_m": options.max_gap_m}
     if workers:
         kw["workers"] = tuple(sorted({workers, 100, 1000}))
-    if providers:
-        kw["default_providers"] = tuple(p.strip() for p in providers.split(","))
-    from rich.markdown import Markdown
-
-    _out().print(Markdown(render_plan(plan_run(cat.rows, PlanConfig(**kw)))))
+    if options.providers:
+        kw["default_providers"] = options.providers
+    print_plan(plan_run(cat.rows, PlanConfig(**kw)), fmt)
     if cat.errors:
-        _out().print(f"{len(cat.errors)} bad catalog row(s) would be skipped")
+        stderr().print(f"{len(cat.errors)} bad catalog row(s) would be skipped")
 
 
 def serve_command(
+    ctx: typer.Context,
     catalog: str = typer.Option(..., "--catalog", help=CATALOG_HELP),
     db: Path = typer.Option(..., "--db", help=DB_HELP),
-    out: str | None = typer.Option(None, "--out", help=OUT_HELP),
+    store: str | None = store_option(),
     cron: str = typer.Option("0 3 * * *", "--cron", help="Schedule (cron, UTC)."),
     name: str = typer.Option("planetcal-nightly", "--name", help="Deployment name."),
-    workers: int | None = typer.Option(None, "--workers", min=1),
-    threads: int = typer.Option(1, "--threads", min=1),
-    dask_address: str | None = typer.Option(None, "--dask-address"),
-    cluster: str | None = typer.Option(None, "--cluster"),
-    all_cameras: bool = typer.Option(False, "--all"),
-    max_age_days: float = typer.Option(90.0),
-    retry_after_hours: float = typer.Option(24.0),
-    retries: int = typer.Option(1, "--retries", min=0),
-    preset: str | None = typer.Option(None, "--preset"),
-    providers: str | None = typer.Option(None, "--providers"),
+    workers: int | None = typer.Option(None, "--workers", min=1, help="Local Dask workers."),
+    threads: int = typer.Option(1, "--threads", min=1, help="Threads per local worker."),
+    dask_address: str | None = typer.Option(None, "--dask-address", help="Dask scheduler."),
+    cluster: str | None = typer.Option(None, "--cluster", help="Cluster spec name or YAML."),
+    all_cameras: bool = typer.Option(False, "--all", help="Every enabled camera, each run."),
+    max_age_days: float = typer.Option(90.0, help="Recalibrate accepted cameras older than this."),
+    retry_after_hours: float = typer.Option(24.0, help="Wait before retrying a failed camera."),
+    retries: int = typer.Option(1, "--retries", min=0, help="Retries of a failing site task."),
+    preset: str | None = typer.Option(None, "--preset", help=PRESET_HELP),
+    features: str | None = features_option(),
+    providers: str | None = typer.Option(None, "--providers", help=PROVIDERS_HELP),
+    config: Path | None = config_option(),
+    sets: list[str] = set_option(),
 ) -> None:
-    """Serve the recalibrate flow on a cron schedule (Prefect ``serve``; blocks).
+    """Serve the recalibrate flow on a cron schedule (Prefect serve; blocks).
 
-    Without PREFECT_API_URL the runs go to Prefect's ephemeral API; point PREFECT_API_URL at
-    a Prefect server to see them in its UI.
+    Without PREFECT_API_URL the runs go to Prefect's ephemeral API.
+
+    Point PREFECT_API_URL at a Prefect server to see them in its UI.
     """
     from prefect.schedules import Cron
 
     if dask_address and cluster:
-        raise _fail("give either --dask-address or --cluster, not both")
+        fail("give either --dask-address or --cluster, not both")
     try:
         Cron(cron)
     except ValueError as e:
-        raise _fail(f"--cron {cron!r} is not a valid cron expression: {e}") from e
-    _set_cluster_env(workers, threads, dask_address, cluster)
+        fail(f"--cron {cron!r} is not a valid cron expression: {e}")
+    overrides = overrides_or_exit(config, sets, _option_pairs(ctx, features, providers))
+    sections = resolve_or_exit(RunOptions(), overrides, preset)
+    options: RunOptions = sections["run"]
+    set_cluster_env(workers, threads, dask_address, cluster)
     from planetcal.flows.recalibrate import recalibrate
 
-    params = _params(
-        catalog, db.resolve(), out, all_cameras, max_age_days, retry_after_hours, retries,
-        preset, providers, False, True,
-    )  # fmt: skip
-    _out().print(f"serving {name!r} on cron {cron!r} (Ctrl-C to stop)")
+    params = flow_params(catalog, db.resolve(), store, options, preset, overrides)
+    stdout().print(f"serving {name!r} on cron {cron!r} (Ctrl-C to stop)")
     recalibrate.serve(name=name, cron=cron, parameters=params)
 
 
@@ -334,60 +377,71 @@ def demo_command(
     out: Path = typer.Option(Path("build/demo"), "--out", help="Demo folder (recreated)."),
     preset: str = typer.Option("tiny", "--preset", help="Synthetic world preset."),
     sites: int = typer.Option(2, "--sites", min=1, help="Synthetic sites (2 cameras each)."),
-    seed: int = typer.Option(7, "--seed"),
-    workers: int = typer.Option(2, "--workers", min=1),
+    seed: int = typer.Option(7, "--seed", help="Random seed of the synthetic world."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Local Dask worker processes."),
     keep: bool = typer.Option(False, "--keep", help="Keep an existing world and catalog."),
+    features: str | None = features_option(),
+    config: Path | None = config_option(),
+    sets: list[str] = set_option(),
+    fmt: OutputFormat = format_option(),
 ) -> None:
-    """Synthetic catalog -> recalibrate on a local Dask cluster -> evaluation + SQL."""
+    """Synthetic catalog -> recalibrate on a local Dask cluster -> evaluation + SQL.
+
+    The demo folder holds the world, the results catalog, store/ and config.toml.
+    """
+    check_features(features)
+    pairs = [("reconstruction.features.name", features)] if features else []
+    overrides = overrides_or_exit(config, sets, pairs)
+    demo_run = RunOptions(all_cameras=True, resume=False)
+    sections = resolve_or_exit(demo_run, overrides, "small")
     out = out.resolve()
     world = out / "world"
-    db = out / "planetcal.catalog.duckdb"
+    db = out / "catalog.duckdb"
     if not keep and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    table_out = fmt is OutputFormat.table
     if not (world / "cameras.parquet").exists():
-        try:
-            from planetcal.tasks.simulate import generate_world, preset_config
-        except ImportError as e:
-            raise _fail(f"the synthetic world generator is not available: {e}") from e
+        from planetcal.tasks.simulate import generate_world, preset_config
+
         try:
             synth_cfg = preset_config(preset, seed=seed, n_sites=sites)
         except ValueError as e:
-            raise _fail(str(e)) from e
-        _out().print(f"generating synthetic world {preset!r} ({sites} sites, seed {seed}) ...")
+            fail(str(e))
+        stderr().print(f"generating synthetic world {preset!r} ({sites} sites, seed {seed}) ...")
         generate_world(synth_cfg, world)
     t_gen = time.perf_counter() - t0
-    params = _params(
-        str(world / "cameras.parquet"), db, str(out / "store"), True, 90.0, 24.0, 1,
-        "small", None, False, False,
+    params = flow_params(
+        str(world / "cameras.parquet"), db, str(out / "store"), sections["run"], "small",
+        overrides,
     )  # fmt: skip
     summary = run_flow(params, workers, 1, None, None, progress=True)
-    _out().print(summary_table(summary))
+    shutil.copyfile(Path(summary["run_dir"]) / "config.toml", out / "config.toml")
     from planetcal.tasks.evaluate.metrics import evaluate, records_from_db
 
     report = evaluate(world / "ground_truth.json", records_from_db(db, summary["run_id"]))
     report.write_json(out / "evaluation.json")
     md = report.to_markdown(f"Demo accuracy ({preset}, seed {seed})")
     (out / "evaluation.md").write_text(md)
-    # Plain Markdown: the table has 16 columns, too wide to lay out in most terminals.
-    typer.echo(md)
     from planetcal.catalog.db import query
 
     sql = DEMO_QUERY.format(run_id=summary["run_id"])
-    table = query(db, sql)
-    typer.echo(f'planetcal query --db {db} "{sql}"')
-    t = Table()
-    for name in table.column_names:
-        t.add_column(name)
-    for row in table.to_pylist():
-        t.add_row(*("" if v is None else str(v) for v in row.values()))
-    _out().print(t)
+    rows = query(db, sql).to_pylist()
     (out / "demo_summary.json").write_text(
         json.dumps({"generate_s": t_gen, **summary}, indent=2, default=str)
     )
-    _out().print(
-        f"demo folder {out}: world/, catalog.duckdb, store/, evaluation.md; "
+    if not table_out:
+        doc = {"summary": summary, "evaluation": report.summary, "calibrations": rows}
+        emit_rows(rows, fmt, json_doc=doc)
+        return
+    stdout().print(summary_table(summary))
+    # Plain Markdown: the table has 16 columns, too wide to lay out in most terminals.
+    typer.echo(md)
+    typer.echo(f'planetcal query --db {db} "{sql}"')
+    emit_rows(rows, fmt)
+    stdout().print(
+        f"demo folder {out}: world/, {db.name}, store/, config.toml, evaluation.md; "
         f'try: planetcal query --db {db} "SELECT status, count(*) FROM calibrations GROUP BY 1"'
     )
 

@@ -11,13 +11,16 @@
 # # Measuring on the road with a calibrated camera
 #
 # What a calibration is for: distances and speeds on the road from pixels. This notebook
-# takes a synthetic world (whose every camera's truth is known), reads one camera's
-# calibration record, and measures the world's marker pairs (pairs of road-marking
-# points whose true distance is known) by casting the pixels' rays onto the road plane.
+# takes a synthetic world (whose every camera's truth is known), reads the calibration of
+# its first camera, and measures the world's marker pairs (pairs of road-marking points
+# whose true distance is known) by casting the pixels' rays onto the road plane, as the
+# paper's ground-distance metric does.
 #
-# Set `PLANETCAL_WORLD` to a world written by `planetcal synth`, and optionally
-# `PLANETCAL_RECORD` to a calibration JSON written by `planetcal calibrate`; without a
-# record the notebook uses the camera's ground truth, which must measure exactly.
+# Set `PLANETCAL_WORLD` to a world written by `planetcal synth` (default `build/demo/world`,
+# which `make demo` writes), and optionally `PLANETCAL_RECORD` to that camera's
+# calibration record (`OUT/<camera_id>.json`, written by `planetcal calibrate`). Without a
+# record the notebook uses the camera's ground truth, which must measure its own markers
+# exactly.
 
 # %%
 import json
@@ -39,6 +42,9 @@ print(f"camera {camera['camera_id']} at site {site['site_id']} ({site['kind']})"
 
 # %% [markdown]
 # ## The calibration: a record from planetcal, or the truth
+#
+# A record stores the pose as `cam_from_ecef`; the road plane and every measurement live
+# in the site's local ENU frame (east, north, up metres), whose anchor the record carries.
 
 # %%
 record_path = os.environ.get("PLANETCAL_RECORD")
@@ -64,6 +70,9 @@ print(f"using {source}: fx={intr.fx:.1f} px, hfov={intr.hfov_deg:.1f} deg")
 
 # %% [markdown]
 # ## Distances between marker pairs, by ray-plane intersection
+#
+# Each marker pixel (in the distorted frame, pixel centres at +0.5) is undistorted into a
+# ray and intersected with the road plane; the error is |measured - true| / measured.
 
 # %%
 errors = []
@@ -81,8 +90,9 @@ if source == "ground truth":
 # %% [markdown]
 # ## A virtual speed trap
 #
-# A vehicle seen at two pixels 0.5 s apart: the homography maps undistorted pixels to
-# east/north metres on the road, so its speed follows from two detections.
+# A vehicle seen at two pixels 0.5 s apart. The image-to-ground homography (a record's
+# `ground_homography`) maps undistorted pixels to east/north metres on the road, so a
+# speed follows from two detections and their times.
 
 # %%
 H = ground_homography(intr, R, t, normal, d)

@@ -1,18 +1,19 @@
 """planetcal: calibrate traffic cameras anywhere on Earth from street-level imagery.
 
-The public API, for use from Python (the ``planetcal`` command does the same at scale):
+The public API, for use from Python (the planetcal command does the same at scale):
 
-- :func:`calibrate_camera`: one camera's frame and position -> a calibration record
-  (intrinsics, distortion, pose, road plane, quality figures, accepted or rejected).
-- :func:`build_site`: the metric, geo-registered site model around a position.
-- :func:`open_results`: the DuckDB results catalog of ``planetcal run``, read-only.
-- :func:`ground_points`: pixels of a calibrated frame -> points on the road (ENU metres).
-- :func:`ground_distance`: the distance on the road between two pixels, in metres.
+    calibrate_camera  one camera's frame and position -> a calibration record
+                      (intrinsics, distortion, pose, road plane, quality figures,
+                      accepted or rejected with the reason)
+    build_site        the metric, geo-registered site model around a position
+    open_results      the DuckDB results catalog of `planetcal run`, read-only
+    ground_points     pixels of a calibrated frame -> points on the road (ENU metres)
+    ground_distance   the distance on the road between two pixels, in metres
 
-The pipeline itself lives in :mod:`planetcal.tasks` (plain functions by domain),
-:mod:`planetcal.flows` (Prefect flows and the CLI), :mod:`planetcal.catalog` (camera and
-results catalogs) and :mod:`planetcal.infra` (cluster specs). Heavy libraries (pycolmap,
-onnxruntime, open3d) load only when a function needs them.
+The pipeline lives in planetcal.tasks (plain functions by domain), planetcal.flows
+(Prefect flows and the CLI), planetcal.catalog (camera and results catalogs) and
+planetcal.infra (cluster specs). Heavy libraries (pycolmap, onnxruntime, open3d) load
+only when a function needs them.
 """
 
 from __future__ import annotations

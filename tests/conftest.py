@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,17 @@ def _guarded_connect(self: socket.socket, address: object) -> object:
 @pytest.fixture(autouse=True)
 def _no_network(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(socket.socket, "connect", _guarded_connect)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_user_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    # No test writes to the user's cache folder: planetcal's cache and the store every
+    # command shares default to a folder of the session (worker processes inherit it).
+    root = tmp_path_factory.mktemp("planetcal-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PLANETCAL_CACHE", str(root))
+        mp.setenv("PLANETCAL_STORE", str(root / "store"))
+        yield
 
 
 @pytest.fixture(scope="session")

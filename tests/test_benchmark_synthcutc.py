@@ -42,13 +42,20 @@ def test_synthcutc_benchmark_on_the_tiny_world(tmp_path: Path) -> None:
     table = (out / "results.md").read_text()
     assert "pos in site median m" in table and "site models" in table
     assert site_id in table
+    # The result: every variant's summary and per-camera errors, with the run's meta.
+    result = json.loads((out / "results.json").read_text())
+    assert set(result) == {"meta", "variants", "cameras"}
+    assert result["variants"]["sift"]["num_cameras"] == n_cams
+    assert len(result["cameras"]["sift"]) == n_cams
+    assert set(result["meta"]["config_hash"]) == {"sift"}
+    assert str(tmp_path) not in json.dumps(result) and str(world) not in table
 
 
 def test_config_overrides_keep_tuple_values_whole() -> None:
     import argparse
 
     from benchmarks.common import config_overrides
-    from planetcal.tasks.localization.localize import LocalizationConfig
+    from planetcal.tasks.localization.config import LocalizationConfig
 
     ap = argparse.ArgumentParser()
     got = config_overrides(

@@ -89,7 +89,9 @@ def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
         "--max-keypoints", "1024", "--out", str(out), "--work", str(tmp_path / "work"),
     ]  # fmt: skip
     assert site_speed.main(argv) == 0
-    doc = json.loads((out / "site_speed.json").read_text())  # strict JSON
+    doc = json.loads((out / "site_speed_sift.json").read_text())  # strict JSON
+    assert doc["meta"]["config_hash"]["sift"] == doc["ours"]["sift"]["config_hash"]
+    assert "--features sift" in doc["meta"]["command"] and str(tmp_path) not in json.dumps(doc)
     ours = doc["ours"]["sift"]
     assert ours["features_used"] == "sift"
     # The site's views are made on 2 threads: one phase row (its stages ran side by side).
@@ -125,9 +127,9 @@ def test_site_speed_end_to_end_on_tiny_world(tmp_path: Path) -> None:
     uc = doc["unit_costs"]["sift"]
     assert uc["extract_s_per_view"] > 0 and uc["match_s_per_pair"] > 0 and uc["keypoints_mean"] > 0
     assert "sift (from the sift run)" in doc["summary"]["projected"]
-    md = (out / "site_speed.md").read_text()
+    md = (out / "site_speed_sift.md").read_text()
     assert "## Seconds per stage" in md and "| **total** |" in md and "COLMAP peer" in md
-    assert "## Pair selection" in md and "## Re-run" in md
+    assert "## Pair selection" in md and "## Re-run" in md and "Measured at commit" in md
 
 
 def test_lund_holdout_choice_exif_focal_and_pose_errors(shared_data: Path) -> None:
@@ -188,3 +190,27 @@ def test_make_bench_runs_benchmarks_that_exist():
         assert callable(getattr(mod, "main", None)), name
     with pytest.raises(SystemExit):
         run_all.main(["--suite", "quick", "--only", "no-such-benchmark"])
+
+
+BENCHMARKS = ("colmap_peer", "features_speed", "lund_holdout", "reconstruction_ablation",
+              "reconstruction_dynamic", "render_speed", "road_level_replay", "run_all",
+              "scaling", "site_grouping", "site_speed", "synthcutc")  # fmt: skip
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_every_benchmark_answers_help(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    import importlib
+
+    mod = importlib.import_module(f"benchmarks.{name}")
+    with pytest.raises(SystemExit) as exit_info:
+        mod.main(["--help"])
+    assert exit_info.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+def test_lund_provenance_hashes_the_measured_packages() -> None:
+    from benchmarks.lund_holdout import PROVENANCE_PACKAGES, _provenance
+
+    prov = _provenance()
+    assert set(prov["sha256"]) == set(PROVENANCE_PACKAGES)
+    assert all(len(h) == 16 for h in prov["sha256"].values())

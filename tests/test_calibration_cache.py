@@ -16,8 +16,8 @@ from flows_fixtures import textured_jpeg
 import planetcal.tasks.pipeline.calibrate as cal
 import planetcal.tasks.pipeline.site_job as sj
 from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.localization.config import LocalizationConfig
 from planetcal.tasks.localization.gates import GateConfig
-from planetcal.tasks.localization.localize import LocalizationConfig
 from planetcal.tasks.pipeline.calibrate import (
     CalibrateConfig,
     cache_calibration,
@@ -28,7 +28,8 @@ from planetcal.tasks.pipeline.calibrate import (
     reuse_calibration,
     site_content_hash,
 )
-from planetcal.tasks.pipeline.site_job import CameraTask, SiteJobConfig, SiteTask, run_site_job
+from planetcal.tasks.pipeline.site_job import run_site_job
+from planetcal.tasks.pipeline.site_task import CameraTask, SiteJobConfig, SiteTask
 from planetcal.tasks.pipeline.store import COMPLETE_MARKER, ArtifactStore, dir_content_hash
 from planetcal.tasks.record import CalibrationRecord
 
@@ -178,7 +179,7 @@ class _FakeSite:
         self.localized.append(cam.camera_id)
         rec = _record(cam.camera_id, run_id, self.status)
         rec.site_id = site_id
-        rec.config_hash = sj._record_hash(cfg)
+        rec.config_hash = sj.record_config_hash(cfg)
         return rec
 
 

@@ -17,7 +17,8 @@ import pytest
 from typer.testing import CliRunner
 
 from planetcal.catalog.cameras import CAMERA_SCHEMA
-from planetcal.catalog.db import ingest_run, write_part
+from planetcal.catalog.db import ingest_run
+from planetcal.catalog.parts import write_part
 from planetcal.flows.cli import app
 from planetcal.flows.cli_catalog import catalog_app
 from planetcal.tasks.record import CalibrationRecord

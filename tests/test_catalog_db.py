@@ -19,14 +19,12 @@ import pytest
 from planetcal.catalog.cameras import CameraRow
 from planetcal.catalog.db import (
     MIGRATIONS,
-    PART_SCHEMAS,
     SCHEMA_VERSION,
     CatalogDBError,
     IngestError,
     QueryRefused,
     SchemaOutdatedError,
     SchemaTooNewError,
-    imagery_row,
     import_cameras,
     ingest_run,
     list_parts,
@@ -34,9 +32,9 @@ from planetcal.catalog.db import (
     open_catalog,
     query,
     schema_version,
-    write_part,
 )
 from planetcal.catalog.example import example_cameras
+from planetcal.catalog.parts import PART_SCHEMAS, imagery_row, write_part
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 

@@ -18,7 +18,7 @@ from planetcal.tasks.evaluate.metrics import (
 from planetcal.tasks.export.opencv import opencv_dict, write_opencv_yaml
 from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
 from planetcal.tasks.ground.homography import ground_points
-from planetcal.tasks.localization.localize import LocalizationResult
+from planetcal.tasks.localization.result import LocalizationResult
 from planetcal.tasks.pipeline.calibrate import build_record, write_record
 from planetcal.tasks.record import quat_wxyz_from_matrix
 

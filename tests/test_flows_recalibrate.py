@@ -90,7 +90,7 @@ def test_failure_isolation_and_idempotence(
     ]  # fmt: skip
     assert imagery.is_dir()
     catalog = Path(write_cameras(rows, tmp_path / "cams.parquet"))
-    db = tmp_path / "planetcal.catalog.duckdb"
+    db = tmp_path / "catalog.duckdb"
 
     s1 = _run(session_cluster.address, catalog=str(catalog), db=str(db))
     assert s1["cameras_due"] == 5 and s1["sites"] == 4
@@ -139,10 +139,10 @@ def test_resume_after_killing_flow_process(
     n = 6
     frame_server.delay_s = 1.5
     catalog = _slow_catalog(tmp_path, frame_server, n)
-    db = tmp_path / "planetcal.catalog.duckdb"
+    db = tmp_path / "catalog.duckdb"
     store = tmp_path / "store"
     code = (
-        "from flows.recalibrate import make_task_runner, recalibrate\n"
+        "from planetcal.flows.recalibrate import make_task_runner, recalibrate\n"
         f"recalibrate.with_options(task_runner=make_task_runner(address={session_cluster.address!r}))"
         f"(catalog={str(catalog)!r}, db={str(db)!r}, store={str(store)!r}, site_retries=0)\n"
     )
@@ -181,7 +181,7 @@ def test_serve_registers_a_cron_deployment(tmp_path: Path, prefect_harness: str)
     """`planetcal serve --cron` registers the flow with its schedule on the Prefect API."""
     from prefect.client.orchestration import get_client
 
-    code = "import sys; from flows.cli import main; sys.argv[0] = 'planetcal'; main()"
+    code = "import sys; from planetcal.flows.cli import main; sys.argv[0] = 'planetcal'; main()"
     args = ["serve", "--catalog", str(tmp_path / "cams.parquet"), "--db", str(tmp_path / "c.duckdb"),
             "--cron", "15 2 * * *", "--name", "test-nightly", "--workers", "1"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(REPO), "PREFECT_API_URL": prefect_harness}
@@ -237,7 +237,7 @@ def test_end_to_end_tiny_world_via_cli(
     rows.append({**far, "lat": far["lat"] + 0.05, "camera_id": "no_imagery",
                  "image_uri": rows[0]["image_uri"], "imagery_uri": str(tmp_path / "gone")})  # fmt: skip
     catalog = write_cameras(rows, tmp_path / "cams.parquet")
-    db = tmp_path / "planetcal.catalog.duckdb"
+    db = tmp_path / "catalog.duckdb"
     store = tmp_path / "store"
     args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(store),
             "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
@@ -281,7 +281,7 @@ def test_worker_killed_mid_run_loses_no_camera(
     n = 8
     frame_server.delay_s = 1.5
     catalog = _slow_catalog(tmp_path, frame_server, n)
-    db = tmp_path / "planetcal.catalog.duckdb"
+    db = tmp_path / "catalog.duckdb"
     cluster = session_cluster
     victim = cluster.workers[0]
     killed = threading.Event()
@@ -345,7 +345,7 @@ def test_mixed_real_and_synthetic_catalog(
     assert len(real) == 20
     real_ids = {r["camera_id"] for r in real}
     catalog = write_cameras(rows + real, tmp_path / "mixed.parquet")
-    db = tmp_path / "planetcal.catalog.duckdb"
+    db = tmp_path / "catalog.duckdb"
     args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(tmp_path / "store"),
             "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
     res = CliRunner().invoke(app, args)

@@ -12,21 +12,14 @@ import pytest
 from typer.testing import CliRunner
 
 from planetcal.catalog.cameras import read_cameras, write_cameras
-from planetcal.flows.recalibrate import (
-    CameraHistory,
-    DuePolicy,
-    default_store,
-    due_reason,
-    find_resumable,
-    plan_sites,
-    select_due,
-)
+from planetcal.flows.due import CameraHistory, DuePolicy, due_reason, plan_sites, select_due
+from planetcal.flows.runs import find_resumable
 from planetcal.infra.clusters import ClusterSpec, ClusterSpecError, load_spec
-from planetcal.tasks.pipeline.site_job import (
+from planetcal.tasks.pipeline.site_job import run_site_job
+from planetcal.tasks.pipeline.site_task import (
     CameraTask,
     SiteJobConfig,
     SiteTask,
-    run_site_job,
     site_marker_key,
     site_model_key,
 )
@@ -195,7 +188,25 @@ def test_find_resumable_skips_live_and_finished_runs(tmp_path: Path) -> None:
     assert find_resumable(store, "/d.duckdb", "/c.parquet") == "run-1"  # run-2 is alive
     store.write_json("runs/run-3/state.json", {**me, "status": "ingested", "pid": 1})
     assert find_resumable(store, "/d.duckdb", "/c.parquet") is None
-    assert default_store(tmp_path / "x" / "cat.duckdb") == (tmp_path / "x" / "cat.store").resolve()
+
+
+def test_every_command_shares_one_store_by_default(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from planetcal.tasks.pipeline.store import default_store_url, open_store
+    from planetcal.tasks.settings import cache_root
+
+    monkeypatch.delenv("PLANETCAL_STORE")
+    monkeypatch.setenv("PLANETCAL_CACHE", str(tmp_path / "cache"))
+    assert default_store_url() == str(tmp_path / "cache" / "store")
+    assert open_store(None).url == str((tmp_path / "cache" / "store").resolve())
+    assert open_store(None, tmp_path / "demo").url == str((tmp_path / "demo").resolve())
+    monkeypatch.setenv("PLANETCAL_STORE", "memory://shared")
+    assert default_store_url() == "memory://shared"
+    # The user cache folder when planetcal's own is not set (XDG on Linux).
+    monkeypatch.delenv("PLANETCAL_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_root() == tmp_path / "xdg" / "planetcal"
 
 
 # -- cluster specs -----------------------------------------------------------------------------
@@ -279,16 +290,16 @@ def test_native_calls_are_bounded_by_our_own_timeout(tmp_path: Path) -> None:
     for sync tasks on Dask); a child that raises reports its error instead of crashing."""
     import time
 
-    from planetcal.tasks.pipeline.site_job import _run_child
+    from planetcal.tasks.pipeline.children import run_child
 
     work = tmp_path / "run" / "work" / "site-a"
     (tmp_path / "run" / "logs").mkdir(parents=True)
     t0 = time.perf_counter()
     with pytest.raises(TimeoutError, match="did not finish within 0.2 s"):
-        _run_child("reconstruct", {"images": [], "out_dir": "x", "cfg": None}, 0.2, work)
+        run_child("reconstruct", {"images": [], "out_dir": "x", "cfg": None}, 0.2, work)
     assert time.perf_counter() - t0 < 10
     with pytest.raises(RuntimeError, match="KeyError"):
-        _run_child("localize", {}, 120.0, work)
+        run_child("localize", {}, 120.0, work)
     assert "==== localize" in (tmp_path / "run" / "logs" / "site-a-children.log").read_text()
     assert list(work.iterdir()) == []  # requests and answers cleaned up
 
@@ -297,7 +308,7 @@ def test_site_job_and_ingest_through_a_remote_store(tmp_path: Path) -> None:
     """With an fsspec URL as the store (memory:// stands in for s3://), a site's parts are
     uploaded and the ingest step reads them back into the database."""
     from planetcal.catalog.db import ingest_run, query
-    from planetcal.flows.recalibrate import _ingest_dir
+    from planetcal.flows.runs import ingest_dir
 
     store = ArtifactStore(f"memory://pc-{tmp_path.name}", cache_dir=tmp_path / "cache")
     cams = tuple(
@@ -308,7 +319,7 @@ def test_site_job_and_ingest_through_a_remote_store(tmp_path: Path) -> None:
     assert res.counts()["failed"] == 2
     assert store.exists("runs/run-r/parts/calibrations/site-r.parquet")
     assert store.exists("runs/run-r/logs/site-r.log")
-    local = _ingest_dir(store, "run-r")
+    local = ingest_dir(store, "run-r")
     assert local.is_relative_to(tmp_path / "cache")
     out = ingest_run(tmp_path / "c.duckdb", local, {"run_id": "run-r"})
     assert out.rows["calibrations"] == 2
@@ -325,7 +336,7 @@ def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
 
     import psutil
 
-    from planetcal.tasks.pipeline.site_job import ChildCrashed, _run_child
+    from planetcal.tasks.pipeline.children import ChildCrashed, run_child
 
     work = tmp_path / "work" / "site-b"
     me = psutil.Process()
@@ -336,7 +347,7 @@ def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
             kids = [
                 p
                 for p in me.children()
-                if "planetcal.tasks.pipeline.site_job" in " ".join(p.cmdline())
+                if "planetcal.tasks.pipeline.children" in " ".join(p.cmdline())
             ]
             if kids:
                 time.sleep(0.3)
@@ -349,23 +360,29 @@ def test_a_crashed_child_is_told_apart_from_an_error(tmp_path: Path) -> None:
     # Images that do not exist: the child would fail on them, but it is killed first
     # while it imports the reconstruction stage.
     with pytest.raises(ChildCrashed, match="killed by signal 9"):
-        _run_child("reconstruct", {"images": [], "out_dir": str(tmp_path), "cfg": None}, 120, work)
+        run_child("reconstruct", {"images": [], "out_dir": str(tmp_path), "cfg": None}, 120, work)
     t.join(timeout=5)
 
 
-def test_the_ephemeral_prefect_server_gets_time_to_start_unless_the_user_says_otherwise():
+def test_prefect_defaults_of_the_cli_unless_the_user_says_otherwise():
+    """The ephemeral Prefect server gets time to start, and Prefect's telemetry is off
+    (offline, it logged two ERROR lines per run); a user's own values win."""
     import os
     import subprocess
     import sys
 
     code = (
-        "import flows.recalibrate\n"
+        "import planetcal.flows.recalibrate\n"
         "from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS as S\n"
-        "print(S.value())\n"
+        "from prefect.settings import PREFECT_SERVER_ANALYTICS_ENABLED as A\n"
+        "print(S.value(), A.value())\n"
     )
-    key = "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"
-    env = {k: v for k, v in os.environ.items() if k != key}
-    for extra, want in (({}, "180"), ({key: "33"}, "33")):
+    keys = ("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "PREFECT_SERVER_ANALYTICS_ENABLED")
+    env = {k: v for k, v in os.environ.items() if k not in keys}
+    for extra, want in (
+        ({}, "180 False"),
+        (dict(zip(keys, ("33", "true"), strict=True)), "33 True"),
+    ):
         out = subprocess.run(
             [sys.executable, "-c", code], env={**env, **extra}, capture_output=True, text=True
         )

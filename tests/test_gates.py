@@ -15,7 +15,7 @@ from planetcal.tasks.localization.gates import (
     camera_height_above_plane,
     distance_from_prior_m,
 )
-from planetcal.tasks.localization.localize import LocalizationResult
+from planetcal.tasks.localization.result import LocalizationResult
 
 ORIGIN = EnuFrame(48.85, 2.35, 40.0)
 

@@ -10,18 +10,15 @@ import pytest
 
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import world_from_cam_rotation
+from planetcal.tasks.localization.config import LocalizationConfig
+from planetcal.tasks.localization.correspondences import Correspondences
 from planetcal.tasks.localization.joint_refinement import (
     project_views,
     refine_with_site_points,
     view_observations,
 )
-from planetcal.tasks.localization.localize import (
-    Correspondences,
-    LocalizationConfig,
-    params_from_camera,
-    project_params,
-    solve_camera,
-)
+from planetcal.tasks.localization.projection import params_from_camera, project_params
+from planetcal.tasks.localization.solve import solve_camera
 
 FRAME_CAM = CameraIntrinsics(960, 540, 700.0, 703.0, 505.0, 262.0, -0.25, 0.07, 0.0008, -0.0005)
 VIEW_CAM = CameraIntrinsics.from_fov(1024, 1024, 90.0)
@@ -149,7 +146,6 @@ def test_a_refinement_that_folds_the_lens_over_is_not_kept(monkeypatch):
     import dataclasses
 
     import planetcal.tasks.localization.joint_refinement as jr
-    from planetcal.tasks.localization.localize import _jointly_refined
 
     rec, truth, stored, ids = _site(0)
     corr, _ = _frame_correspondences(truth, stored, ids, 0)
@@ -159,11 +155,11 @@ def test_a_refinement_that_folds_the_lens_over_is_not_kept(monkeypatch):
     class Site:
         reconstruction = rec
 
-    kept = _jointly_refined(sol, corr, Site(), LocalizationConfig(), None)
+    kept = jr.jointly_refined(sol, corr, Site(), LocalizationConfig(), None)
     assert kept is not sol  # a sound refinement is taken
     folded = dataclasses.replace(
         sol, intrinsics=dataclasses.replace(sol.intrinsics, k1=0.10, k2=-0.8)
     )
     assert not folded.intrinsics.is_monotonic_in_frame()
     monkeypatch.setattr(jr, "refine_with_site_points", lambda *a, **k: (folded, None))
-    assert _jointly_refined(sol, corr, Site(), LocalizationConfig(), None) is sol
+    assert jr.jointly_refined(sol, corr, Site(), LocalizationConfig(), None) is sol

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from planetcal.flows.cli_calibrate import register
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
-from planetcal.tasks.localization.localize import LocalizationResult
+from planetcal.tasks.localization.result import LocalizationResult
 from planetcal.tasks.pipeline.calibrate import build_record, write_record
 from planetcal.tasks.record import quat_wxyz_from_matrix
 
@@ -79,7 +79,8 @@ def test_evaluate_records_folder(tmp_path):
 
 
 def test_evaluate_from_the_duckdb_catalog(tmp_path):
-    from planetcal.catalog.db import ingest_run, write_part
+    from planetcal.catalog.db import ingest_run
+    from planetcal.catalog.parts import write_part
     from planetcal.tasks.evaluate.metrics import records_from_db
 
     frame = EnuFrame(52.52, 13.40, 34.0)

@@ -19,8 +19,9 @@ import pytest
 
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
+from planetcal.tasks.localization.config import LocalizationConfig
 from planetcal.tasks.localization.gates import GateConfig, apply_gates
-from planetcal.tasks.localization.localize import LocalizationConfig, localize_frame
+from planetcal.tasks.localization.localize import localize_frame
 from planetcal.tasks.sfm.features import get_extractor
 from planetcal.tasks.sfm.features.base import FeatureConfig, Features
 from planetcal.tasks.sfm.retrieval import RetrievalConfig, RetrievalIndex
@@ -379,13 +380,10 @@ def test_focal_jackknife_over_views_sees_one_view_with_wrong_points(site, frame_
     """The leave-one-view-out focal sigma: small for a consistent site, large when one
     view's 3D points are off (which the covariance, taking the points as exact, misses);
     the reported focal sigma is the larger of the two."""
-    from planetcal.tasks.localization.localize import (
-        Correspondences,
-        params_from_camera,
-        project_params,
-        solve_camera,
-        view_jackknife_focal_sigma,
-    )
+    from planetcal.tasks.localization.correspondences import Correspondences
+    from planetcal.tasks.localization.projection import params_from_camera, project_params
+    from planetcal.tasks.localization.solve import solve_camera
+    from planetcal.tasks.localization.uncertainty import view_jackknife_focal_sigma
 
     res = localize_frame(frame_image, site, LocalizationConfig())
     assert res.ok and np.isfinite(res.focal_sigma_jackknife_px)
@@ -429,7 +427,7 @@ def test_fallbacks_match_each_frame_part_to_each_view_once(site, frame_image, mo
     every view, then every view with the tilts. The untilted part meets each view once."""
     import dataclasses
 
-    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.localization.frame import frame_feature_config
     from planetcal.tasks.sfm.features import get_matcher
 
     cfg = dataclasses.replace(LocalizationConfig(), retry_below_inliers=10**9)
@@ -507,7 +505,7 @@ def test_fallback_tilts_are_for_sift_unless_asked():
     matching); SIFT keeps them, and a config can ask for them with learned features too."""
     import dataclasses
 
-    from planetcal.tasks.localization.localize import fallback_tilts_for
+    from planetcal.tasks.localization.fallback import fallback_tilts_for
 
     cfg = LocalizationConfig()
     assert fallback_tilts_for(cfg, "sift") == (1.0, 2.0, 3.0)
@@ -525,8 +523,9 @@ def test_seeds_are_compared_after_the_guided_rounds(site, frame_image, monkeypat
     import dataclasses
 
     import planetcal.tasks.localization.localize as loc
+    from planetcal.tasks.localization.guided import guided_round as real_round
 
-    real_seeds, real_round = loc._seed_solutions, loc._guided_round
+    real_seeds = loc._seed_solutions
     calls: list[float] = []
 
     def seeds(corr, w, h, cfg, plausible):
@@ -546,7 +545,7 @@ def test_seeds_are_compared_after_the_guided_rounds(site, frame_image, monkeypat
         return real_round(feats, site_, views, sol, corr, radius, cfg, plausible)
 
     monkeypatch.setattr(loc, "_seed_solutions", seeds)
-    monkeypatch.setattr(loc, "_guided_round", guided_round)
+    monkeypatch.setattr(loc, "guided_round", guided_round)
     cfg = LocalizationConfig(guided_all_views=False, joint_refinement=False, fallback_tilts=())
     res = localize_frame(frame_image, site, cfg)
     assert res.ok
@@ -571,7 +570,7 @@ def test_prescreen_ranks_views_by_mutual_neighbours_of_their_points():
     first; a view with none is left out."""
     from types import SimpleNamespace
 
-    import planetcal.tasks.localization.localize as loc
+    import planetcal.tasks.localization.fallback as fallback
 
     rng = np.random.default_rng(3)
     desc = rng.normal(size=(300, 64)).astype(np.float32)
@@ -584,7 +583,7 @@ def test_prescreen_ranks_views_by_mutual_neighbours_of_their_points():
     site = SimpleNamespace(
         observed_points=lambda name: (np.arange(len(observed[name])), observed[name])
     )
-    assert loc.prescreened_views(frame, site, ["none", "few", "many"], 2, 0.95) == [
+    assert fallback.prescreened_views(frame, site, ["none", "few", "many"], 2, 0.95) == [
         "many",
         "few",
     ]
@@ -597,15 +596,15 @@ def test_all_views_fallback_of_a_learned_matcher_matches_the_prescreened_views(
     ``fallback_prescreen_views`` more, not every view; other features match every view."""
     import dataclasses
 
-    import planetcal.tasks.localization.localize as loc
-    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.localization.fallback import prescreens
+    from planetcal.tasks.localization.frame import frame_feature_config
     from planetcal.tasks.sfm.features import get_matcher
 
     default = LocalizationConfig()
-    assert not loc.prescreens(FCFG, default)
-    assert not loc.prescreens(FeatureConfig(name="xfeat"), default)
+    assert not prescreens(FCFG, default)
+    assert not prescreens(FeatureConfig(name="xfeat"), default)
     with pytest.raises(ValueError, match="fallback_prescreen_features.*alikd"):
-        loc.prescreens(FCFG, dataclasses.replace(default, fallback_prescreen_features=("alikd",)))
+        prescreens(FCFG, dataclasses.replace(default, fallback_prescreen_features=("alikd",)))
 
     cfg = dataclasses.replace(default, retry_below_inliers=10**9, fallback_tilts=(),
                               fallback_prescreen_views=5,
@@ -634,7 +633,7 @@ def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
     """Every feature's frame is extracted at its own size up to 1920 px, with 4,096
     keypoints (or its own budget, ``frame_max_keypoints_by_feature``); features left out
     of ``frame_resize_features`` at the views' size."""
-    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.localization.frame import frame_feature_config
     from planetcal.tasks.sfm.features.learned import network_size
 
     cfg = LocalizationConfig()
@@ -665,7 +664,7 @@ def test_frame_features_keep_the_frames_pixels_up_to_1080p() -> None:
 def test_frame_matcher_thresholds_come_from_the_config_per_feature() -> None:
     """``frame_matcher_confidence`` sets the frame's LightGlue / LighterGlue adaptive
     thresholds for the features it names; the others keep the site's (the model's own)."""
-    from planetcal.tasks.localization.localize import frame_feature_config
+    from planetcal.tasks.localization.frame import frame_feature_config
 
     cfg = LocalizationConfig()  # ALIKED's (0.9, 0.95) by default
     aliked = frame_feature_config(FeatureConfig(name="aliked"), cfg)

@@ -7,15 +7,11 @@ import pytest
 
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import world_from_cam_rotation
-from planetcal.tasks.localization.localize import (
-    PARAM_NAMES,
-    LocalizationConfig,
-    LocalizationError,
-    huber_on_first,
-    position_covariance,
-    project_params,
-    solve_camera,
-)
+from planetcal.tasks.localization.config import LocalizationConfig
+from planetcal.tasks.localization.projection import PARAM_NAMES, project_params
+from planetcal.tasks.localization.refine import huber_on_first
+from planetcal.tasks.localization.solve import LocalizationError, solve_camera
+from planetcal.tasks.localization.uncertainty import position_covariance
 
 TRUE_CAM = CameraIntrinsics(960, 540, 700.0, 703.0, 490.0, 262.0, -0.28, 0.09, 0.0012, -0.0008)
 
@@ -212,7 +208,7 @@ def test_huber_on_the_data_and_squares_on_the_priors():
 def test_restarts_keep_the_seed_whose_camera_has_the_most_inliers(monkeypatch):
     import dataclasses
 
-    import planetcal.tasks.localization.localize as loc
+    import planetcal.tasks.localization.solve as solve
 
     uv, p, *_ = synthetic_scene(3, n=300, outlier_frac=0.5)
     cfg = LocalizationConfig()
@@ -225,7 +221,7 @@ def test_restarts_keep_the_seed_whose_camera_has_the_most_inliers(monkeypatch):
     assert int(best.inliers.sum()) == max(int(s.inliers.sum()) for s in single)
     # Each seed's camera is refined and compared: here the second seed is made the best.
     seen: list[int] = []
-    real = loc._ransac_pose_focal
+    real = solve._ransac_pose_focal
 
     def ransac(uv_, xyz_, w, h, c):
         seen.append(c.ransac_seed)
@@ -235,7 +231,7 @@ def test_restarts_keep_the_seed_whose_camera_has_the_most_inliers(monkeypatch):
             cam = dataclasses.replace(cam, fx=cam.fx * 1.3, fy=cam.fy * 1.3)
         return cam, R, t, inl
 
-    monkeypatch.setattr(loc, "_ransac_pose_focal", ransac)
+    monkeypatch.setattr(solve, "_ransac_pose_focal", ransac)
     chosen = solve_camera(uv, p, 960, 540, cfg)
     assert seen == [0, 1, 2]
     assert abs(chosen.intrinsics.fx - TRUE_CAM.fx) / TRUE_CAM.fx < 0.002

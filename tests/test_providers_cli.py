@@ -26,7 +26,7 @@ def test_list_table_shows_credentials_and_opt_in(monkeypatch: pytest.MonkeyPatch
     )
     assert "not enabled" in res.output and "not needed" in lines["local"]
     assert "secret-token-for-cli" not in res.output
-    js = json.loads(CliRunner().invoke(app, ["providers", "list", "--json"]).stdout)
+    js = json.loads(CliRunner().invoke(app, ["providers", "list", "--format", "json"]).stdout)
     gsv = next(d for d in js if d["name"] == "gsv")
     assert (
         gsv["opt_in"] is True and gsv["enabled"] is False and gsv["credentials_configured"] is False
@@ -42,11 +42,12 @@ def test_search_local_folder(shared_data: Path) -> None:
         "55.698166",
         "--lon",
         "13.195388",
-        "--root",
+        "--imagery",
         str(shared_data / "opensfm-lund"),
         "--max-images",
         "3",
-        "--json",
+        "--format",
+        "json",
     ]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
@@ -56,7 +57,8 @@ def test_search_local_folder(shared_data: Path) -> None:
 
 def test_search_errors_exit_1(tmp_path: Path) -> None:
     res = CliRunner().invoke(
-        app, ["providers", "search", "local", "--lat", "0", "--lon", "0", "--root", str(tmp_path)]
+        app,
+        ["providers", "search", "local", "--lat", "0", "--lon", "0", "--imagery", str(tmp_path)],
     )
     assert res.exit_code == 1 and "no images/" in res.output
     res = CliRunner().invoke(app, ["providers", "search", "nosuch", "--lat", "0", "--lon", "0"])

@@ -21,7 +21,8 @@ from planetcal.tasks.simulate.parallel import (
     render_all,
     resolve_workers,
 )
-from planetcal.tasks.simulate.render import Lighting, skip_noise, to_srgb8
+from planetcal.tasks.simulate.render import Lighting
+from planetcal.tasks.simulate.sensor import skip_noise, to_srgb8
 
 
 def _srgb8_whole_image(

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from planetcal.catalog.cameras import read_cameras
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
-from planetcal.tasks.simulate.world import MIN_OFF_AXIS_PAIRS, choose_marker_pairs, off_axis_pairs
+from planetcal.tasks.simulate.markers import MIN_OFF_AXIS_PAIRS, choose_marker_pairs, off_axis_pairs
 from tests.synth_cache import synth_world
 
 PANO_COLUMNS = [

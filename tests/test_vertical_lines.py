@@ -8,13 +8,10 @@ import numpy as np
 from PIL import Image, ImageDraw
 from scipy.spatial.transform import Rotation
 
+from planetcal.tasks.localization.config import LocalizationConfig
 from planetcal.tasks.localization.joint_refinement import refine_with_site_points
-from planetcal.tasks.localization.localize import (
-    LocalizationConfig,
-    params_from_camera,
-    project_params,
-    solve_camera,
-)
+from planetcal.tasks.localization.projection import params_from_camera, project_params
+from planetcal.tasks.localization.solve import solve_camera
 from planetcal.tasks.localization.vertical_lines import (
     angles_deg,
     detect_segments,

@@ -91,7 +91,9 @@ _TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
 
 def allowed_hosts_from_env() -> tuple[str, ...] | None:
     """Hosts from ``PLANETCAL_ALLOWED_HOSTS`` (comma-separated), or None (any host) if unset."""
-    raw = os.environ.get("PLANETCAL_ALLOWED_HOSTS")
+    from planetcal.tasks.settings import env_value
+
+    raw = env_value("PLANETCAL_ALLOWED_HOSTS")
     if raw is None:
         return None
     return tuple(h.strip() for h in raw.split(",") if h.strip())

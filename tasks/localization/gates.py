@@ -16,12 +16,9 @@ from typing import Any, Literal
 import numpy as np
 
 from planetcal.tasks.geo import EnuFrame
-from planetcal.tasks.localization.localize import (
-    LocalizationConfig,
-    LocalizationResult,
-    PoseSolution,
-    fill_result,
-)
+from planetcal.tasks.localization.config import LocalizationConfig
+from planetcal.tasks.localization.result import LocalizationResult, fill_result
+from planetcal.tasks.localization.solve import PoseSolution
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -198,8 +195,8 @@ def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> 
 def plausibility_check(
     site: Any, cfg: GateConfig, prior_latlon: tuple[float, float] | None
 ) -> Callable[[PoseSolution], str | None]:
-    """For :func:`tasks.localize.localize_frame`: why a candidate camera cannot be the
-    answer by :func:`geometry_reasons` (joined), or None."""
+    """For :func:`planetcal.tasks.localization.localize.localize_frame`: why a candidate
+    camera cannot be the answer by :func:`geometry_reasons` (joined), or None."""
 
     # Distortion is not checked here: a fold-over is the refinement's problem (it refits
     # with fewer terms), and setting a right pose aside for it let RANSAC find a wrong one.

@@ -1,9 +1,9 @@
 """Joint refinement of a localized frame with the site's 3D points (the paper's last step).
 
-The one-image adjustment of :mod:`tasks.localize` holds the site's 3D points constant, so
-their errors (a point triangulated from street level is least certain along the street
-views' rays) pass straight into the frame's intrinsics: a principal point or a focal
-length bends to absorb a few points that sit wrong. Here the frame's inlier points are
+The one-image adjustment of :mod:`planetcal.tasks.localization.refine` holds the site's
+3D points constant, so their errors (a point triangulated from street level is least
+certain along the street views' rays) pass straight into the frame's intrinsics: a
+principal point or a focal length bends to absorb a few points that sit wrong. Here the frame's inlier points are
 freed, each held by its observations in every site view of its track, and the frame's
 camera is refined with them, so that a point the frame sees from a new angle can settle
 where both the frame and the views agree.
@@ -13,30 +13,34 @@ site was built, and they fix the gauge (position, rotation and scale of the mode
 a prior. This is a bundle adjustment of the frame and its points with the views held
 constant; the points no frame inlier reaches are unaffected by it and left out.
 
+Also here: :func:`jointly_refined`, the localization's last step, which keeps the camera
+before the refinement where the refinement fails or gives an implausible camera.
+
 Shapes: ``uv`` (N, 2) distorted pixels, pixel centres at +0.5 as COLMAP's; ``xyz``
-(N, 3) ENU metres; the frame's parameters the 14-vector of :data:`tasks.localize.PARAM_NAMES`.
+(N, 3) ENU metres; the frame's parameters the 14-vector of
+:data:`planetcal.tasks.localization.projection.PARAM_NAMES`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from planetcal.tasks.localization.localize import (
+from planetcal.tasks.localization.config import LocalizationConfig
+from planetcal.tasks.localization.correspondences import Correspondences, SiteLike
+from planetcal.tasks.localization.projection import (
     PARAM_NAMES,
-    Correspondences,
-    LocalizationConfig,
-    LocalizationError,
-    PoseSolution,
     camera_from_params,
     params_from_camera,
-    prior_residuals,
     project_params,
 )
-from planetcal.tasks.localization.vertical_lines import SegmentResiduals
+from planetcal.tasks.localization.refine import prior_residuals
+from planetcal.tasks.localization.solve import LocalizationError, PoseSolution, lens_plausible
+from planetcal.tasks.localization.vertical_lines import SegmentResiduals, select_vertical
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -147,7 +151,7 @@ def refine_with_site_points(
     1,000 evaluations on a site of 190 points and 2,700 view observations).
 
     ``vertical_segments`` (S, 2, 2): frame segments taken for images of vertical lines
-    (:mod:`tasks.vertical_lines`); each adds a residual on the camera alone, weighed
+    (:mod:`planetcal.tasks.localization.vertical_lines`); each adds a residual on the camera alone, weighed
     ``cfg.vertical_line_weight`` times a frame pixel.
 
     Returns the refined solution (its covariance the frame block, marginalised over the
@@ -319,3 +323,52 @@ def refine_with_site_points(
         free=free,
     )
     return refined, pts
+
+
+def jointly_refined(
+    sol: PoseSolution,
+    corr: Correspondences,
+    site: SiteLike,
+    cfg: LocalizationConfig,
+    plausible: Callable[[PoseSolution], str | None] | None,
+    segments: FloatArray | None = None,
+) -> PoseSolution:
+    """``sol`` refined with its points freed (:func:`refine_with_site_points`), or ``sol``
+    itself where that fails or gives an implausible camera. ``segments`` (S, 2, 2): the
+    frame's line segments, of which those the camera takes for vertical (chosen again at
+    each angle of ``cfg.vertical_line_select_deg``) join the refinement."""
+    try:
+        refined, _ = refine_with_site_points(sol, corr, site.reconstruction, cfg)
+        if segments is not None and len(segments):
+            for max_angle in cfg.vertical_line_select_deg:
+                current = params_from_camera(
+                    refined.intrinsics, refined.R_cam_from_enu, refined.t_cam_from_enu
+                )
+                vertical = select_vertical(current, segments, max_angle)
+                # From the camera before the refinement, so that each angle's segments
+                # decide the camera from one start.
+                refined, _ = refine_with_site_points(
+                    sol, corr, site.reconstruction, cfg, vertical_segments=vertical
+                )
+                log.debug("joint refinement within %.1f deg: %d vertical segments of %d",
+                          max_angle, len(vertical), len(segments))  # fmt: skip
+    except (LocalizationError, ValueError) as e:
+        log.info("joint refinement skipped: %s", e)
+        return sol
+    width, height = refined.intrinsics.width, refined.intrinsics.height
+    refined_params = params_from_camera(
+        refined.intrinsics, refined.R_cam_from_enu, refined.t_cam_from_enu
+    )
+    if not lens_plausible(refined_params, width, height, cfg):
+        log.info("joint refinement gave an implausible lens; kept the camera before it")
+        return sol
+    if plausible is not None and plausible(refined) is not None:
+        log.info("joint refinement gave an implausible camera; kept the camera before it")
+        return sol
+    if not refined.intrinsics.is_monotonic_in_frame() and sol.intrinsics.is_monotonic_in_frame():
+        # The one-image fit refits a folding lens (see solve_camera); this refinement has
+        # no such cascade. On a real photo of the Lund hold-out it doubled k1 (0.05 to
+        # 0.10) with k2 < 0, and the gates rejected a camera they accept without it.
+        log.info("joint refinement folded the distortion over; kept the camera before it")
+        return sol
+    return refined

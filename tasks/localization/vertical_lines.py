@@ -16,7 +16,8 @@ again as the camera improves). Each adds one residual: the distance in frame pix
 its (undistorted) end points from the line through its midpoint and the vanishing point.
 
 Shapes: ``segments`` (S, 2, 2) end points in distorted pixels (centres at +0.5, as
-:mod:`tasks.geo`); ``params`` the 14-vector of :data:`tasks.localize.PARAM_NAMES`.
+:mod:`planetcal.tasks.geo`); ``params`` the 14-vector of
+:data:`planetcal.tasks.localization.projection.PARAM_NAMES`.
 """
 
 from __future__ import annotations

@@ -35,6 +35,8 @@ from planetcal.tasks import __version__
 from planetcal.tasks.config import config_hash, content_hash
 from planetcal.tasks.geo import EnuFrame, heading_tilt_roll_from_world_from_cam
 from planetcal.tasks.ground.homography import ground_homography
+from planetcal.tasks.localization.config import LocalizationConfig
+from planetcal.tasks.localization.frame import read_frame
 from planetcal.tasks.localization.gates import (
     GateConfig,
     apply_gates,
@@ -42,12 +44,8 @@ from planetcal.tasks.localization.gates import (
     plausibility_check,
     site_plane,
 )
-from planetcal.tasks.localization.localize import (
-    LocalizationConfig,
-    LocalizationResult,
-    localize_frame,
-    read_frame,
-)
+from planetcal.tasks.localization.localize import localize_frame
+from planetcal.tasks.localization.result import LocalizationResult
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.pipeline.store import ArtifactStore, StoreError, dir_content_hash
 from planetcal.tasks.record import CalibrationRecord, quat_wxyz_from_matrix

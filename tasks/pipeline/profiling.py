@@ -1,4 +1,4 @@
-"""Wall time, CPU time and peak memory per named stage (issue 8, the speed benchmark).
+"""Wall time, CPU time and peak memory per named stage (the speed benchmarks).
 
 A :class:`Profiler` records, for every stage it sees, the wall-clock seconds, the process
 CPU seconds (all threads), the number of calls and the peak resident set size (RSS, bytes)

@@ -10,13 +10,13 @@ an artifact store, a run id and a frozen :class:`SiteJobConfig`, and returns a s
 3. the site model is built by :func:`tasks.reconstruct.reconstruct_site`, **cached in the
    store under the content hash of the imagery ids and the reconstruction config**, so a
    re-run with the same imagery does no reconstruction;
-4. each camera is localized in the model and gated (E's :mod:`tasks.calibrate`), **unless
+4. each camera is localized in the model and gated (:mod:`planetcal.tasks.pipeline.calibrate`), **unless
    the calibration cache of the store holds its record** for the same frame bytes, site
    model content, localization/gate configs, camera prior, models and code
    (:func:`tasks.calibrate.calibration_cache_key`): then that record is reused, re-stamped
    with this run, and the camera's ``camera.calibration_cached`` metric is 1;
 5. the records go to Parquet parts under the run's folder
-   (:func:`catalog.db.write_part`), and a small per-site marker says the site is done.
+   (:func:`planetcal.catalog.parts.write_part`), and a small per-site marker says the site is done.
 
 Failure isolation: one camera's problem (bad frame, a crash or a hang of the native
 solver, a rejected pose) becomes that camera's ``failed``/``rejected`` record with its
@@ -27,10 +27,9 @@ record for each of its cameras. Only what may pass raises :class:`SiteTransientE
 retries try the site again; after the last retry the flow records the site's cameras
 as ``failed`` with the reason.
 
-Native calls are bounded by our own time limits (Prefect does not enforce
-``timeout_seconds`` for sync tasks on Dask): reconstruction and each camera's
-localization run in a child Python process (``python -m tasks.site_job``) killed when
-its time is up; a segfault in COLMAP kills the child, not the Dask worker.
+Native calls are bounded by our own time limits: reconstruction and each camera's
+localization run in a child process (:mod:`planetcal.tasks.pipeline.children`) killed
+when its time is up.
 
 Resumption: a site whose marker exists for this run is not redone (a Dask worker lost
 after finishing a site, or a flow restarted after being killed, just reads the marker).
@@ -38,157 +37,39 @@ after finishing a site, or a flow restarted after being killed, just reads the m
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import pickle
 import shutil
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
-from datetime import UTC, datetime
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import planetcal
-from planetcal.tasks import __version__
-from planetcal.tasks.config import config_hash, content_hash
-from planetcal.tasks.imagery.frames import FrameConfig, FrameError, fetch_frame
+from planetcal.tasks.imagery.frames import FrameError, fetch_frame
 from planetcal.tasks.imagery.providers.base import ImageryRecord, ProviderError, ProviderUnavailable
 from planetcal.tasks.log import get_logger
+from planetcal.tasks.pipeline.children import ChildCrashed, build_site_model, localize_camera
+from planetcal.tasks.pipeline.site_task import (
+    CameraOutcome,
+    CameraTask,
+    SiteJobConfig,
+    SiteJobResult,
+    SiteTask,
+    SiteTransientError,
+    failed_camera_record,
+    record_config_hash,
+    resolve_config,
+    run_key,
+    site_marker_key,
+)
 from planetcal.tasks.pipeline.store import ArtifactStore
 from planetcal.tasks.record import CalibrationRecord
 
 log = get_logger(__name__)
 
-# The folder holding the planetcal package, for the children's import path.
-PACKAGE_PARENT = Path(planetcal.__file__).resolve().parent.parent
-SITE_MODEL_DIR = "site"  # D's SITE_DIR inside a cached site-model folder of the store
 
-
-class SiteTransientError(RuntimeError):
-    """The site could not run for a reason that may pass (a provider outage, a native
-    crash such as running out of memory): the flow's retries try it again."""
-
-
-class ChildCrashed(RuntimeError):
-    """A child stage process died from a signal (segfault, out-of-memory kill)."""
-
-
-@dataclass(frozen=True)
-class CameraTask:
-    """One camera as the site job needs it: resolved absolute ``image_uri`` (path or URL)
-    and ``imagery_uri`` (folder for folder providers, or None). Degrees, metres."""
-
-    camera_id: str
-    lat: float
-    lon: float
-    image_uri: str
-    radius_m: float = 40.0
-    heading_deg: float | None = None
-    providers: tuple[str, ...] = ()
-    imagery_uri: str | None = None
-    frame_sha256: str | None = None
-
-
-@dataclass(frozen=True)
-class SiteTask:
-    """One site: its stable id, centre (degrees), radius (metres) and cameras."""
-
-    site_id: str
-    lat: float
-    lon: float
-    radius_m: float
-    cameras: tuple[CameraTask, ...]
-
-
-@dataclass(frozen=True)
-class SiteJobConfig:
-    """How one site runs. ``calibrate`` is E's :class:`tasks.calibrate.CalibrateConfig`
-    (localization, gates, reconstruction, selection); None means its defaults, resolved
-    lazily so that a stage never reached is never imported. Times in seconds."""
-
-    default_providers: tuple[str, ...] = ("mapillary", "panoramax")
-    frame: FrameConfig = field(default_factory=FrameConfig)
-    calibrate: Any = None
-    min_images: int = 2
-    offline: bool = False  # answer imagery searches and fetches from the cache only
-    reconstruct_timeout_s: float = 3600.0
-    localize_timeout_s: float = 600.0
-    camera_attempts: int = 2  # tries of one camera's localization after a crash/time-out
-
-    def config_hash(self) -> str:
-        return config_hash(self)
-
-
-@dataclass
-class CameraOutcome:
-    """A camera's outcome in a site job; ``cached``: its record came from the calibration
-    cache (no localization ran for it in this run)."""
-
-    camera_id: str
-    status: str
-    reason: str = ""
-    cached: bool = False
-
-
-@dataclass
-class SiteJobResult:
-    """What crosses back to the flow: small and JSON-able. ``cameras`` lists every camera
-    of the site with its outcome; ``model_cached`` says the site model came from the
-    store (no reconstruction in this run); ``cameras_cached`` counts the cameras whose
-    record came from the calibration cache (``timings_s["localize"]`` covers the others
-    only, and is absent when no camera was localized)."""
-
-    site_id: str
-    run_id: str
-    cameras: list[CameraOutcome]
-    site_model_key: str | None = None
-    site_status: str = ""
-    model_cached: bool = False
-    cameras_cached: int = 0
-    reused: bool = False  # this run's marker already existed: nothing was redone
-    n_images: int = 0
-    seconds: float = 0.0
-    timings_s: dict[str, float] = field(default_factory=dict)
-    parts: list[str] = field(default_factory=list)
-
-    def counts(self) -> dict[str, int]:
-        out = {"accepted": 0, "rejected": 0, "failed": 0}
-        for c in self.cameras:
-            out[c.status] = out.get(c.status, 0) + 1
-        return out
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SiteJobResult:
-        d = dict(d)
-        d["cameras"] = [CameraOutcome(**c) for c in d.get("cameras", [])]
-        return cls(**d)
-
-
-def now_iso() -> str:
-    return datetime.now(UTC).isoformat()
-
-
-def run_key(run_id: str) -> str:
-    return f"runs/{run_id}"
-
-
-def site_marker_key(run_id: str, site_id: str) -> str:
-    return f"runs/{run_id}/sites/{site_id}.json"
-
-
-def site_model_key(imagery_ids: Sequence[str], recon_cfg: Any) -> str:
-    """The store key of the site model built from exactly these images with ``recon_cfg``:
-    ``sites/<hash of the sorted ids and the config hash>``."""
-    return "sites/" + content_hash(*sorted(imagery_ids), config_hash(recon_cfg), length=24)
+# -- the stages ------------------------------------------------------------------------
 
 
 def local_run_dir(store: ArtifactStore, run_id: str) -> Path:
@@ -211,24 +92,8 @@ def publish_parts(store: ArtifactStore, run_id: str, run_dir: Path, paths: Seque
         store.put_file(Path(p), f"{run_key(run_id)}/{rel}")
 
 
-# -- the stages ------------------------------------------------------------------------
-
-
-def resolve_config(cfg: SiteJobConfig) -> SiteJobConfig:
-    """``cfg`` with E's calibration config (and in it the reconstruction config) filled in
-    with their defaults where they are None."""
-    from planetcal.tasks.pipeline.calibrate import CalibrateConfig
-
-    cal = cfg.calibrate if cfg.calibrate is not None else CalibrateConfig()
-    if cal.reconstruction is None:
-        from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
-
-        cal = replace(cal, reconstruction=ReconstructionConfig())
-    return replace(cfg, calibrate=cal)
-
-
 def _select(site: SiteTask, records: list[ImageryRecord], selection_cfg: Any) -> list[Any]:
-    """C's imagery selection around the site's centre, its radius widened by the site's
+    """The imagery selection around the site's centre, its radius widened by the site's
     own radius so that images near every member camera stay eligible."""
     from planetcal.tasks.imagery.providers.selection import SelectionConfig, select_imagery
 
@@ -236,22 +101,6 @@ def _select(site: SiteTask, records: list[ImageryRecord], selection_cfg: Any) ->
     if site.radius_m > 0 and hasattr(sel, "radius_m"):
         sel = replace(sel, radius_m=sel.radius_m + site.radius_m)
     return list(select_imagery(records, site.lat, site.lon, sel))
-
-
-def failed_camera_record(
-    cam: CameraTask, run_id: str, site_id: str, reason: str, cfg_hash: str, **kw: Any
-) -> CalibrationRecord:
-    return CalibrationRecord(
-        camera_id=cam.camera_id,
-        run_id=run_id,
-        status="failed",
-        reason=reason,
-        site_id=site_id,
-        software_version=__version__,
-        config_hash=cfg_hash,
-        created_at=now_iso(),
-        **kw,
-    )
 
 
 def _providers_for(cam: CameraTask, cfg: SiteJobConfig) -> tuple[str, ...]:
@@ -303,134 +152,6 @@ def search_imagery(
     return list(found.values()), failed
 
 
-def _run_child(
-    mode: str,
-    request: dict[str, Any],
-    timeout_s: float,
-    work: Path,
-    child_log: Path | None = None,
-) -> Any:
-    """Run ``python -m tasks.site_job MODE`` on a pickled request, bounded by ``timeout_s``.
-
-    Returns the child's pickled answer; raises TimeoutError or RuntimeError (crash, with
-    the tail of its output) otherwise.
-    """
-    work.mkdir(parents=True, exist_ok=True)
-    if child_log is None and (work.parents[1] / "logs").is_dir():
-        child_log = work.parents[1] / "logs" / f"{work.name}-children.log"
-    fd, req_path = tempfile.mkstemp(prefix=f"{mode}-", suffix=".req.pkl", dir=work)
-    with os.fdopen(fd, "wb") as f:
-        pickle.dump(request, f)
-    out_path = req_path.replace(".req.pkl", ".out.pkl")
-    env = dict(os.environ)
-    # The child imports planetcal from where this process did (an installation or a checkout).
-    env["PYTHONPATH"] = os.pathsep.join(
-        [str(PACKAGE_PARENT), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])]
-    )
-    cmd = [sys.executable, "-m", "planetcal.tasks.pipeline.site_job", mode, req_path, out_path]
-    try:
-        proc = subprocess.run(
-            cmd, capture_output=True, text=True, timeout=timeout_s, env=env, cwd=str(work)
-        )
-    except subprocess.TimeoutExpired as e:
-        raise TimeoutError(f"{mode} did not finish within {timeout_s:g} s (killed)") from e
-    finally:
-        Path(req_path).unlink(missing_ok=True)
-    if child_log is not None:
-        # COLMAP's and the stages' own output, kept beside the site's log.
-        with open(child_log, "a") as f:
-            f.write(f"==== {mode} (exit {proc.returncode}) ====\n{proc.stdout}{proc.stderr}\n")
-    if proc.returncode != 0 or not Path(out_path).exists():
-        tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-3:]
-        how = (
-            f"killed by signal {-proc.returncode}"
-            if proc.returncode < 0
-            else f"exit code {proc.returncode}"
-        )
-        cls = ChildCrashed if proc.returncode < 0 else RuntimeError
-        raise cls(f"{mode} process failed ({how}): {' | '.join(tail)}")
-    try:
-        with open(out_path, "rb") as f:
-            answer = pickle.load(f)
-    finally:
-        Path(out_path).unlink(missing_ok=True)
-    if isinstance(answer, dict) and answer.get("error"):
-        raise RuntimeError(str(answer["error"]))
-    return answer
-
-
-def build_site_model(
-    store: ArtifactStore,
-    images: list[tuple[ImageryRecord, Path]],
-    cfg: SiteJobConfig,
-    work: Path,
-) -> tuple[str, Path, bool, dict[str, Any]]:
-    """The site model for ``images``: from the store when this content key exists, else
-    reconstructed in a child process under ``cfg.reconstruct_timeout_s``.
-
-    Returns (store key, local SITE_DIR, cached?, info with status/reason/stats).
-    """
-    ids = [f"{r.provider}:{r.image_id}" for r, _ in images]
-    recon_cfg = cfg.calibrate.reconstruction
-    key = site_model_key(ids, recon_cfg)
-    cached = store.dir_complete(key)
-    if not cached:
-        with store.staging_dir(key) as tmp:
-            answer = _run_child(
-                "reconstruct",
-                {
-                    "images": [(r.to_dict(), str(p)) for r, p in images],
-                    "out_dir": str(tmp / SITE_MODEL_DIR),
-                    "cfg": recon_cfg,
-                },
-                cfg.reconstruct_timeout_s,
-                work,
-            )
-            store_json = {"imagery_ids": sorted(ids), **answer}
-            (tmp / "result.json").write_text(json.dumps(store_json, indent=2, default=str))
-    local = store.local_dir(key)
-    info = json.loads((local / "result.json").read_text())
-    return key, local / SITE_MODEL_DIR, cached, info
-
-
-def localize_camera(
-    cam: CameraTask,
-    frame: Path,
-    site_dir: Path,
-    site_id: str,
-    run_id: str,
-    cfg: SiteJobConfig,
-    work: Path,
-) -> CalibrationRecord:
-    """Localize and gate one camera in a child process; never raises for the camera's
-    own problems (crash, time-out, bad frame): returns a ``failed`` record instead."""
-    cfg_hash = _record_hash(cfg)
-    last = ""
-    for attempt in range(1, max(cfg.camera_attempts, 1) + 1):
-        try:
-            rec = _run_child(
-                "localize",
-                {
-                    "camera": cam,
-                    "frame": str(frame),
-                    "site_dir": str(site_dir),
-                    "site_id": site_id,
-                    "run_id": run_id,
-                    "cfg": cfg,
-                },
-                cfg.localize_timeout_s,
-                work,
-            )
-            assert isinstance(rec, CalibrationRecord)
-            rec.site_id = rec.site_id or site_id
-            rec.config_hash = rec.config_hash or cfg_hash
-            return rec
-        except (TimeoutError, RuntimeError) as e:
-            last = str(e)
-            log.warning("camera %s: localization attempt %d failed: %s", cam.camera_id, attempt, e)
-    return failed_camera_record(cam, run_id, site_id, f"localization: {last}", _record_hash(cfg))
-
-
 def localize_cameras(
     store: ArtifactStore,
     cameras: Sequence[CameraTask],
@@ -458,7 +179,7 @@ def localize_cameras(
     )
 
     t0 = time.perf_counter()
-    cfg_hash = _record_hash(cfg)
+    cfg_hash = record_config_hash(cfg)
     # Once per site: the key needs the model's content, not just its store key, so that a
     # model rebuilt from the same imagery (reconstruction is not bit-exact) misses.
     site_hash = site_content_hash(site_dir)
@@ -499,11 +220,6 @@ def _try_resolve(cfg: SiteJobConfig) -> SiteJobConfig:
     except ImportError as e:  # a stage not installed: only its own step will fail
         log.warning("cannot resolve the calibration config yet: %s", e)
         return cfg
-
-
-def _record_hash(cfg: SiteJobConfig) -> str:
-    """The config hash written into records: E's calibration config when resolved."""
-    return config_hash(cfg.calibrate) if cfg.calibrate is not None else cfg.config_hash()
 
 
 def _gather_images(
@@ -580,12 +296,12 @@ def _run_site(
     work: Path,
     t_start: float,
 ) -> SiteJobResult:
-    from planetcal.catalog.db import imagery_row, write_part
+    from planetcal.catalog.parts import imagery_row, write_part
 
     marker = site_marker_key(run_id, site.site_id)
     log.info("site %s: %d camera(s), run %s", site.site_id, len(site.cameras), run_id)
     cfg = _try_resolve(cfg)
-    cfg_hash = _record_hash(cfg)
+    cfg_hash = record_config_hash(cfg)
     timings: dict[str, float] = {}
     records: dict[str, CalibrationRecord] = {}
 
@@ -631,7 +347,7 @@ def _run_site(
         except ImportError as e:
             site_reason = f"calibration stages not installed: {e}"
         if not site_reason:
-            cfg_hash = _record_hash(cfg)
+            cfg_hash = record_config_hash(cfg)
             images = _gather_images(site, found, cfg, store.cache_dir / "fetched")
             timings["fetch"] = time.perf_counter() - t0
             if len(images) < cfg.min_images:
@@ -713,59 +429,3 @@ def _run_site(
         "cached" if cached else ("built" if model_key else "none"), len(cached_ids),
     )  # fmt: skip
     return result
-
-
-# -- the child processes -----------------------------------------------------------------
-
-
-def _child_reconstruct(req: dict[str, Any]) -> dict[str, Any]:
-    from planetcal.tasks.sfm.reconstruct import reconstruct_site
-
-    images = [(ImageryRecord.from_dict(d), Path(p)) for d, p in req["images"]]
-    res = reconstruct_site(images, Path(req["out_dir"]), req["cfg"])
-    return {
-        "status": getattr(res, "status", ""),
-        "reason": getattr(res, "reason", ""),
-        "stats": getattr(res, "stats", {}),
-    }
-
-
-def _child_localize(req: dict[str, Any]) -> CalibrationRecord:
-    from planetcal.tasks.pipeline.calibrate import calibrate_in_site
-    from planetcal.tasks.sfm.site_model import SiteModel
-
-    cam: CameraTask = req["camera"]
-    cfg: SiteJobConfig = req["cfg"]
-    site = SiteModel.load(Path(req["site_dir"]))
-    return calibrate_in_site(
-        cam.camera_id,
-        Path(req["frame"]),
-        site,
-        req["run_id"],
-        cfg.calibrate,
-        lat=cam.lat,
-        lon=cam.lon,
-        site_id=req["site_id"],
-    )
-
-
-def _child_main(argv: list[str]) -> int:
-    import traceback
-
-    mode, req_path, out_path = argv
-    with open(req_path, "rb") as f:
-        req = pickle.load(f)
-    try:
-        answer: Any = {"reconstruct": _child_reconstruct, "localize": _child_localize}[mode](req)
-    except Exception as e:  # the parent turns it into the camera's/site's reason
-        traceback.print_exc()
-        answer = {"error": f"{type(e).__name__}: {e}"}
-    tmp = out_path + ".tmp"
-    with open(tmp, "wb") as f:
-        pickle.dump(answer, f)
-    os.replace(tmp, out_path)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_child_main(sys.argv[1:]))

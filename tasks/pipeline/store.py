@@ -32,11 +32,12 @@ from typing import Any
 import fsspec
 
 from planetcal.tasks.log import get_logger
+from planetcal.tasks.settings import cache_root
+from planetcal.tasks.settings import default_store_url as default_store_url
 
 log = get_logger(__name__)
 
 COMPLETE_MARKER = "_COMPLETE"
-_DEFAULT_CACHE = Path(os.environ.get("PLANETCAL_CACHE", Path.home() / ".cache" / "planetcal"))
 
 
 class StoreError(RuntimeError):
@@ -93,7 +94,8 @@ class ArtifactStore:
     """A store rooted at ``url`` (a folder path or any fsspec URL).
 
     ``cache_dir`` is where remote artifacts are copied to when a stage needs local files
-    (default ``$PLANETCAL_CACHE`` or ``~/.cache/planetcal``, under ``store-<hash>``).
+    (default :func:`~planetcal.tasks.settings.cache_root`: ``$PLANETCAL_CACHE`` or the
+    user cache folder, under ``store-<hash>``).
     """
 
     def __init__(self, url: str | Path, cache_dir: Path | None = None) -> None:
@@ -120,7 +122,7 @@ class ArtifactStore:
             # The backend's own spelling of paths (memory:// adds a leading "/"), so that
             # paths it returns from find/ls compare with ours.
             self.root = str(self.fs._strip_protocol(self.url)).rstrip("/")
-        base = cache_dir or _DEFAULT_CACHE
+        base = cache_dir or cache_root()
         self.cache_dir = base / f"store-{hashlib.sha256(self.url.encode()).hexdigest()[:12]}"
 
     def __repr__(self) -> str:
@@ -319,6 +321,8 @@ class ArtifactStore:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def open_store(url: str | Path | None, default: Path) -> ArtifactStore:
-    """The store at ``url``, or a local folder at ``default`` when ``url`` is None/empty."""
-    return ArtifactStore(url if url else default)
+def open_store(url: str | Path | None, default: Path | None = None) -> ArtifactStore:
+    """The store at ``url``; when ``url`` is None or empty, the folder ``default``, else the
+    store every command shares (:func:`~planetcal.tasks.settings.default_store_url`:
+    ``$PLANETCAL_STORE``, else ``store/`` in planetcal's cache folder)."""
+    return ArtifactStore(url if url else (default if default is not None else default_store_url()))

@@ -1,4 +1,4 @@
-"""The on-disk site model (TEAM_BRIEF "Site model") and :class:`SiteModel`, its reader.
+"""The on-disk site model (docs/formats.md, "Site model") and :class:`SiteModel`, its reader.
 
 SITE_DIR::
 

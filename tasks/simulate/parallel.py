@@ -4,7 +4,7 @@ A :class:`RenderPool` renders :class:`RenderJob` s (a panorama or a camera frame
 site's static scene plus the job's own moving objects) and hands back the 8-bit images in
 job order. Each job carries everything random it needs (its moving objects, its sky, and a
 copy of the generator positioned at its sensor-noise draws, see
-:func:`tasks.simulate.render.skip_noise`), so an image's bytes depend only on its job: the
+:func:`tasks.simulate.sensor.skip_noise`), so an image's bytes depend only on its job: the
 same seed gives the same bytes with 1 worker or many.
 
 Worker count: ``workers`` argument, else ``$PLANETCAL_RENDER_WORKERS``, else
@@ -40,13 +40,8 @@ from numpy.typing import NDArray
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.simulate.mesh import Mesh, Texture
-from planetcal.tasks.simulate.render import (
-    Lighting,
-    Renderer,
-    render_camera,
-    render_panorama,
-    to_srgb8,
-)
+from planetcal.tasks.simulate.render import Lighting, Renderer, render_camera, render_panorama
+from planetcal.tasks.simulate.sensor import to_srgb8
 
 log = get_logger(__name__)
 
@@ -67,7 +62,7 @@ class RenderJob:
     ``position`` (3,) ENU metres; ``extra_meshes`` / ``extra_textures``: this capture's
     moving objects (texture ids continue the static scene's list); ``sky`` (h, w) cloud
     cover or None; ``noise_rng``: the generator for :func:`to_srgb8`'s sensor noise (a copy
-    from :func:`tasks.simulate.render.skip_noise`), ``noise_sigma`` in 8-bit units."""
+    from :func:`tasks.simulate.sensor.skip_noise`), ``noise_sigma`` in 8-bit units."""
 
     position: F64
     R_world_from: F64
@@ -149,7 +144,9 @@ def render_job(scene: StaticScene, job: RenderJob, nthreads: int = 0) -> RenderR
 
 def default_workers() -> int:
     """``$PLANETCAL_RENDER_WORKERS`` if set, else the CPU count capped at MAX_DEFAULT_WORKERS."""
-    env = os.environ.get(WORKERS_ENV, "").strip()
+    from planetcal.tasks.settings import env_value
+
+    env = (env_value(WORKERS_ENV) or "").strip()
     if env:
         try:
             n = int(env)

@@ -7,12 +7,12 @@ a rendered frame follows the conventions of :mod:`tasks.geo` exactly.
 
 Anti-aliasing: textures are mipmapped and sampled trilinearly at the level matching
 the pixel's footprint on the surface, and pixels on geometric edges (object, depth or
-normal discontinuities) are re-rendered with four extra rotated-grid samples.
+normal discontinuities) are re-rendered with four extra rotated-grid samples. Images come
+out in linear RGB; :mod:`.sensor` turns them into 8-bit pixels.
 """
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -30,12 +30,10 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
 _CHUNK = 1 << 20
-# Per-pixel camera maths (undistortion) runs on blocks of this many pixels, the conversion
-# to 8 bits on bands of this many rows: the element-wise numpy temporaries then stay in the
-# CPU cache instead of streaming through memory. The operations are element-wise, so the
-# result does not depend on the block size.
+# Per-pixel camera maths (undistortion) runs on blocks of this many pixels: the element-wise
+# numpy temporaries then stay in the CPU cache instead of streaming through memory. The
+# operations are element-wise, so the result does not depend on the block size.
 _BLOCK = 1 << 16
-_SRGB_ROWS = 64
 # Edge pixels get extra samples on N-rooks patterns (each row and column of an N x N
 # sub-grid used once), which keep coverage errors small on small objects.
 _ROOKS = {4: np.array([1, 3, 0, 2]), 8: np.array([3, 6, 0, 5, 2, 7, 4, 1])}
@@ -533,69 +531,3 @@ def render_camera(
         supersample_edges,
         edge_samples,
     )
-
-
-# Roll-off normaliser 1 - exp(-1.6) as a float64 scalar: dividing the float32 image by it
-# promotes the rest of the conversion to float64 (kept so that images stay bit-identical).
-_ROLLOFF = 1.0 - np.exp(-1.6)
-
-
-def to_srgb8(
-    img: F32, lighting: Lighting, rng: np.random.Generator | None = None, noise_sigma: float = 0.0
-) -> NDArray[np.uint8]:
-    """Exposure, white balance, optional sensor noise (in 8-bit units) and gamma: linear RGB
-    (H, W, 3) -> uint8 (H, W, 3).
-
-    Works on bands of rows with in-place operations (the whole-image float64 temporaries
-    cost more in memory traffic than the arithmetic). The noise is drawn band by band in
-    row-major order, which is the same stream as one ``standard_normal((H, W, 3))`` call, so
-    the bytes match the whole-image formula exactly; :func:`skip_noise` mirrors the draws."""
-    gain = (lighting.exposure * np.asarray(lighting.white_balance, np.float32))[None, None]
-    noisy = rng is not None and noise_sigma > 0
-    res = np.empty(img.shape, np.uint8)
-    for r0 in range(0, img.shape[0], _SRGB_ROWS):
-        x = img[r0 : r0 + _SRGB_ROWS] * gain
-        np.clip(x, 0.0, None, out=x)
-        np.sqrt(x, out=x)  # linear -> display (gamma 2, matches the albedo decode)
-        np.multiply(x, -1.6, out=x)  # soft highlight roll-off: 1 - exp(-1.6 x), normalised
-        np.exp(x, out=x)
-        np.subtract(1.0, x, out=x)
-        out = x / _ROLLOFF
-        out *= 255.0
-        if noisy:
-            assert rng is not None
-            # Shot noise grows with signal, read noise is constant.
-            n = rng.standard_normal(out.shape).astype(np.float32)
-            s = np.clip(out, 0, 255)
-            s /= 255.0
-            np.sqrt(s, out=s)
-            s *= 0.5
-            s += 0.5
-            s *= noise_sigma
-            s *= n
-            out += s
-        out += 0.5
-        np.clip(out, 0, 255, out=out)
-        res[r0 : r0 + _SRGB_ROWS] = out
-    return res
-
-
-def skip_noise(
-    rng: np.random.Generator, shape: tuple[int, ...], noise_sigma: float
-) -> np.random.Generator | None:
-    """Split off the sensor-noise draws of ``to_srgb8(img, light, rng, noise_sigma)`` for an
-    image of ``shape`` (H, W, 3), to convert that image elsewhere (a worker process).
-
-    Returns a copy of ``rng`` in its current state (pass it to :func:`to_srgb8` in place of
-    ``rng``) and advances ``rng`` past exactly the draws that call would make, so the
-    caller's later draws, and hence the whole world, stay what they are in serial order.
-    None (and ``rng`` untouched) when ``noise_sigma`` <= 0: to_srgb8 then draws nothing."""
-    if noise_sigma <= 0:
-        return None
-    twin = copy.deepcopy(rng)
-    n = int(np.prod(shape))
-    buf = np.empty(min(n, _BLOCK * 4), np.float64)
-    # Drawing in pieces consumes the same stream as one call of the full size.
-    for s in range(0, n, len(buf)):
-        rng.standard_normal(out=buf[: min(len(buf), n - s)])
-    return twin

@@ -2,37 +2,28 @@
 parked and moving vehicles, pedestrians.
 
 Geometry is built in a site frame (roads along its x and y axes, the junction at the
-origin, z up, road surface at z = 0) and then rotated about the vertical by the site's
-yaw into ENU, so the road plane is ``z = 0`` in ENU.
+origin, z up, road surface at z = 0; the road layout is :mod:`.roads`) and then turned
+into ENU by ``Site.enu_from_site``: the site's yaw about the vertical, and its slope where
+the config asks for one, so the road plane is ``z = 0`` in the site frame.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from planetcal.tasks.geo import rot_z
+from planetcal.tasks.simulate import facades
 from planetcal.tasks.simulate import textures as tx
 from planetcal.tasks.simulate.config import SynthConfig
 from planetcal.tasks.simulate.mesh import Mesh, Texture, box, box_faces, crown, quad
+from planetcal.tasks.simulate.roads import Road, blocks_for, markings, road_texture, roads_for
 
 F64 = NDArray[np.float64]
 
 KERB_M = 0.15
-
-
-@dataclass
-class Road:
-    """A road strip in the site frame: along ``axis`` ('x' or 'y'), |other| < width / 2,
-    from ``a0`` to ``a1`` along the axis."""
-
-    axis: str
-    width: float
-    a0: float
-    a1: float
 
 
 @dataclass
@@ -68,230 +59,6 @@ class Site:
         self.meshes.append(mesh.transformed(self.enu_from_site, np.zeros(3)))
 
 
-def _roads_for(kind: str, wa: float, wb: float, E: float) -> list[Road]:
-    if kind == "straight":
-        return [Road("x", wa, -E, E)]
-    if kind == "t_junction":
-        return [Road("x", wa, -E, E), Road("y", wb, wa / 2, E)]
-    return [Road("x", wa, -E, E), Road("y", wb, -E, -wa / 2), Road("y", wb, wa / 2, E)]
-
-
-def _blocks_for(
-    kind: str, wa: float, wb: float, E: float
-) -> list[tuple[float, float, float, float, str]]:
-    """Sidewalk blocks (x0, x1, y0, y1, road-facing sides among 'SNEW')."""
-    ha, hb = wa / 2, wb / 2
-    if kind == "straight":
-        return [(-E, E, ha, E, "S"), (-E, E, -E, -ha, "N")]
-    if kind == "t_junction":
-        return [(-E, E, -E, -ha, "N"), (hb, E, ha, E, "SW"), (-E, -hb, ha, E, "SE")]
-    return [
-        (hb, E, ha, E, "SW"),
-        (-E, -hb, ha, E, "SE"),
-        (hb, E, -E, -ha, "NW"),
-        (-E, -hb, -E, -ha, "NE"),
-    ]
-
-
-def _rect(cx: float, cy: float, along: float, across: float, axis: str) -> F64:
-    """Rectangle corners (4, 2) centred at (cx, cy), ``along`` the road axis."""
-    if axis == "x":
-        hx, hy = along / 2, across / 2
-    else:
-        hx, hy = across / 2, along / 2
-    return np.array(
-        [[cx - hx, cy - hy], [cx + hx, cy - hy], [cx + hx, cy + hy], [cx - hx, cy + hy]]
-    )
-
-
-def _markings(
-    roads: list[Road], kind: str, wa: float, wb: float, rng: np.random.Generator
-) -> tuple[list[F64], list[F64], list[tuple[Road, float, int]], tuple[float, float] | None]:
-    """Marking polygons (site frame, (K, 2)), their measurable corner points, lanes, and a
-    straight street's mid-block crossing (centre along x, half-length) or None.
-
-    Straight streets get a mid-block zebra crossing with stop lines: without it a narrow
-    two-lane street has one measurable line (the dashed centre line), and every marker
-    pair would lie along it; the crossing's stripe corners and stop-line ends give pairs
-    across the road."""
-    polys: list[F64] = []
-    corners: list[F64] = []
-    lanes: list[tuple[Road, float, int]] = []
-    junction = kind != "straight"
-    crossing: tuple[float, float] | None = None
-    for road in roads:
-        w = road.width
-        other = wb if road.axis == "x" else wa
-        n_lanes = max(2, int(round(w / 3.4)) // 2 * 2)
-        lane_w = (w - 1.0) / n_lanes
-        # Keep markings out of the junction box (|a| < other/2 + crossing + stop line).
-        zebra_len = rng.uniform(3.0, 4.5)
-        gap_to_zebra = 0.5
-        stop_gap = 1.0
-        clear = (other / 2 + gap_to_zebra + zebra_len + stop_gap + 0.5) if junction else 0.0
-        if not junction:
-            # Near the middle of the site, where the cameras look (world._camera_candidate).
-            mid = float(rng.uniform(-8.0, 8.0))
-            crossing = (mid, zebra_len / 2 + stop_gap + 1.0)
-
-        def seg_ranges(
-            a0: float,
-            a1: float,
-            _clear: float = clear,
-            _crossing: tuple[float, float] | None = crossing,
-        ) -> list[tuple[float, float]]:
-            if _crossing is not None:
-                # Lines stop short of the crossing and its stop lines.
-                return [(a0, _crossing[0] - _crossing[1]), (_crossing[0] + _crossing[1], a1)]
-            if not junction:
-                return [(a0, a1)]
-            out = []
-            if a0 < -_clear:
-                out.append((a0, min(a1, -_clear)))
-            if a1 > _clear:
-                out.append((max(a0, _clear), a1))
-            return out
-
-        def put(
-            cx_along: float,
-            off: float,
-            along: float,
-            across: float,
-            measurable: bool,
-            _road: Road = road,
-        ) -> None:
-            if _road.axis == "x":
-                r = _rect(cx_along, off, along, across, "x")
-            else:
-                r = _rect(off, cx_along, along, across, "y")
-            polys.append(r)
-            if measurable:
-                corners.extend(list(r))
-
-        for i in range(n_lanes):
-            off = -w / 2 + 0.5 + (i + 0.5) * lane_w
-            lanes.append(
-                (road, off, 1 if off < 0 else -1)
-                if road.axis == "x"
-                else (road, off, -1 if off < 0 else 1)
-            )
-        for a0, a1 in seg_ranges(road.a0, road.a1):
-            # Edge lines (solid, 0.15 m) 0.3 m from the kerb.
-            for s in (-1, 1):
-                put((a0 + a1) / 2, s * (w / 2 - 0.4), a1 - a0, 0.15, False)
-            # Centre line: double solid on wide roads, dashed otherwise.
-            if w >= 14:
-                for s in (-1, 1):
-                    put((a0 + a1) / 2, s * 0.15, a1 - a0, 0.12, False)
-            else:
-                dash, gap = 3.0, rng.uniform(4.0, 6.0)
-                a = a0 + rng.uniform(0, gap)
-                while a + dash < a1:
-                    put(a + dash / 2, 0.0, dash, 0.12, True)
-                    a += dash + gap
-            # Lane dividers between lanes of one direction: dashed.
-            for i in range(1, n_lanes):
-                off = -w / 2 + 0.5 + i * lane_w
-                if abs(off) < 0.3:
-                    continue
-                dash, gap = rng.choice([3.0, 4.5]), rng.uniform(5.0, 9.0)
-                a = a0 + rng.uniform(0, gap)
-                while a + dash < a1:
-                    put(a + dash / 2, off, dash, 0.12, True)
-                    a += dash + gap
-        if junction:
-            # Zebra crossing and stop line on each arm of this road next to the junction.
-            for s in (-1, 1):
-                arm_start = s * (other / 2 + gap_to_zebra)
-                if not (min(road.a0, road.a1) - 1 <= arm_start <= max(road.a0, road.a1) + 1):
-                    continue
-                za = arm_start + s * zebra_len / 2
-                stripe, sgap = 0.5, rng.uniform(0.45, 0.7)
-                x = -w / 2 + 0.6
-                while x + stripe < w / 2 - 0.6:
-                    put(za, x + stripe / 2, zebra_len, stripe, True)
-                    x += stripe + sgap
-                stop_a = arm_start + s * (zebra_len + stop_gap)
-                # Stop line across the incoming half (the lanes arriving at the junction).
-                sw = rng.uniform(0.3, 0.5)
-                half = -1 if (road.axis == "x") == (s < 0) else 1
-                put(stop_a, half * w / 4 - half * 0.1, sw, w / 2 - 0.5, True)
-                # Arrows (triangular heads) in the incoming lanes.
-                for i in range(n_lanes):
-                    off = -w / 2 + 0.5 + (i + 0.5) * lane_w
-                    if np.sign(off) != half:
-                        continue
-                    aa = stop_a + s * rng.uniform(4.0, 7.0)
-                    tip = aa - s * 1.2
-                    head = aa - s * 0.2
-                    pts = [
-                        (tip, off),
-                        (head, off - 0.45),
-                        (head, off - 0.12),
-                        (aa + s * 2.5, off - 0.12),
-                        (aa + s * 2.5, off + 0.12),
-                        (head, off + 0.12),
-                        (head, off + 0.45),
-                    ]
-                    arr = (
-                        np.array(pts) if road.axis == "x" else np.array([(p[1], p[0]) for p in pts])
-                    )
-                    polys.append(arr)
-                    corners.append(arr[0])
-        if crossing is not None:
-            # Mid-block zebra (stripes along the road) with a stop line before it in each
-            # direction, across the incoming half.
-            za = crossing[0]
-            stripe, sgap = 0.5, rng.uniform(0.45, 0.7)
-            x = -w / 2 + 0.6
-            while x + stripe < w / 2 - 0.6:
-                put(za, x + stripe / 2, zebra_len, stripe, True)
-                x += stripe + sgap
-            for s in (-1, 1):
-                sw = rng.uniform(0.3, 0.5)
-                stop_a = za + s * (zebra_len / 2 + stop_gap)
-                half = -1 if s < 0 else 1  # traffic arriving from -x drives in the y < 0 half
-                put(stop_a, half * w / 4 - half * 0.1, sw, w / 2 - 0.5, True)
-    return polys, corners, lanes, crossing
-
-
-def _road_texture(
-    road: Road, polys: list[F64], texel: float, rng: np.random.Generator, tone: float
-) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
-    """Asphalt texture with painted markings for a road strip; returns (image, extent
-    (x0, x1, y0, y1) of the strip in the site frame). Image row 0 is at y1 (north)."""
-    if road.axis == "x":
-        x0, x1, y0, y1 = road.a0, road.a1, -road.width / 2, road.width / 2
-    else:
-        x0, x1, y0, y1 = -road.width / 2, road.width / 2, road.a0, road.a1
-    w = int(np.ceil((x1 - x0) / texel))
-    h = int(np.ceil((y1 - y0) / texel))
-    img = tx.asphalt((h, w), rng, tone)
-    paint = np.array(tx._color(rng, (225, 225, 215), 10), np.float64)
-    wear = tx.fbm((h, w), rng, cells=w / 150 + 2, octaves=5)
-    layer = np.zeros((h, w), np.uint8)
-    shift = 4
-    for p in polys:
-        px = np.stack([(p[:, 0] - x0) / texel, (y1 - p[:, 1]) / texel], axis=1)
-        if (
-            px[:, 0].max() < -2
-            or px[:, 0].min() > w + 2
-            or px[:, 1].max() < -2
-            or px[:, 1].min() > h + 2
-        ):
-            continue
-        # Texel (i, j) covers [i, i+1) in these units; cv2 addresses texel centres by
-        # integers, hence the -0.5.
-        pts = np.round((px - 0.5) * (1 << shift)).astype(np.int32)
-        cv2.fillPoly(layer, [pts], 255, cv2.LINE_AA, shift)
-    alpha = (layer.astype(np.float32) / 255.0) * np.clip(0.92 + 0.25 * wear, 0.5, 1.0)
-    out = (
-        img.astype(np.float32) * (1 - alpha[:, :, None])
-        + paint[None, None].astype(np.float32) * alpha[:, :, None]
-    )
-    return np.clip(out, 0, 255).astype(np.uint8), (x0, x1, y0, y1)
-
-
 def slope_rotation(slope_rad: float, downhill_azimuth_rad: float) -> F64:
     """Rotation (3, 3) that tilts the level plane by ``slope_rad`` so that it falls toward
     compass azimuth ``downhill_azimuth_rad`` (ENU: x east, y north); the up axis goes to
@@ -309,7 +76,7 @@ def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generat
     wa = float(rng.uniform(*cfg.road_width_m))
     wb = float(rng.uniform(*cfg.road_width_m))
     yaw = float(rng.uniform(0, 360))
-    roads = _roads_for(kind, wa, wb, E)
+    roads = roads_for(kind, wa, wb, E)
     enu_from_site = rot_z(np.radians(yaw))
     if cfg.site_slope_deg[1] > 0.0:
         # Drawn only when asked for, so that level worlds keep their random stream.
@@ -319,13 +86,13 @@ def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generat
     site = Site(site_id, kind, roads, E, enu_from_site)
     texel = cfg.texel_m
     tone = float(rng.uniform(55, 85))
-    polys, corners, lanes, site.crossing = _markings(roads, kind, wa, wb, rng)
+    polys, corners, lanes, site.crossing = markings(roads, kind, wa, wb, rng)
     site.lanes = lanes
     pts = np.array(corners) if corners else np.zeros((0, 2))
     site.marker_points = site.to_enu(np.concatenate([pts, np.zeros((len(pts), 1))], axis=1))
     # Road strips, each with its own asphalt and the markings painted in.
     for road in roads:
-        img, (x0, x1, y0, y1) = _road_texture(road, polys, texel, rng, tone)
+        img, (x0, x1, y0, y1) = road_texture(road, polys, texel, rng, tone)
         t = site.add_texture(img, texel)
         site.add(
             quad(
@@ -353,7 +120,7 @@ def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generat
     # Sidewalk blocks with kerbs, then buildings set back from the kerb.
     sw = float(rng.uniform(*cfg.sidewalk_width_m))
     kerb_t = site.add_texture(tx.concrete((16, 512), rng, 150), 0.1)
-    for x0, x1, y0, y1, sides in _blocks_for(kind, wa, wb, E):
+    for x0, x1, y0, y1, sides in blocks_for(kind, wa, wb, E):
         tex_img = tx.pavers((int((y1 - y0) / 0.03), int((x1 - x0) / 0.03)), rng, 0.03)
         t = site.add_texture(tex_img, 0.03)
         f = box_faces(x0, y0, 0.0, x1, y1, KERB_M)
@@ -425,12 +192,12 @@ def _building(
     faces = box_faces(x0, y0, 0.0, x1, y1, h)
     for name, corners in faces.items():
         if name == "top":
-            t = site.add_texture(tx.roof((64, 64), rng), max(x1 - x0, y1 - y0) / 64)
+            t = site.add_texture(facades.roof((64, 64), rng), max(x1 - x0, y1 - y0) / 64)
         else:
             width = float(np.linalg.norm(corners[1] - corners[0]))
             main = name == road_face
             tt = texel if main else texel * 2.5
-            img = tx.facade(
+            img = facades.facade(
                 width,
                 h,
                 rng,

@@ -36,7 +36,6 @@ With ``level=True`` (default) the stitched panorama is resampled to remove tilt 
 from __future__ import annotations
 
 import math
-import os
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, ClassVar
@@ -91,7 +90,9 @@ class GoogleStreetViewProvider(RemoteProvider):
         grid_step_m: float | None = None,
         **kwargs: Any,
     ) -> None:
-        if os.environ.get(OPT_IN_ENV) != "1":
+        from planetcal.tasks.settings import env_value
+
+        if env_value(OPT_IN_ENV) != "1":
             raise ProviderError(
                 f"gsv is opt-in: {TERMS}. Set {OPT_IN_ENV}=1 to enable it, or use an open "
                 "provider (mapillary, panoramax)"
@@ -104,7 +105,7 @@ class GoogleStreetViewProvider(RemoteProvider):
         self.level = level
         self.static_base_url = (
             static_base_url
-            or os.environ.get("GOOGLE_STREETVIEW_STATIC_URL")
+            or env_value("GOOGLE_STREETVIEW_STATIC_URL")
             or "https://maps.googleapis.com"
         ).rstrip("/")
         self.language = language

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import email.utils
 import logging
-import os
 import random
 import threading
 import time
@@ -107,8 +106,10 @@ def _install_log_redaction() -> None:
 
 def credential_from_env(names: Iterable[str]) -> tuple[str | None, str | None]:
     """(value, variable name) of the first set variable in ``names``; (None, None) if none."""
+    from planetcal.tasks.settings import env_value
+
     for name in names:
-        value = os.environ.get(name, "").strip()
+        value = (env_value(name) or "").strip()
         if value:
             register_secret(value)
             return value, name

@@ -16,7 +16,6 @@ enables it).
 from __future__ import annotations
 
 import inspect
-import os
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
@@ -148,11 +147,13 @@ def _info(name: str, ep: EntryPoint) -> ProviderInfo:
         cls = ep.load()
     except Exception as exc:
         return ProviderInfo(name, ep.value, (), None, False, None, False, dist, str(exc))
+    from planetcal.tasks.settings import env_value
+
     cred_env = tuple(getattr(cls, "credential_env", ()) or ())
-    configured = any(os.environ.get(v) for v in cred_env) if cred_env else None
+    configured = any(env_value(v) for v in cred_env) if cred_env else None
     opt_in = bool(getattr(cls, "opt_in", False))
     opt_in_env = getattr(cls, "opt_in_env", None)
-    enabled = (not opt_in) or bool(opt_in_env and os.environ.get(opt_in_env) == "1")
+    enabled = (not opt_in) or bool(opt_in_env and env_value(opt_in_env) == "1")
     required = bool(getattr(cls, "credentials_required", bool(cred_env)))
     return ProviderInfo(
         name, ep.value, cred_env, configured, opt_in, opt_in_env, enabled, dist, None, required

@@ -98,7 +98,9 @@ class RemoteProvider:
                 f"{' or '.join(self.credential_env)} (credentials are read from the "
                 "environment only)"
             )
-        env_url = os.environ.get(self.base_url_env, "") if self.base_url_env else ""
+        from planetcal.tasks.settings import env_value
+
+        env_url = (env_value(self.base_url_env) or "") if self.base_url_env else ""
         self.base_url = (base_url or env_url or self.default_base_url).rstrip("/")
         self.http_config = http or HttpConfig()
         self._transport = transport

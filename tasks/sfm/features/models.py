@@ -84,7 +84,9 @@ class ModelsNotBuiltError(FileNotFoundError):
 
 def models_dir() -> Path:
     """The models cache: env ``PLANETCAL_MODELS``, default ``~/.cache/planetcal/models``."""
-    env = os.environ.get(ENV_MODELS)
+    from planetcal.tasks.settings import env_value
+
+    env = env_value(ENV_MODELS)
     if env:
         return Path(env).expanduser()
     return Path.home() / ".cache" / "planetcal" / "models"
@@ -210,7 +212,9 @@ def verify_models(root: Path | None = None, load: bool = True) -> list[str]:
 
 def ort_threads() -> int:
     """Intra-op threads: env ``PLANETCAL_ORT_THREADS``, default all cores."""
-    env = os.environ.get(ENV_THREADS)
+    from planetcal.tasks.settings import env_value
+
+    env = env_value(ENV_THREADS)
     if env:
         try:
             value = int(env)
@@ -286,7 +290,9 @@ def ort_settings() -> OrtSettings:
     """The run time's settings: threads from ``PLANETCAL_ORT_THREADS``, spinning only with
     ``PLANETCAL_ORT_SPIN=1`` (idle threads that spin burn cores that other Dask workers, or
     other users of a shared box, need), the memory arena and denormal flushing on."""
-    return OrtSettings(threads=ort_threads(), spin=os.environ.get(ENV_SPIN, "0") == "1")
+    from planetcal.tasks.settings import env_value
+
+    return OrtSettings(threads=ort_threads(), spin=(env_value(ENV_SPIN) or "0") == "1")
 
 
 def _new_session(path: Path, settings: OrtSettings) -> Any:

@@ -1,0 +1,142 @@
+"""A run's folder in the artifact store: its id, resumption, failed sites, the ingest.
+
+The run folder ``STORE/runs/<run_id>/`` holds ``run.json`` (the ``runs`` row),
+``state.json`` (the flow's bookkeeping: running or ingested, and which process runs it),
+``plan.json`` (the sites and why each camera was due), ``config.toml`` (the resolved
+configuration), ``parts/``, per-site markers ``sites/<site_id>.json``, ``logs/``,
+``run.log`` and ``summary.json``. A run whose flow process was killed is found again by
+:func:`find_resumable` and keeps its run id and plan; sites with a marker are not redone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import uuid
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from planetcal.tasks.pipeline.site_job import local_run_dir, publish_parts
+from planetcal.tasks.pipeline.site_task import (
+    CameraOutcome,
+    CameraTask,
+    SiteJobConfig,
+    SiteJobResult,
+    SiteTask,
+    failed_camera_record,
+    run_key,
+    site_marker_key,
+)
+from planetcal.tasks.pipeline.store import ArtifactStore, StoreError
+
+
+def new_run_id(now: datetime | None = None) -> str:
+    """``run-<UTC time>-<6 hex>``: sorts by start time, unique across hosts."""
+    now = now or datetime.now(UTC)
+    return f"run-{now:%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex[:6]}"
+
+
+def _pid_alive(state: dict[str, Any]) -> bool:
+    if state.get("host") != socket.gethostname():
+        return False  # cannot tell for another host; a stale run there is resumable
+    try:
+        os.kill(int(state.get("pid", -1)), 0)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def find_resumable(store: ArtifactStore, db: str, catalog: str) -> str | None:
+    """The newest unfinished run of this database and catalog whose flow is gone."""
+    for rid in reversed(store.list("runs")):
+        key = f"{run_key(rid)}/state.json"
+        if not store.exists(key):
+            continue
+        try:
+            st = store.read_json(key)
+        except (StoreError, json.JSONDecodeError):
+            continue
+        if st.get("db") != db or st.get("catalog") != catalog:
+            continue
+        if st.get("status") == "ingested":
+            return None  # the newest run of this pair finished
+        if st.get("status") == "running" and not _pid_alive(st):
+            return rid
+    return None
+
+
+def sites_from_plan(plan: dict[str, Any]) -> list[SiteTask]:
+    """The site tasks of a run's ``plan.json``."""
+    return [
+        SiteTask(
+            s["site_id"],
+            s["lat"],
+            s["lon"],
+            s["radius_m"],
+            tuple(CameraTask(**{**c, "providers": tuple(c["providers"])}) for c in s["cameras"]),
+        )
+        for s in plan["sites"]
+    ]
+
+
+def site_failed(
+    store: ArtifactStore, run_id: str, site: SiteTask, reason: str, cfg: SiteJobConfig
+) -> SiteJobResult:
+    """Record every camera of a site that could not run as ``failed`` (from the flow)."""
+    from planetcal.catalog.parts import write_part
+
+    run_dir = local_run_dir(store, run_id)
+    recs = [
+        failed_camera_record(c, run_id, site.site_id, reason, cfg.config_hash())
+        for c in site.cameras
+    ]
+    part = write_part(run_dir, "calibrations", recs, site.site_id)
+    publish_parts(store, run_id, run_dir, [part])
+    res = SiteJobResult(
+        site_id=site.site_id,
+        run_id=run_id,
+        cameras=[CameraOutcome(c.camera_id, "failed", reason) for c in site.cameras],
+        site_status="failed",
+        parts=[str(part)],
+    )
+    store.write_json(site_marker_key(run_id, site.site_id), res.to_dict())
+    return res
+
+
+def ingest_dir(store: ArtifactStore, run_id: str) -> Path:
+    """A local folder with the run's parts (a download for a remote store)."""
+    p = store.local_path(run_key(run_id))
+    if p is not None:
+        return p
+    dest = store.cache_dir / "ingest" / run_id
+    base = store.path(f"{run_key(run_id)}/parts")
+    for remote in store.fs.find(base):
+        rel = str(remote)[len(base) :].lstrip("/")
+        target = dest / "parts" / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        store.fs.get_file(remote, str(target))
+    (dest / "parts").mkdir(parents=True, exist_ok=True)
+    return dest
+
+
+def count_values(d: dict[str, str]) -> dict[str, int]:
+    """How many cameras were due for each reason (its first clause)."""
+    out: dict[str, int] = {}
+    for v in d.values():
+        key = v.split(" (")[0]
+        out[key] = out.get(key, 0) + 1
+    return out
+
+
+def top_reasons(results: Sequence[SiteJobResult], n: int = 10) -> dict[str, int]:
+    """The commonest failure/rejection reasons (first clause), most frequent first."""
+    out: dict[str, int] = {}
+    for r in results:
+        for c in r.cameras:
+            if c.status != "accepted" and c.reason:
+                key = c.reason.split(";")[0][:120]
+                out[key] = out.get(key, 0) + 1
+    return dict(sorted(out.items(), key=lambda kv: -kv[1])[:n])

@@ -1,0 +1,107 @@
+"""The outcome of localizing one frame, :class:`LocalizationResult`, and how a solved
+camera fills it (quality figures, per-view inliers, uncertainty).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planetcal.tasks.camera import CameraIntrinsics
+from planetcal.tasks.localization.config import LocalizationConfig
+from planetcal.tasks.localization.correspondences import inliers_per_view
+from planetcal.tasks.localization.projection import PARAM_NAMES
+from planetcal.tasks.localization.solve import PoseSolution
+from planetcal.tasks.localization.uncertainty import position_covariance
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class LocalizationResult:
+    """Outcome of localizing one frame.
+
+    ``R_cam_from_enu`` (3, 3), ``t_cam_from_enu`` (3,) metres; ``intrinsics`` the refined
+    OpenCV camera; sigmas are 1-sigma from the adjustment's covariance, except
+    ``focal_sigma_px``: the larger of that and the leave-one-view-out jackknife
+    (``focal_sigma_jackknife_px``), which sees the errors of the site's 3D points.
+    """
+
+    ok: bool
+    reason: str = ""
+    width: int = 0
+    height: int = 0
+    intrinsics: CameraIntrinsics | None = None
+    R_cam_from_enu: FloatArray | None = None
+    t_cam_from_enu: FloatArray | None = None
+    num_keypoints: int = 0
+    num_correspondences: int = 0
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
+    reprojection_error_px: float = float("nan")  # RMS over inliers
+    matched_views: int = 0
+    retrieved_views: list[str] = field(default_factory=list)
+    view_inliers: dict[str, int] = field(default_factory=dict)
+    focal_sigma_px: float = float("nan")
+    # Leave-one-view-out spread of the focal (px; see view_jackknife_focal_sigma).
+    focal_sigma_jackknife_px: float = float("nan")
+    position_sigma_m: float = float("nan")
+    param_sigmas: dict[str, float] = field(default_factory=dict)
+    prior_latlon: tuple[float, float] | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    plausible: bool = True  # the plausibility check passed (or none ran)
+    # Inliers and matched views before guided matching over every view (the evidence the
+    # fallbacks go by; -1: not localized).
+    base_inliers: int = -1
+    base_matched_views: int = -1
+    attempts: list[str] = field(default_factory=list)  # "retrieval", then fallbacks tried
+
+    @property
+    def center_in_enu(self) -> FloatArray | None:
+        """Camera centre in ENU metres (3,)."""
+        if self.R_cam_from_enu is None or self.t_cam_from_enu is None:
+            return None
+        return np.asarray(-self.R_cam_from_enu.T @ self.t_cam_from_enu, dtype=np.float64)
+
+    def summary(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "ok": self.ok,
+            "reason": self.reason,
+            "num_keypoints": self.num_keypoints,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": self.num_inliers,
+            "inlier_ratio": self.inlier_ratio,
+            "reprojection_error_px": self.reprojection_error_px,
+            "matched_views": self.matched_views,
+            "focal_sigma_px": self.focal_sigma_px,
+            "position_sigma_m": self.position_sigma_m,
+        }
+        if self.intrinsics is not None:
+            d["intrinsics"] = self.intrinsics.to_dict()
+        return d
+
+
+def fill_result(
+    res: LocalizationResult, sol: PoseSolution, views: list[list[str]], cfg: LocalizationConfig
+) -> None:
+    """Copy a solution's camera, quality figures and uncertainty into ``res`` (ok=True)."""
+    res.ok = True
+    res.reason = ""
+    res.width, res.height = sol.intrinsics.width, sol.intrinsics.height
+    res.intrinsics = sol.intrinsics
+    res.R_cam_from_enu = sol.R_cam_from_enu
+    res.t_cam_from_enu = sol.t_cam_from_enu
+    res.num_correspondences = len(sol.inliers)
+    res.num_inliers = int(sol.inliers.sum())
+    res.inlier_ratio = res.num_inliers / max(len(sol.inliers), 1)
+    res.reprojection_error_px = sol.rms_px
+    res.view_inliers = inliers_per_view(sol.inliers, views)
+    res.matched_views = sum(
+        1 for n in res.view_inliers.values() if n >= cfg.min_view_correspondences
+    )
+    res.param_sigmas = {n: sol.sigma(n) for n in PARAM_NAMES}
+    res.focal_sigma_px = float(np.hypot(sol.sigma("fx"), sol.sigma("fy")) / np.sqrt(2.0))
+    res.position_sigma_m = float(np.sqrt(max(np.trace(position_covariance(sol)), 0.0)))
