@@ -334,7 +334,7 @@ def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
 
 
 def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -> Any:
-    """``tasks.sfm.reconstruct.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
+    """``tasks.sfm.config.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
     (per view), ``resize_max`` (longest side the extractor sees, px), ``views`` (per
     panorama), ``view_px`` (square view size), ``view_pitch`` (degrees, up +),
@@ -343,7 +343,7 @@ def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -
     per view); any other key is a ReconstructionConfig field (e.g. use_rig)."""
     import dataclasses
 
-    from planetcal.tasks.sfm.reconstruct import PRESETS
+    from planetcal.tasks.sfm.config import PRESETS
 
     cfg = PRESETS[base_preset]
     t = {k: v for k, v in (tuning or {}).items() if v is not None}

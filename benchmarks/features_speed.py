@@ -131,8 +131,8 @@ def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str
     from planetcal.tasks.imagery.panorama import PRESETS, cut_equirectangular, view_name
     from planetcal.tasks.imagery.providers.selection import select_imagery
     from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.inputs import _check_inputs, default_origin, load_rgb
     from planetcal.tasks.sfm.masks import MaskConfig, geometric_mask
-    from planetcal.tasks.sfm.reconstruct import _check_inputs, default_origin, load_rgb
 
     site = json.loads((world_dir / "ground_truth.json").read_text())["sites"][0]
     provider = SyntheticProvider(world_dir)

@@ -145,8 +145,8 @@ def common_origin(records: list[Any]) -> Any:
 
 def recon_config(features: str) -> Any:
     """The reconstruction config: the Lund test's for SIFT, the default preset otherwise."""
+    from planetcal.tasks.sfm.config import PRESETS
     from planetcal.tasks.sfm.features.base import FeatureConfig
-    from planetcal.tasks.sfm.reconstruct import PRESETS
 
     base = PRESETS["default"]
     if features == "sift":

@@ -38,8 +38,9 @@ from benchmarks.common import (  # noqa: E402
 from planetcal.tasks.evaluate.metrics import evaluate_site  # noqa: E402
 from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider  # noqa: E402
 from planetcal.tasks.log import configure, get_logger  # noqa: E402
+from planetcal.tasks.sfm.config import PRESETS  # noqa: E402
 from planetcal.tasks.sfm.features.base import FeatureConfig  # noqa: E402
-from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site  # noqa: E402
+from planetcal.tasks.sfm.reconstruct import reconstruct_site  # noqa: E402
 from planetcal.tasks.sfm.site_model import SiteModel  # noqa: E402
 
 log = get_logger("benchmarks.reconstruction_ablation")

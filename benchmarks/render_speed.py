@@ -6,7 +6,8 @@ Times the site build (geometry + procedural textures) once, then renders the sam
 run: serial in-process (``1``) and the default process pool (``0``), by default. For each
 setting it records wall-clock seconds (worker start-up included), CPU seconds of this
 process and its workers, and the 1-minute load average before and after, since on a shared
-machine wall time alone overstates the renderer's cost when others compete for the cores. It also checks that every setting gives the same image bytes.
+machine wall time alone overstates the renderer's cost when others compete for the cores.
+It also checks that every setting gives the same image bytes.
 
     .venv/bin/python -m benchmarks.render_speed [--panoramas 10] [--width 4096] [--cameras 4]
         [--workers 1,0] [--out benchmarks/results]

@@ -228,9 +228,7 @@ def main(argv: list[str] | None = None) -> int:
             work = tmp_root / f"w{w}"
             work.mkdir()
             s = run_once(catalog, work, w, args.reconstruction)
-            figs = stage_figures(
-                work / "catalog.duckdb", s["run_id"], s["cameras_due"], s["sites"]
-            )
+            figs = stage_figures(work / "catalog.duckdb", s["run_id"], s["cameras_due"], s["sites"])
             runs.append(
                 {
                     "workers": w,

@@ -215,27 +215,45 @@ def centre_accuracy(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
 # --- one pipeline run ------------------------------------------------------------------
 
 
+# The site build's functions timed as stages: (function name, stage name).
+TIMED_FUNCTIONS: tuple[tuple[str, str], ...] = (
+    ("load_rgb", "decode"),
+    ("cut_equirectangular", "cutting"),
+    ("geometric_mask", "masks"),
+    ("select_pairs", "pair_selection"),
+    ("build_database", "database"),
+    ("verify_and_map", "mapping"),
+    ("filter_inconsistent_points", "consistency"),
+    ("register_to_enu", "registration"),
+    ("fit_ground_plane", "plane"),
+    ("write_site_atomically", "write"),
+)
+
+
+def function_holders(name: str) -> list[Any]:
+    """Every loaded ``planetcal.tasks`` module holding a function ``name`` as a global: the
+    module defining it and each one importing it, since a caller looks a function up in its
+    own module's globals."""
+    import inspect
+
+    loaded = [m for k, m in list(sys.modules.items()) if k.startswith("planetcal.tasks.") and m]
+    return [m for m in loaded if inspect.isfunction(getattr(m, name, None))]
+
+
 @contextlib.contextmanager
 def instrumented(feature_cfg: Any) -> Iterator[None]:
     """Time the reconstruction's and localization's inner stages without editing them."""
-    import planetcal.tasks.sfm.reconstruct as rc
-    import planetcal.tasks.sfm.site_model as sm
+    import planetcal.tasks.sfm.reconstruct
+    import planetcal.tasks.sfm.site_model  # noqa: F401
     from planetcal.tasks.sfm.features import get_extractor, get_matcher
     from planetcal.tasks.sfm.retrieval import RetrievalIndex
 
-    hooks: list[tuple[Any, str, str]] = [
-        (rc, "load_rgb", "decode"),
-        (rc, "cut_equirectangular", "cutting"),
-        (rc, "geometric_mask", "masks"),
-        (RetrievalIndex, "build", "retrieval_index"),
-        (rc, "select_pairs", "pair_selection"),
-        (rc, "build_database", "database"),
-        (rc, "verify_and_map", "mapping"),
-        (rc, "filter_inconsistent_points", "consistency"),
-        (rc, "register_to_enu", "registration"),
-        (rc, "fit_ground_plane", "plane"),
-        (sm, "write_site_atomically", "write"),
-    ]
+    hooks: list[tuple[Any, str, str]] = [(RetrievalIndex, "build", "retrieval_index")]
+    for fn_name, stage_name in TIMED_FUNCTIONS:
+        holders = function_holders(fn_name)
+        if not holders:  # a stage's function was renamed: time what remains, say so
+            log.warning("cannot time stage %s: no module holds %s", stage_name, fn_name)
+        hooks += [(m, fn_name, stage_name) for m in holders]
     # Models load once per process (get_extractor caches them): charged to the first run.
     with stage("model_load"):
         hooks += [
@@ -244,10 +262,7 @@ def instrumented(feature_cfg: Any) -> Iterator[None]:
         ]
     with contextlib.ExitStack() as stack:
         for owner, attr, name in hooks:
-            if hasattr(owner, attr):
-                stack.enter_context(instrument(owner, attr, name))
-            else:  # a stage's function was renamed: time what remains, say so
-                log.warning("cannot time stage %s: %s has no %s", name, owner, attr)
+            stack.enter_context(instrument(owner, attr, name))
         yield
 
 
@@ -267,10 +282,11 @@ def tapped(tap: Tap | None, feature_cfg: Any) -> Iterator[None]:
     if tap is None:
         yield
         return
-    import planetcal.tasks.sfm.reconstruct as rc
+    import planetcal.tasks.sfm.reconstruct  # noqa: F401
     from planetcal.tasks.sfm.features import get_matcher
+    from planetcal.tasks.sfm.views import make_views
 
-    make_views = rc.make_views
+    holders = function_holders("make_views")
     mcls = type(get_matcher(feature_cfg))
     match = mcls.match
 
@@ -285,12 +301,14 @@ def tapped(tap: Tap | None, feature_cfg: Any) -> Iterator[None]:
         tap.matches[(id(f0), id(f1))] = (m, time.perf_counter() - t)
         return m
 
-    rc.make_views = make_views_tap  # type: ignore[assignment]
+    for m in holders:
+        m.make_views = make_views_tap
     mcls.match = match_tap  # type: ignore[method-assign]
     try:
         yield
     finally:
-        rc.make_views = make_views  # type: ignore[assignment]
+        for m in holders:
+            m.make_views = make_views
         mcls.match = match  # type: ignore[method-assign]
 
 
@@ -373,7 +391,7 @@ FEATURE_NAMES = ("sift", "xfeat", "aliked")
 def parse_feature_spec(spec: str) -> tuple[str, str | None]:
     """``"aliked"`` or ``"aliked:mnn"`` -> (features, pair matcher or None: the preset's).
     Raises ValueError for an unknown name or matcher."""
-    from planetcal.tasks.sfm.reconstruct import PAIR_MATCHERS
+    from planetcal.tasks.sfm.config import PAIR_MATCHERS
 
     name, _, matcher = spec.strip().partition(":")
     if name not in FEATURE_NAMES:
@@ -541,16 +559,19 @@ def pair_selection(
     """Exhaustive vs retrieval only vs geometry only vs geometry + retrieval on one site:
     pairs, matching seconds (each pair matched once, its time charged to every variant that
     uses it) and the registered fraction after the verification and mapping."""
-    import planetcal.tasks.sfm.reconstruct as rc
+    from planetcal.tasks.sfm.database import build_database
     from planetcal.tasks.sfm.features import get_matcher
+    from planetcal.tasks.sfm.inputs import _check_inputs, canonical_image_order, default_origin
+    from planetcal.tasks.sfm.mapping import verify_and_map
     from planetcal.tasks.sfm.retrieval import RetrievalIndex, select_pairs
+    from planetcal.tasks.sfm.views import _view_geometry, make_views
 
     cfg = recon_config(recon_preset, feature, tuning)
     work.mkdir(parents=True, exist_ok=True)
     images = site_images(world, site_id, work / "imagery")[:max_panoramas]
     # In the order the build puts them (the retrieval vocabulary depends on it).
-    usable, _ = rc._check_inputs(sorted(images, key=rc.canonical_image_order))
-    frame = rc.default_origin(usable, cfg.camera_height_m)
+    usable, _ = _check_inputs(sorted(images, key=canonical_image_order))
+    frame = default_origin(usable, cfg.camera_height_m)
     t0 = time.perf_counter()
     reused = tap is not None and len(tap.views) > 0
     if tap is not None and reused:
@@ -559,7 +580,7 @@ def pair_selection(
         rank = {img.group: k for k, img in enumerate(usable)}
         views = sorted(tap.views, key=lambda v: (rank.get(v.group, len(rank)), v.name))
     else:
-        views = [v for img in usable for v in rc.make_views(img, cfg, None)]
+        views = [v for img in usable for v in make_views(img, cfg, None)]
     t_views = time.perf_counter() - t0
     pos = {
         i.group: frame.enu_from_wgs84(i.record.lat, i.record.lon,
@@ -568,7 +589,7 @@ def pair_selection(
     }  # fmt: skip
     index = RetrievalIndex.build([v.name for v in views], [v.features.descriptors for v in views],
                                  cfg.retrieval)  # fmt: skip
-    geoms = [rc._view_geometry(v, pos[v.group]) for v in views]
+    geoms = [_view_geometry(v, pos[v.group]) for v in views]
     r = cfg.retrieval
     variants = {
         "geometry+retrieval": select_pairs(geoms, index, r).pairs,
@@ -604,8 +625,8 @@ def pair_selection(
         with tempfile.TemporaryDirectory(prefix=".pairs-", dir=work) as tmp:
             w = Path(tmp)
             t = time.perf_counter()
-            rc.build_database(w / "database.db", views, {p: matches[p] for p in pairs}, cfg)
-            rec = rc.verify_and_map(w, w / "database.db", pairs, views, cfg)
+            build_database(w / "database.db", views, {p: matches[p] for p in pairs}, cfg)
+            rec = verify_and_map(w, w / "database.db", pairs, views, cfg)
             t_map = time.perf_counter() - t
         reg = 0 if rec is None else sum(1 for im in rec.images.values() if im.has_pose)
         out["variants"][name] = {
@@ -636,11 +657,12 @@ def feature_costs(
     preset, on ``n_views`` same-azimuth views of the site's first two panoramas (pairs:
     view j of one with view j of the other). Cheap; it projects a preset's site time when
     its full run does not fit (``summary.projected``)."""
-    import planetcal.tasks.sfm.reconstruct as rc
+    from planetcal.tasks.imagery.panorama import cut_equirectangular
     from planetcal.tasks.sfm.features import get_extractor, get_matcher, resolve_feature_config
+    from planetcal.tasks.sfm.inputs import _check_inputs, load_rgb
 
     images = site_images(world, site_id, work / "imagery")[:2]
-    usable, _ = rc._check_inputs(images)
+    usable, _ = _check_inputs(images)
     if len(usable) < 2:
         return {"error": "needs two panoramas"}
     out: dict[str, Any] = {}
@@ -651,9 +673,9 @@ def feature_costs(
                 ex, m = get_extractor(cfg.features), get_matcher(cfg.features)
             feats: list[list[Any]] = []
             for img in usable:
-                rgb = rc.load_rgb(img.path)
+                rgb = load_rgb(img.path)
                 rec = img.record
-                views = rc.cut_equirectangular(rgb, cfg.cut, rec.heading_deg or 0.0)[:n_views]
+                views = cut_equirectangular(rgb, cfg.cut, rec.heading_deg or 0.0)[:n_views]
                 with prof.stage("extract"):
                     feats.append([ex.extract(v.image) for v in views])  # type: ignore[arg-type]
             n_matches = []
@@ -1074,7 +1096,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "mutual nearest neighbours, NAME:features by the features' own matcher (NAME alone: "
         "ReconstructionConfig.pair_matcher's default, nearest neighbours for ALIKED)",
     )
-    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.reconstruct.PRESETS name")
+    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.config.PRESETS name")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     ap.add_argument(
         "--name", default=None, help="result files NAME.json/.md (default: site_speed_FEATURES)"
@@ -1114,7 +1136,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.config import ReconstructionConfig
 
     args.reconstruction = config_overrides(
         args.reconstruction, ReconstructionConfig, "--reconstruction", ap

@@ -53,7 +53,7 @@ from planetcal.tasks.pipeline.calibrate import (  # noqa: E402
     write_record,
 )
 from planetcal.tasks.record import CalibrationRecord  # noqa: E402
-from planetcal.tasks.sfm.reconstruct import PAIR_MATCHERS  # noqa: E402
+from planetcal.tasks.sfm.config import PAIR_MATCHERS  # noqa: E402
 
 log = get_logger("benchmarks.synthcutc")
 
@@ -267,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--world", type=Path, default=None, help="use this world for synthcutc variants"
     )
-    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.reconstruct.PRESETS name")
+    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.config.PRESETS name")
     ap.add_argument(
         "--features",
         default=None,
@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     summaries: dict[str, dict[str, Any]] = {}
     configs: dict[str, Any] = {}
     from planetcal.tasks.localization.config import LocalizationConfig
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.config import ReconstructionConfig
 
     localization = config_overrides(args.localization, LocalizationConfig, "--localization", ap)
     recon_fields = config_overrides(

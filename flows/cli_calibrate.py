@@ -182,9 +182,11 @@ def _calibrate(
         result = run_site_job(site, art, run_id, job)
     except SiteTransientError as e:
         fail(f"{cid}: {e} (try again later)", EXIT_FAILURE)
-    rows = pq.read_table(result.parts[0]).to_pylist()
+    (row,) = pq.read_table(result.parts[0]).to_pylist()
     log.info("camera %s: run folder %s", cid, art.uri(f"runs/{run_id}"))
-    return CalibrationRecord.from_row(rows[0])
+    # The part stores times as timestamps; the record holds them as ISO 8601 text.
+    row = {k: v.isoformat() if isinstance(v, datetime) else v for k, v in row.items()}
+    return CalibrationRecord.from_row(row)
 
 
 def _print_record(rec: Any, files: list[str], fmt: OutputFormat) -> None:

@@ -1,6 +1,6 @@
 """``planetcal catalog import-list | sites | plan``: public camera lists, sites, dry-run plans.
 
-These commands join the ``catalog`` group of :mod:`flows.cli_catalog`. Exit codes: 0 ok,
+These commands join the ``catalog`` group of :mod:`planetcal.flows.cli_catalog`. Exit codes: 0 ok,
 1 the command ran and found problems (rows rejected or bad), 2 the input cannot be used.
 """
 
@@ -255,6 +255,6 @@ def plan_command(
 
 
 def register(app: typer.Typer) -> None:
-    """The commands are on :data:`flows.cli_catalog.catalog_app` already (decorators above);
-    ``flows.cli_catalog.register`` adds that group to ``app``."""
+    """The commands are on :data:`planetcal.flows.cli_catalog.catalog_app` already (decorators above);
+    ``planetcal.flows.cli_catalog.register`` adds that group to ``app``."""
     del app

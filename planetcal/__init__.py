@@ -52,7 +52,7 @@ def _calibrate_config(features: str | None, radius_m: float) -> Any:
     import dataclasses
 
     from planetcal.tasks.pipeline.calibrate import CalibrateConfig
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.config import ReconstructionConfig
 
     recon = None
     if features is not None:

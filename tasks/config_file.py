@@ -1,9 +1,9 @@
 """Configuration from a TOML file and ``--set section.field=value`` overrides.
 
 A command's configuration is a set of named *sections*, each a frozen config dataclass:
-``localization`` (:class:`~planetcal.tasks.localization.localize.LocalizationConfig`),
+``localization`` (:class:`~planetcal.tasks.localization.config.LocalizationConfig`),
 ``gates`` (:class:`~planetcal.tasks.localization.gates.GateConfig`), ``reconstruction``
-(:class:`~planetcal.tasks.sfm.reconstruct.ReconstructionConfig`, with its nested configs:
+(:class:`~planetcal.tasks.sfm.config.ReconstructionConfig`, with its nested configs:
 ``reconstruction.features.name``), ``ground_plane`` (another name for
 ``reconstruction.ground``), ``selection``
 (:class:`~planetcal.tasks.imagery.providers.selection.SelectionConfig`) and the command's
@@ -367,9 +367,9 @@ class Overrides:
 def calibration_sections(preset: str | None = None) -> dict[str, Any]:
     """The default calibration sections; ``reconstruction`` from the named preset."""
     from planetcal.tasks.imagery.providers.selection import SelectionConfig
+    from planetcal.tasks.localization.config import LocalizationConfig
     from planetcal.tasks.localization.gates import GateConfig
-    from planetcal.tasks.localization.localize import LocalizationConfig
-    from planetcal.tasks.sfm.reconstruct import PRESETS, ReconstructionConfig
+    from planetcal.tasks.sfm.config import PRESETS, ReconstructionConfig
 
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown reconstruction preset {preset!r}; known: {', '.join(PRESETS)}")

@@ -20,7 +20,7 @@ _STDERR_HANDLER = "planetcal-stderr"
 
 
 def get_logger(name: str | None = None) -> logging.Logger:
-    """A child of the ``planetcal`` logger (``planetcal.tasks.geo`` for ``tasks.geo``)."""
+    """A child of the ``planetcal`` logger (``get_logger(__name__)`` in ``planetcal.tasks.geo`` gives ``planetcal.tasks.geo``)."""
     if not name or name == ROOT:
         return logging.getLogger(ROOT)
     if name.startswith(ROOT + "."):

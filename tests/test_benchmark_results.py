@@ -22,7 +22,7 @@ from benchmarks.common import (
 
 def test_write_result_adds_meta_and_makes_paths_relative(tmp_path: Path) -> None:
     from planetcal.tasks.config import config_hash
-    from planetcal.tasks.sfm.reconstruct import PRESETS
+    from planetcal.tasks.sfm.config import PRESETS
 
     out = tmp_path / "results"
     data = {

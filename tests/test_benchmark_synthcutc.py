@@ -76,7 +76,7 @@ def test_reconstruction_overrides_reach_the_site_config() -> None:
 
     from benchmarks.common import config_overrides
     from benchmarks.synthcutc import recon_config
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
+    from planetcal.tasks.sfm.config import ReconstructionConfig
 
     ap = argparse.ArgumentParser()
     got = config_overrides(

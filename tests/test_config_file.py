@@ -150,7 +150,7 @@ def test_no_overrides_hash_as_before() -> None:
     """Records and runs keep their config hashes: without overrides the calibration config
     is None (the site job's defaults), with a preset what the flow made before."""
     from planetcal.tasks.pipeline.calibrate import CalibrateConfig
-    from planetcal.tasks.sfm.reconstruct import PRESETS
+    from planetcal.tasks.sfm.config import PRESETS
 
     assert calibrate_config(_resolve()) is None
     assert calibrate_config(_resolve("localization.top_k=15")) is None  # the default value

@@ -533,9 +533,10 @@ def test_lund_pair_matches_fit_a_fundamental_matrix(
 def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
     kind: str, share: float, least: int, models_root: Path, shared_data: Path
 ) -> None:
+    from planetcal.tasks.sfm.config import ReconstructionConfig
     from planetcal.tasks.sfm.features import learned
     from planetcal.tasks.sfm.features.sift import MutualNNMatcher
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig, pair_matcher_for
+    from planetcal.tasks.sfm.reconstruct import pair_matcher_for
 
     fc = FeatureConfig(name=kind, max_keypoints=1024, resize_max=640)
     own = pair_matcher_for(ReconstructionConfig(features=fc, pair_matcher="features"))
@@ -567,8 +568,9 @@ def test_site_pairs_can_be_matched_by_nearest_neighbours_of_learned_descriptors(
 
 
 def test_pair_matcher_thresholds_come_from_the_config_per_feature(models_root: Path) -> None:
+    from planetcal.tasks.sfm.config import ReconstructionConfig
     from planetcal.tasks.sfm.features import learned
-    from planetcal.tasks.sfm.reconstruct import ReconstructionConfig, pair_matcher_for
+    from planetcal.tasks.sfm.reconstruct import pair_matcher_for
 
     fc = FeatureConfig(name="xfeat", max_keypoints=1024, resize_max=640)
     own = pair_matcher_for(ReconstructionConfig(features=fc))
@@ -703,7 +705,8 @@ def test_models_cli_help() -> None:
 
 def test_run_time_imports_no_torch() -> None:
     code = (
-        "import sys, tasks.features.learned, tasks.features.models, flows.cli_models; "
+        "import sys, planetcal.tasks.sfm.features.learned, planetcal.tasks.sfm.features.models, "
+        "planetcal.flows.cli_models, planetcal.tasks.model_build.build; "
         "sys.exit(1 if 'torch' in sys.modules else 0)"
     )
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True)

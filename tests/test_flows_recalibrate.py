@@ -4,7 +4,9 @@ and a flow process killed and resumed."""
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -213,7 +215,6 @@ def test_end_to_end_tiny_world_via_cli(
     """`planetcal run` on the synthetic `tiny` world plus two broken cameras: the world's
     cameras go through imagery -> reconstruction -> localization -> gates for real, the
     broken ones fail with their reasons, and a second run reuses the cached site model."""
-    import json
 
     from synth_cache import synth_world
     from typer.testing import CliRunner
@@ -360,3 +361,83 @@ def test_mixed_real_and_synthetic_catalog(
     for cid in synthetic_ids:
         assert recs[cid].status in ("accepted", "rejected"), recs[cid].reason
     assert any(recs[cid].status == "accepted" for cid in synthetic_ids)
+
+
+def test_config_and_set_reach_the_worker(
+    tmp_path: Path, prefect_harness: str, session_cluster: LoopbackCluster
+) -> None:
+    """`planetcal run --config cfg.toml --set localization.ransac_restarts=2`: the run
+    folder's config.toml holds both, and the records the workers wrote carry the hash of
+    the calibration config with both applied (what the worker's site job used)."""
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from planetcal.flows.cli import app
+    from planetcal.flows.recalibrate import job_config
+    from planetcal.tasks.config import config_hash
+    from planetcal.tasks.config_file import Overrides, RunOptions
+    from planetcal.tasks.pipeline.site_task import record_config_hash, resolve_config
+
+    frames = tmp_path / "frames"
+    imagery = empty_imagery_folder(tmp_path / "imagery")
+    rows = [{"camera_id": f"cam{i}", "lat": lat, "lon": lon, "providers": ["local"],
+             "image_uri": str(textured_jpeg(frames / f"cam{i}.jpg", 30 + i)),
+             "imagery_uri": str(imagery)}
+            for i, (lat, lon) in enumerate(spread_cameras(2))]  # fmt: skip
+    catalog = write_cameras(rows, tmp_path / "cams.parquet")
+    db, store = tmp_path / "r.duckdb", tmp_path / "store"
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(
+        "[gates]\nmin_inliers = 41\n[localization]\nransac_restarts = 5\n[run]\nsite_retries = 0\n"
+    )
+    res = CliRunner().invoke(app, [
+        "run", "--catalog", str(catalog), "--db", str(db), "--store", str(store),
+        "--dask-address", session_cluster.address, "--no-progress",
+        "--config", str(cfg), "--set", "localization.ransac_restarts=2", "--format", "json",
+    ])  # fmt: skip
+    assert res.exit_code == 1, res.output  # ran; the cameras failed (no imagery)
+    summary = json.loads(res.stdout)
+    written = tomllib.loads((Path(summary["run_dir"]) / "config.toml").read_text())
+    assert written["localization"]["ransac_restarts"] == 2  # --set beats the file
+    assert written["gates"]["min_inliers"] == 41 and written["run"]["site_retries"] == 0
+
+    overrides = Overrides.from_cli(cfg, ["localization.ransac_restarts=2"])
+    options = RunOptions(site_retries=0)
+    job, _ = job_config(options, None, overrides)
+    assert job.calibrate.localization.ransac_restarts == 2
+    want = record_config_hash(resolve_config(job))
+    hashes = query(db, "SELECT DISTINCT config_hash FROM calibrations").to_pylist()
+    assert [r["config_hash"] for r in hashes] == [want]
+    assert _scalar(db, "SELECT config_hash FROM runs") == config_hash(job)
+    assert want in (Path(summary["run_dir"]) / "config.toml").read_text()
+
+
+def test_an_offline_run_logs_no_telemetry_errors_and_one_line_records(tmp_path: Path) -> None:
+    """A run as `make demo` starts it (its own ephemeral Prefect server, a local cluster)
+    on a machine without network: no 'Failed to send telemetry' ERROR lines from Prefect,
+    and the run log has one line per record."""
+    frames = tmp_path / "frames"
+    imagery = empty_imagery_folder(tmp_path / "imagery")
+    rows = [{"camera_id": "cam0", "lat": 40.0, "lon": -80.0, "providers": ["local"],
+             "image_uri": str(textured_jpeg(frames / "cam0.jpg", 40)),
+             "imagery_uri": str(imagery)}]  # fmt: skip
+    catalog = write_cameras(rows, tmp_path / "cams.parquet")
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("PREFECT_") and k != "DO_NOT_TRACK"}  # fmt: skip
+    env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
+    env["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "180"
+    proc = subprocess.run(
+        [str(Path(sys.executable).parent / "planetcal"), "run", "--catalog", str(catalog),
+         "--db", str(tmp_path / "r.duckdb"), "--store", str(tmp_path / "store"),
+         "--workers", "1", "--no-progress", "--retries", "0"],
+        cwd=str(tmp_path), env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 1, out[-3000:]  # ran; the camera failed (no imagery)
+    assert "telemetry" not in out.lower(), out[-3000:]
+    (run_log,) = (tmp_path / "store" / "runs").glob("*/run.log")
+    lines = run_log.read_text().splitlines()
+    assert lines and all(
+        re.match(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} [A-Z]+ ", ln) for ln in lines
+    )

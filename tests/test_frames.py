@@ -14,14 +14,14 @@ import pytest
 from pytest_httpserver import HTTPServer
 from werkzeug import Request, Response
 
-from planetcal.tasks.imagery.frames import (
+from planetcal.tasks.imagery.frame_checks import (
     FrameConfig,
     FrameError,
-    fetch_frame,
     frame_statistics,
     judge_frame,
     redact_uri,
 )
+from planetcal.tasks.imagery.frames import fetch_frame
 
 FAST = FrameConfig(
     connect_timeout_s=1.0, read_timeout_s=0.4, attempts=2, backoff_s=0.01, stream_timeout_s=20.0

@@ -45,7 +45,8 @@ def test_help_and_bad_usage(tmp_path):
     )
     assert r.exit_code == 2  # neither --db nor --records
     r = runner.invoke(app, ["calibrate", "--image", str(tmp_path / "none.jpg"), "--lat", "1", "--lon", "2",
-                            "--imagery", str(tmp_path), "--out", str(tmp_path / "o")])  # fmt: skip
+                            "--provider", "local", "--imagery", str(tmp_path),
+                            "--out", str(tmp_path / "o")])  # fmt: skip
     assert r.exit_code == 2 and "does not exist" in r.output
 
 

@@ -16,7 +16,7 @@ def test_tiny_world_end_to_end(tmp_path):
     from synth_cache import synth_world
 
     from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
-    from planetcal.tasks.sfm.reconstruct import PRESETS
+    from planetcal.tasks.sfm.config import PRESETS
 
     world = synth_world("tiny", 0)
     gt = json.loads((world / "ground_truth.json").read_text())

@@ -15,7 +15,7 @@ import pytest
 import planetcal
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import EnuFrame, world_from_cam_rotation
-from planetcal.tasks.localization.localize import LocalizationResult
+from planetcal.tasks.localization.result import LocalizationResult
 from planetcal.tasks.pipeline.calibrate import build_record
 
 REPO = Path(__file__).resolve().parents[1]
@@ -108,3 +108,90 @@ def test_ground_measurement_refuses_a_record_without_a_road_plane() -> None:
     rec.plane_nz = None  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="cam0.*plane_nz"):
         planetcal.ground_points(rec, [[480.0, 270.0]])
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(REPO).with_suffix("")
+    parts = list(rel.parts)
+    if parts[0] != "planetcal":
+        parts.insert(0, "planetcal")
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _imports(tree: ast.Module) -> list[str]:
+    """Every import of a module, deferred ones inside functions included (a cycle through a
+    deferred import is still a cycle of concepts); ``if TYPE_CHECKING`` blocks left out.
+    ``from m import a, b`` is written ``m?a,b``."""
+    out: list[str] = []
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append(node.module + "?" + ",".join(a.name for a in node.names))
+        elif isinstance(node, ast.Import):
+            out.extend(a.name for a in node.names)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(tree)
+    return out
+
+
+def test_no_import_cycles() -> None:
+    modules: dict[str, list[str]] = {}
+    for folder in SOURCE_FOLDERS:
+        for path in sorted((REPO / folder).rglob("*.py")):
+            if folder != "planetcal" and "planetcal" in path.relative_to(REPO).parts[1:]:
+                continue
+            name = _module_name(path)
+            modules[name] = _imports(ast.parse(path.read_text(), str(path)))
+
+    def targets(deps: list[str]) -> set[str]:
+        found: set[str] = set()
+        for d in deps:
+            base, _, names = d.partition("?")
+            subs = [f"{base}.{n}" for n in names.split(",")] if names else []
+            found.update(s for s in subs if s in modules)
+            # The module itself, unless every imported name was one of its submodules.
+            if base in modules and not (subs and all(s in modules for s in subs)):
+                found.add(base)
+        return found
+
+    graph = {m: sorted(targets(deps) - {m}) for m, deps in modules.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+
+    def strongconnect(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                strongconnect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    sys.setrecursionlimit(10_000)
+    for v in graph:
+        if v not in index:
+            strongconnect(v)
+    assert cycles == []

@@ -143,8 +143,9 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
 
 def test_lund_photos_register_and_match_gps(tmp_path, shared_data):
     from planetcal.tasks.imagery.providers.local import LocalProvider
+    from planetcal.tasks.sfm.config import PRESETS
     from planetcal.tasks.sfm.features.base import FeatureConfig
-    from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
 
     prov = LocalProvider(shared_data / "opensfm-lund")
     images = [(r, Path(r.uri)) for r in prov.records]

@@ -21,12 +21,8 @@ from planetcal.tasks.imagery.panorama import PRESETS as CUT_PRESETS
 from planetcal.tasks.imagery.panorama import cut_equirectangular
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.imagery.providers.pano_math import FACES, ray_from_cube_face
-from planetcal.tasks.sfm.reconstruct import (
-    _check_inputs,
-    cube_face_order,
-    cube_faces_from_strip,
-    cut_panorama,
-)
+from planetcal.tasks.sfm.inputs import _check_inputs, cube_face_order
+from planetcal.tasks.sfm.views import cube_faces_from_strip, cut_panorama
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +147,7 @@ def site_figures(site_dir: Path, world: Path) -> dict[str, Any]:
 
 
 def _cfg() -> Any:
-    from planetcal.tasks.sfm.reconstruct import PRESETS
+    from planetcal.tasks.sfm.config import PRESETS
 
     return PRESETS["small"]
 

@@ -16,6 +16,7 @@ from PIL import Image
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import rot_z, world_from_cam_rotation
 from planetcal.tasks.imagery.providers.base import ImageryRecord
+from planetcal.tasks.sfm.config import PRESETS
 from planetcal.tasks.sfm.features import get_extractor, get_matcher, resolve_feature_config
 from planetcal.tasks.sfm.features.base import FeatureConfig
 from planetcal.tasks.sfm.georegister import (
@@ -35,7 +36,7 @@ from planetcal.tasks.sfm.ground_plane import (
     road_plane_from_track,
 )
 from planetcal.tasks.sfm.masks import MaskConfig, filter_inconsistent_points, geometric_mask
-from planetcal.tasks.sfm.reconstruct import PRESETS, reconstruct_site
+from planetcal.tasks.sfm.reconstruct import reconstruct_site
 from planetcal.tasks.sfm.retrieval import (
     RetrievalConfig,
     RetrievalIndex,
@@ -577,7 +578,7 @@ def test_cli_help_and_bad_usage(tmp_path):
 def test_site_cache_key_follows_the_image_bytes(tmp_path):
     """A provider that republishes a corrected image under the same id must not get the
     model built from the old one."""
-    from planetcal.tasks.sfm.reconstruct import site_cache_key
+    from planetcal.tasks.sfm.cache import site_cache_key
 
     path = tmp_path / "p.jpg"
     Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(path)
@@ -684,11 +685,8 @@ def test_ply_points_round_trip(tmp_path):
 
 
 def test_mapping_and_verification_options_come_from_the_config():
-    from planetcal.tasks.sfm.reconstruct import (
-        ReconstructionConfig,
-        mapping_options,
-        verification_options,
-    )
+    from planetcal.tasks.sfm.config import ReconstructionConfig
+    from planetcal.tasks.sfm.mapping import mapping_options, verification_options
 
     cfg = ReconstructionConfig(
         ba_local_max_refinements=3,

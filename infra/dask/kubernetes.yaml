@@ -1,7 +1,7 @@
 # dask-kubernetes operator (pip install dask-kubernetes; the operator must be installed in
 # the cluster: helm install dask-operator dask/dask-kubernetes-operator).
 # Workers run the image built from infra/Dockerfile.worker; the artifact store must be an
-# object store all pods reach (planetcal run --out s3://bucket/planetcal).
+# object store all pods reach (planetcal run --store s3://bucket/planetcal).
 kind: kubernetes
 cluster:
   name: planetcal

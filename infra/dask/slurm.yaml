@@ -1,6 +1,6 @@
 # SLURM through dask-jobqueue (pip install dask-jobqueue). Each job runs `processes` Dask
 # workers sharing `cores` (here 2 workers x 2 threads: 4 sites at a time per job); the artifact store must be on a shared file system or an
-# object store (planetcal run --out /shared/planetcal-store).
+# object store (planetcal run --store /shared/planetcal-store).
 kind: slurm
 cluster:
   queue: ${SLURM_QUEUE}

@@ -114,17 +114,17 @@ class PanoramaCutConfig:
 
 
 PRESETS: dict[str, PanoramaCutConfig] = {
-    # The level ring and 4 views pitched 40 degrees down. On synthcutc (SIFT) the tilted
-    # ring gave every site a road level under the track (scale errors -0.43..+0.40 %, were
-    # -0.62..+2.24 %) and cut the distance median from 0.58 to 0.35 %, for a third more
-    # views and pairs.
+    # The level ring and 4 views pitched 40 degrees down. The tilted views see the road
+    # beside the capture track, which gives every benchmark site a road level under the
+    # track, the capture-height scale cue: scale errors within 0.4 % against up to 2.2 %
+    # with the level ring alone, for a third more views and pairs.
     "default": PanoramaCutConfig(down_views=4),
     # The paper's cuts: 12 yaws, 90 degrees horizontal FoV, 1920x1080.
     "paper": PanoramaCutConfig(width=1920, height=1080),
     # Matched to a 2048x1024 panorama's resolution (326 px/rad): for tests and small sites.
-    # With the tilted ring, as the default: on the demo's world the level ring alone left
-    # s01-berlin-cam01 tilted by 1.5 deg (distances up to 11 % off, accepted); the road
-    # points near the camera that pin its tilt are seen from the tilted views.
+    # With the tilted ring, as the default: the road points near a camera that pin its
+    # tilt are seen from the tilted views (without them a demo camera came out 1.5 deg
+    # tilted, its distances up to 11 % off, and was accepted).
     "small": PanoramaCutConfig(width=640, height=640, down_views=4),
 }
 

@@ -82,7 +82,7 @@ class CalibrateConfig:
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     gates: GateConfig = field(default_factory=GateConfig)
     search_radius_m: float = 40.0
-    # A tasks.reconstruct.ReconstructionConfig; None = its defaults.
+    # A tasks.sfm.config.ReconstructionConfig; None = its defaults.
     reconstruction: Any = None
     # A tasks.providers.selection config; None = its defaults.
     selection: Any = None
@@ -490,11 +490,9 @@ def build_or_load_site(
     images: list[tuple[Any, Path]], work_dir: Path, recon_cfg: Any, origin: EnuFrame | None
 ) -> tuple[Any, Path]:
     """Reconstruct (or reuse) the site model for ``images``; returns (SiteModel, site_dir)."""
-    from planetcal.tasks.sfm.reconstruct import (
-        ReconstructionConfig,
-        reconstruct_site,
-        site_cache_key,
-    )
+    from planetcal.tasks.sfm.cache import site_cache_key
+    from planetcal.tasks.sfm.config import ReconstructionConfig
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
     from planetcal.tasks.sfm.site_model import SiteModel
 
     cfg = recon_cfg if recon_cfg is not None else ReconstructionConfig()

@@ -7,7 +7,7 @@ an artifact store, a run id and a frozen :class:`SiteJobConfig`, and returns a s
 1. each camera's still frame is fetched and judged (:func:`tasks.frames.fetch_frame`);
 2. street imagery is searched around the site with the cameras' providers, selected
    (:func:`tasks.providers.selection.select_imagery`) and fetched;
-3. the site model is built by :func:`tasks.reconstruct.reconstruct_site`, **cached in the
+3. the site model is built by :func:`tasks.sfm.reconstruct.reconstruct_site`, **cached in the
    store under the content hash of the imagery ids and the reconstruction config**, so a
    re-run with the same imagery does no reconstruction;
 4. each camera is localized in the model and gated (:mod:`planetcal.tasks.pipeline.calibrate`), **unless
@@ -48,7 +48,7 @@ from typing import Any
 
 from planetcal.tasks.imagery.frames import FrameError, fetch_frame
 from planetcal.tasks.imagery.providers.base import ImageryRecord, ProviderError, ProviderUnavailable
-from planetcal.tasks.log import get_logger
+from planetcal.tasks.log import file_handler, get_logger
 from planetcal.tasks.pipeline.children import ChildCrashed, build_site_model, localize_camera
 from planetcal.tasks.pipeline.site_task import (
     CameraOutcome,
@@ -266,10 +266,8 @@ def run_site_job(
     work.mkdir(parents=True, exist_ok=True)
     # This site's log lines (this thread only: a worker may run several sites at once).
     (run_dir / "logs").mkdir(exist_ok=True)
-    handler = logging.FileHandler(run_dir / "logs" / f"{site.site_id}.log")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     thread = threading.get_ident()
-    handler.addFilter(lambda record: record.thread == thread)
+    handler = file_handler(run_dir / "logs" / f"{site.site_id}.log", lambda r: r.thread == thread)
     root = logging.getLogger("planetcal")
     root.addHandler(handler)
     if root.level in (logging.NOTSET, logging.WARNING):

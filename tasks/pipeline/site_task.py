@@ -149,7 +149,7 @@ def resolve_config(cfg: SiteJobConfig) -> SiteJobConfig:
 
     cal = cfg.calibrate if cfg.calibrate is not None else CalibrateConfig()
     if cal.reconstruction is None:
-        from planetcal.tasks.sfm.reconstruct import ReconstructionConfig
+        from planetcal.tasks.sfm.config import ReconstructionConfig
 
         cal = replace(cal, reconstruction=ReconstructionConfig())
     return replace(cfg, calibrate=cal)

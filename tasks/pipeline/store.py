@@ -3,7 +3,7 @@
 One interface over fsspec: a local folder by default, any fsspec URL (``s3://bucket/x``,
 ``gs://...``, ``memory://...``) at scale, so that Dask workers on other hosts share one
 store. Keys are ``/``-separated relative paths (``sites/<hash>``, ``runs/<run_id>``);
-content-addressed keys come from :func:`tasks.config.content_hash` of the inputs, so a
+content-addressed keys come from :func:`planetcal.tasks.config.content_hash` of the inputs, so a
 re-run whose inputs have not changed finds its outputs already there.
 
 Writes are atomic: a file is written to a temporary sibling and renamed (local) or

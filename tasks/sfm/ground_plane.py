@@ -40,8 +40,8 @@ class GroundPlaneConfig:
     # Road under the capture track (the scale cue): points within track_radius_m of the
     # path between panorama centres; the road is the lowest well-supported height level
     # (kerbs and pavements stand 15 cm above it). The kernel is narrow enough to part the
-    # road from a level 5-6 cm off it (tiny-0 with the tilted ring: 2.579 against 2.519;
-    # a 3 cm kernel merged them into one level between the two).
+    # road from a level 5-6 cm off it (a 3 cm kernel merged two such levels into one
+    # between them).
     track_radius_m: float = 8.0
     road_bandwidth_m: float = 0.015
     road_window_m: float = 0.025
@@ -58,9 +58,9 @@ class GroundPlaneConfig:
     road_line_tol_m: float = 0.10
     # A level under the road is taken for noise only when the level above it is this many
     # times the stronger peak (:func:`road_level`): between two levels of near-equal
-    # strength the peaks say nothing, and the deepest stands. Measured: the held-out
-    # s02-mumbai's road is 1.5-1.6x stronger than the noise level 9 cm under it; on tiny-0's
-    # cube-map site a noise level 6 cm above the road is 1.26x stronger than the road.
+    # strength the peaks say nothing, and the deepest stands. 1.4 parts what the synthetic
+    # worlds show: a road 1.5-1.6x stronger than a noise level 9 cm under it, and a noise
+    # level 6 cm above a road 1.26x stronger than the road.
     road_yield_ratio: float = 1.4
     # Systematic error of the road height (triangulation bias, road camber), metres.
     road_systematic_m: float = 0.02
@@ -307,7 +307,7 @@ def road_plane_from_track(
     plane then lies ``level.height`` (vertical) below the centres. Returns None where the
     tilt is not significant (``cfg.road_tilt_chi2``) or exceeds ``cfg.max_tilt_deg``: the
     level road stands. Road points are no substitute: their triangulation errors grow with
-    distance, and on level synthcutc sites they gave "significant" tilts of 0.3-0.4 deg.
+distance, and on level synthetic sites they gave "significant" tilts of 0.3-0.4 deg.
     But they can veto: with ``points`` (N, 3) and the track ``segments``, the sloped plane
     must hold more of the points near the track within ``cfg.distance_threshold_m`` than
     the level road does (a two-panorama model without the rig had its centres 10 cm off

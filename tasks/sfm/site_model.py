@@ -13,7 +13,8 @@ SITE_DIR::
     pairs.txt        the matched pairs
     points_removed.ply  points the consistency filter dropped (dynamic objects, mostly)
     points_single_run.ply  those of them seen from one capture run only (two or more panoramas)
-    views/           the perspective views as JPEG (when the config writes them)
+    views/           every view as JPEG at its image name, COLMAP's image folder (when
+                     the config writes them)
 
 Writes go to a temporary sibling folder renamed into place, so a half-written model never
 looks valid; a rejected site is a folder with only ``site.json`` (status ``rejected``).
@@ -350,7 +351,6 @@ class SiteModel:
         return CameraIntrinsics.from_dict(v["intrinsics"])
 
     def image_path(self, image_name: str) -> Path | None:
-        """The view's JPEG under views/ if the model kept one."""
+        """The view's JPEG, views/<image name>, if the model kept one."""
         p = self.site_dir / "views" / image_name
-        p = p.with_suffix(".jpg")
         return p if p.is_file() else None

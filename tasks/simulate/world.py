@@ -141,7 +141,9 @@ def generate_world(
     t_start = time.perf_counter()
     out = Path(out_dir)
     prepare_out(out, overwrite)  # refuse a folder in use before starting any worker
-    if workers is None and not os.environ.get(WORKERS_ENV) and _pixels(cfg) < _PARALLEL_MIN_PX:
+    from planetcal.tasks.settings import env_value
+
+    if workers is None and not env_value(WORKERS_ENV) and _pixels(cfg) < _PARALLEL_MIN_PX:
         workers = 1
     # Started early: the workers import their libraries while the first site is built.
     with RenderPool(workers) as pool:

@@ -24,8 +24,9 @@ Protocol:
    up ``11``, down ``12``; each face at ``face_level`` L is 2^L x 2^L tiles of 256 px whose
    ``tileId`` is the L-digit quadkey (digit = x bit + 2 y bit, most significant first).
    The bubble key is ``base4(id)`` zero-padded to 16 digits. The faces are stitched and
-   converted to an equirectangular panorama (:func:`tasks.providers.pano_math.cube_to_equirect`,
-   front face = heading = centre column), levelled with ``pi``/``ro`` when ``level=True``;
+   converted to an equirectangular panorama
+   (:func:`tasks.imagery.providers.pano_math.cube_to_equirect`, front face = heading =
+   centre column), levelled with ``pi``/``ro`` when ``level=True``;
    with ``as_cube=True`` the six faces are written side by side (front, right, back, left,
    up, down) as a ``cubemap`` record instead.
 

@@ -3,9 +3,9 @@
 * A timeout on every request (:attr:`HttpConfig.timeout_s`).
 * Retries with exponential backoff and jitter on 429, 5xx and connection errors, honouring
   ``Retry-After`` (seconds or an HTTP date, capped by :attr:`HttpConfig.max_retry_after_s`);
-  after the last attempt, :class:`~tasks.providers.base.ProviderUnavailable` with the
+  after the last attempt, :class:`~tasks.imagery.providers.base.ProviderUnavailable` with the
   reason.
-* 401/403 become :class:`~tasks.providers.base.ProviderAuthError` naming the environment
+* 401/403 become :class:`~tasks.imagery.providers.base.ProviderAuthError` naming the environment
   variable to fix.
 * A per-provider rate limit shared by all clients of one provider in the process.
 * Credentials come only from environment variables (:func:`credential_from_env`); every
@@ -14,7 +14,7 @@
   module raises (exceptions are raised ``from None`` so that no library exception holding
   a URL with a key in it rides along as ``__cause__``).
 * Image downloads are streamed with a byte limit and validated
-  (:mod:`tasks.providers.images`).
+  (:mod:`tasks.imagery.providers.images`).
 """
 
 from __future__ import annotations

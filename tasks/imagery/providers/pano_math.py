@@ -36,7 +36,8 @@ FACES: tuple[str, ...] = CUBE_FACES
 
 def face_axes(face: str) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """(d, r, u) unit vectors (3,) of a cube face in the panorama frame: where it looks, its
-    image right and its image down (the columns of :func:`tasks.panorama.pano_from_cube_face`)."""
+    image right and its image down (the columns of
+    :func:`tasks.imagery.panorama.pano_from_cube_face`)."""
     R = pano_from_cube_face(face)
     return R[:, 2].copy(), R[:, 0].copy(), R[:, 1].copy()
 

@@ -63,7 +63,7 @@ class RemoteProvider:
     service's public URL, or the environment variable ``base_url_env``).
     ``cache_dir``: cache folder (metadata and, where the terms allow, pixels).
     ``offline``: answer only from ``cache_dir``.
-    ``http``: :class:`~tasks.providers.http.HttpConfig` (timeouts, retries, rate).
+    ``http``: :class:`~tasks.imagery.providers.http.HttpConfig` (timeouts, retries, rate).
     """
 
     name: ClassVar[str] = "remote"
