@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         sites = group_sites(report.rows)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    result = {
+    result: dict[str, Any] = {
         "benchmark": "site_grouping",
         "machine": machine_info(),
         "source": str(args.source.name),

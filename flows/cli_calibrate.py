@@ -66,7 +66,9 @@ def calibrate_cmd(
     image: Path = typer.Option(..., "--image", help="The camera's still frame (JPEG/PNG)."),
     lat: float = typer.Option(..., "--lat", help="Camera latitude from the catalog, degrees."),
     lon: float = typer.Option(..., "--lon", help="Camera longitude from the catalog, degrees."),
-    provider: str | None = typer.Option(None, "--provider", help=PROVIDER_HELP),
+    provider: str | None = typer.Option(
+        None, "--provider", help="Imagery provider, required: " + PROVIDER_HELP
+    ),
     imagery: Path | None = typer.Option(None, "--imagery", help=IMAGERY_HELP),
     out: Path = typer.Option(..., "--out", help="Output folder for the record and its config."),
     store: str | None = store_option(),

@@ -68,7 +68,7 @@ def test_plugin_is_listed_and_usable(toy_installed: None, toy_folder: Path, tmp_
 def test_cli_lists_the_plugin(toy_installed: None) -> None:
     from planetcal.flows.cli import app
 
-    res = CliRunner().invoke(app, ["providers", "list", "--json"])
+    res = CliRunner().invoke(app, ["providers", "list", "--format", "json"])
     assert res.exit_code == 0, res.output
     names = {d["name"] for d in json.loads(res.stdout)}
     assert {TOY_NAME, "local", "synthetic", "mapillary", "gsv", "bing", "panoramax"} <= names

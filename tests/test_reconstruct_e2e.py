@@ -41,7 +41,8 @@ def test_tiny_world_cli_reconstruction_against_ground_truth(tmp_path):
             "small",
             "--out",
             str(site_dir),
-            "--json",
+            "--format",
+            "json",
         ],
     )
     assert res.exit_code == 0, res.output
@@ -162,3 +163,30 @@ def test_lund_photos_register_and_match_gps(tmp_path, shared_data):
     reg = res.stats["registration"]
     assert reg["ok"]
     assert reg["rmse_horizontal_m"] < 5.0
+
+
+def test_mapping_reads_every_view_for_the_point_colours(tmp_path, capfd):
+    # Issue 28: with image ids that do not end in ".jpg" (a provider's numeric ids) the
+    # views were kept as "<id>.jpg", COLMAP's mapping warned "Could not read image ... at
+    # path .../views" for each registered view, and every point came out black.
+    import dataclasses
+
+    from planetcal.tasks.imagery.providers.synthetic import SyntheticProvider
+    from planetcal.tasks.sfm.config import PRESETS
+    from planetcal.tasks.sfm.reconstruct import reconstruct_site
+    from tests.synth_cache import synth_world
+
+    records = SyntheticProvider(synth_world("tiny", 0)).records[:4]
+    images = [
+        (dataclasses.replace(r, image_id=r.image_id.rsplit(".", 1)[0]), Path(r.uri or ""))
+        for r in records
+    ]
+    assert not any(r.image_id.endswith(".jpg") for r, _ in images)
+    res = reconstruct_site(images, tmp_path / "site", PRESETS["small"])
+    assert res.status == "ok", res.reason
+    assert "Could not read image" not in capfd.readouterr().err
+    model = SiteModel.load(res.site_dir)
+    rec = model.reconstruction
+    assert all(model.image_path(img.name) is not None for img in rec.images.values())
+    colours = np.array([p.color for p in rec.points3D.values()])
+    assert (colours.sum(axis=1) > 0).mean() > 0.9

@@ -510,6 +510,31 @@ def test_site_is_built_in_one_order_whatever_order_the_imagery_came_in(tmp_path)
     assert [d["image_id"] for d in docs[0][0]] == sorted(names + ["g"])
 
 
+def test_views_are_kept_at_the_names_colmap_reads_them_by(tmp_path):
+    # Issue 28: a view kept under another name than its image name in the model (an id
+    # without ".jpg" saved as "<id>.jpg", or a photo not kept at all) made COLMAP's
+    # mapping warn "Could not read image" for each registered view and left its points
+    # black. Every view is now at views/<its name>, where COLMAP reads it.
+    from planetcal.tasks.sfm.inputs import _check_inputs
+    from planetcal.tasks.sfm.views import make_views
+
+    rng = np.random.default_rng(0)
+    pano, photo = tmp_path / "pano.png", tmp_path / "photo.png"
+    Image.fromarray(rng.integers(0, 255, (256, 512, 3), dtype=np.uint8)).save(pano)
+    Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(photo)
+    usable, skipped = _check_inputs(
+        [_rec("12345", pano), _rec("IMG_1.png", photo, camera_type="perspective")]
+    )
+    assert not skipped
+    views_dir = tmp_path / "views"
+    views = [v for img in usable for v in make_views(img, PRESETS["small"], views_dir)]
+    assert {"v00/12345", "photo/IMG_1.png"} <= {v.name for v in views}
+    for v in views:
+        bitmap = pycolmap.Bitmap.read(str(views_dir / v.name), True)
+        assert bitmap is not None and bitmap.width == v.intrinsics.width, v.name
+    assert not (views_dir / "v00" / "12345.jpg").exists()
+
+
 def test_site_model_load_names_a_missing_folder(tmp_path):
     with pytest.raises(SiteModelError, match="planetcal reconstruct"):
         SiteModel.load(tmp_path / "nothing")

@@ -307,7 +307,7 @@ def road_plane_from_track(
     plane then lies ``level.height`` (vertical) below the centres. Returns None where the
     tilt is not significant (``cfg.road_tilt_chi2``) or exceeds ``cfg.max_tilt_deg``: the
     level road stands. Road points are no substitute: their triangulation errors grow with
-distance, and on level synthetic sites they gave "significant" tilts of 0.3-0.4 deg.
+    distance, and on level synthetic sites they gave "significant" tilts of 0.3-0.4 deg.
     But they can veto: with ``points`` (N, 3) and the track ``segments``, the sloped plane
     must hold more of the points near the track within ``cfg.distance_threshold_m`` than
     the level road does (a two-panorama model without the rig had its centres 10 cm off
