@@ -40,7 +40,19 @@ DEFAULT_RADIUS_M = 40.0
 """Imagery search radius when a row leaves ``radius_m`` empty (the paper's 40 m)."""
 
 CAMERA_ID_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,128}")
-"""What a ``camera_id`` may look like (whole string): safe in file names and URLs."""
+"""The characters and length a ``camera_id`` may have (whole string): safe in file names
+and URLs. It may not start with ``.`` or ``-`` either (``.``, ``..``, hidden files, and
+ids read as command-line options)."""
+
+MAX_URI_CHARS = 2048
+"""Longest ``image_uri``/``imagery_uri`` accepted (what browsers and servers handle)."""
+MAX_NAME_CHARS = 512
+"""Longest ``name``, tag key or provider name accepted."""
+MAX_TAG_VALUE_CHARS = 2048
+MAX_TAGS = 64
+MAX_RADIUS_M = 1000.0
+"""Largest imagery search radius: beyond it the street-level images are too far from the
+camera to share its view (the paper uses 40 m)."""
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("camera_id", "lat", "lon", "image_uri")
 
@@ -64,13 +76,14 @@ CAMERA_SCHEMA = pa.schema(
 file; missing optional columns read as their defaults."""
 
 COLUMN_DOCS: dict[str, str] = {
-    "camera_id": "unique id, `[A-Za-z0-9_.-]{1,128}`",
+    "camera_id": "unique id, `[A-Za-z0-9_.-]{1,128}`, not starting with `.` or `-`",
     "lat": "WGS84 latitude, degrees, [-90, 90]",
     "lon": "WGS84 longitude, degrees, [-180, 180]",
     "image_uri": "still frame: path (relative to the catalog's folder or absolute) or http(s) URL",
     "name": "human-readable name",
-    "heading_deg": "hint: compass azimuth of the optical axis, degrees clockwise from north",
-    "radius_m": f"imagery search radius, metres, > 0 (default {DEFAULT_RADIUS_M:g})",
+    "heading_deg": "hint: compass azimuth of the optical axis, degrees clockwise from north, "
+    "[-360, 360] (normalised to [0, 360))",
+    "radius_m": f"imagery search radius, metres, (0, {MAX_RADIUS_M:g}] (default {DEFAULT_RADIUS_M:g})",
     "providers": "imagery provider names (entry points `planetcal.providers`); "
     "empty = the run's default",
     "enabled": "false skips the camera (default true)",
@@ -88,7 +101,57 @@ _URL_RE = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://")
 # letter is a Windows drive).
 _SCHEME_ONLY_RE = re.compile(r"[A-Za-z][A-Za-z0-9+.-]+:")
 _CONTROL_RE = re.compile(r"[\x00-\x1f\x7f]")
+# Text fields refuse C0/C1 controls and the bidirectional controls that make a name
+# display as something else (right-to-left overrides and isolates, marks).
+_TEXT_CONTROL_RE = re.compile("[\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+_SHOWN_CHARS = 60
+
+FIXES: dict[str, str] = {
+    "camera_id": "use 1-128 characters of A-Z a-z 0-9 _ . -, not starting with '.' or '-', "
+    "unique in the catalog",
+    "lat": "give the WGS84 latitude in degrees, -90 to 90",
+    "lon": "give the WGS84 longitude in degrees, -180 to 180",
+    "image_uri": f"give a file path (relative to the catalog's folder) or an http(s) URL of "
+    f"at most {MAX_URI_CHARS} characters",
+    "name": f"use at most {MAX_NAME_CHARS} printable characters, or leave it empty",
+    "heading_deg": "give the compass azimuth in degrees clockwise from north (0-360), or "
+    "leave it empty",
+    "radius_m": f"give the imagery search radius in metres, above 0 and at most "
+    f"{MAX_RADIUS_M:g}, or leave it empty ({DEFAULT_RADIUS_M:g})",
+    "providers": "list installed imagery provider names (`planetcal providers list`), or "
+    "leave it empty",
+    "enabled": "use true or false",
+    "tags": f"use a map of at most {MAX_TAGS} string keys (up to {MAX_NAME_CHARS} characters) "
+    f"to strings (up to {MAX_TAG_VALUE_CHARS}), without control characters",
+    "imagery_uri": f"give a folder path or URL of at most {MAX_URI_CHARS} characters, or "
+    "leave it empty",
+    "frame_sha256": "give the 64 hex digits of the frame's sha256, or leave it empty",
+}
+"""How to fix a bad value of each column (shown with every bad row)."""
 _SHA256_RE = re.compile(r"[0-9a-fA-F]{64}")
+
+
+def _show(value: Any) -> str:
+    """``repr(value)``, cut to a few dozen characters: a bad value is echoed in messages,
+    and a value of a million characters must not become a million-character message."""
+    text = repr(value)
+    if len(text) <= _SHOWN_CHARS:
+        return text
+    size = f", {len(value)} characters" if isinstance(value, str) else ""
+    return f"{text[:_SHOWN_CHARS]}... ({type(value).__name__}{size})"
+
+
+def text_problem(value: str, column: str, max_chars: int) -> str | None:
+    """Why a text value is not acceptable: too long, or holding control characters."""
+    if len(value) > max_chars:
+        return f"{column} is {len(value)} characters long (at most {max_chars})"
+    bad = _TEXT_CONTROL_RE.search(value)
+    if bad:
+        return (
+            f"{column} contains control character U+{ord(bad.group()):04X} at position "
+            f"{bad.start()} ({_show(value)})"
+        )
+    return None
 
 
 class CatalogFileError(ValueError):
@@ -149,6 +212,13 @@ class RowError:
     row: int
     camera_id: str | None
     reason: str
+    fields: tuple[str, ...] = ()
+    """The columns at fault, one per problem in ``reason`` (in the same order)."""
+
+    @property
+    def fixes(self) -> tuple[str, ...]:
+        """How to fix each column in :attr:`fields` (:data:`FIXES`)."""
+        return tuple(FIXES.get(f, "") for f in dict.fromkeys(self.fields))
 
     def __str__(self) -> str:
         who = f"camera {self.camera_id!r}" if self.camera_id is not None else "camera <no id>"
@@ -199,14 +269,14 @@ def _number(value: Any, column: str, required: bool) -> tuple[float | None, str 
     if value is None:
         return None, (f"{column} is missing" if required else None)
     if isinstance(value, bool):
-        return None, f"{column} is not a number ({value!r})"
+        return None, f"{column} is not a number ({_show(value)})"
     if isinstance(value, str):
         try:
             value = float(value)
         except ValueError:
-            return None, f"{column} is not a number ({value!r})"
+            return None, f"{column} is not a number ({_show(value)})"
     if not isinstance(value, int | float):
-        return None, f"{column} is not a number ({value!r})"
+        return None, f"{column} is not a number ({_show(value)})"
     x = float(value)
     if not math.isfinite(x):
         return None, f"{column} is not finite ({x!r})"
@@ -221,41 +291,43 @@ def uri_problem(value: Any, column: str, folder: bool = False) -> str | None:
     if value is None:
         return f"{column} is missing"
     if not isinstance(value, str):
-        return f"{column} is not a string ({value!r})"
+        return f"{column} is not a string ({_show(value)})"
     if not value.strip():
         return f"{column} is empty"
+    if len(value) > MAX_URI_CHARS:
+        return f"{column} is {len(value)} characters long (at most {MAX_URI_CHARS})"
     if value != value.strip():
-        return f"{column} has leading or trailing whitespace ({value!r})"
-    if _CONTROL_RE.search(value):
-        return f"{column} contains control characters ({value!r})"
+        return f"{column} has leading or trailing whitespace ({_show(value)})"
+    if _CONTROL_RE.search(value) or _TEXT_CONTROL_RE.search(value):
+        return f"{column} contains control characters ({_show(value)})"
     m = _URL_RE.match(value)
     if m:
         scheme = m.group(1).lower()
         rest = value[m.end() :]
         if scheme in _HTTP_SCHEMES:
             if " " in value:
-                return f"{column} is a URL with spaces (percent-encode them): {value!r}"
+                return f"{column} is a URL with spaces (percent-encode them): {_show(value)}"
             try:
                 parts = urlsplit(value)
                 _ = parts.port  # raises on a malformed port
             except ValueError as exc:
-                return f"{column} is a malformed URL ({exc}): {value!r}"
+                return f"{column} is a malformed URL ({exc}): {_show(value)}"
             if not parts.hostname:
-                return f"{column} is a URL without a host: {value!r}"
+                return f"{column} is a URL without a host: {_show(value)}"
             if not folder and not parts.path.strip("/"):
-                return f"{column} is a URL without a file path: {value!r}"
+                return f"{column} is a URL without a file path: {_show(value)}"
         elif scheme in _FSSPEC_SCHEMES:
             if not rest.strip("/"):
-                return f"{column} is a {scheme}:// URL without a path: {value!r}"
+                return f"{column} is a {scheme}:// URL without a path: {_show(value)}"
         else:
             return (
                 f"{column} has unsupported scheme {scheme!r} "
-                f"(use a path or an http(s) URL): {value!r}"
+                f"(use a path or an http(s) URL): {_show(value)}"
             )
     elif _SCHEME_ONLY_RE.match(value):
-        return f"{column} looks like a URL without '//' or a path with ':': {value!r}"
+        return f"{column} looks like a URL without '//' or a path with ':': {_show(value)}"
     if not folder and value.endswith("/"):
-        return f"{column} ends with '/' (a folder, not an image file): {value!r}"
+        return f"{column} ends with '/' (a folder, not an image file): {_show(value)}"
     return None
 
 
@@ -265,11 +337,11 @@ def _providers(value: Any, known: frozenset[str] | None) -> tuple[tuple[str, ...
     # A comma-separated string is accepted for catalogs converted from CSV.
     items = value.split(",") if isinstance(value, str) else value
     if not isinstance(items, list | tuple):
-        return (), f"providers is not a list of names ({value!r})"
+        return (), f"providers is not a list of names ({_show(value)})"
     names: list[str] = []
     for item in items:
         if not isinstance(item, str) or not item.strip():
-            return (), f"providers has an empty or non-string name ({item!r})"
+            return (), f"providers has an empty or non-string name ({_show(item)})"
         names.append(item.strip())
     if known is not None:
         unknown = [n for n in names if n not in known]
@@ -294,7 +366,7 @@ def _enabled(value: Any) -> tuple[bool, str | None]:
         return bool(value), None
     if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
         return value.strip().lower() in _TRUE, None
-    return True, f"enabled is not a boolean ({value!r})"
+    return True, f"enabled is not a boolean ({_show(value)})"
 
 
 def _tags(value: Any) -> tuple[dict[str, str], str | None]:
@@ -304,18 +376,18 @@ def _tags(value: Any) -> tuple[dict[str, str], str | None]:
         try:
             value = json.loads(value)
         except json.JSONDecodeError:
-            return {}, f"tags is neither a map nor a JSON object ({value!r})"
+            return {}, f"tags is neither a map nor a JSON object ({_show(value)})"
     if isinstance(value, list):  # pyarrow returns a map as a list of (key, value) pairs
         try:
             value = dict(value)
         except (TypeError, ValueError):
-            return {}, f"tags is not a map ({value!r})"
+            return {}, f"tags is not a map ({_show(value)})"
     if not isinstance(value, dict):
-        return {}, f"tags is not a map ({value!r})"
+        return {}, f"tags is not a map ({_show(value)})"
     out: dict[str, str] = {}
     for k, v in value.items():
         if not isinstance(k, str):
-            return {}, f"tags has a non-string key ({k!r})"
+            return {}, f"tags has a non-string key ({_show(k)})"
         out[k] = "" if v is None else str(v)
     return out, None
 
@@ -383,7 +455,7 @@ def validate_row(
 
     sha = raw.get("frame_sha256")
     if sha is not None and not (isinstance(sha, str) and _SHA256_RE.fullmatch(sha)):
-        problems.append(f"frame_sha256 is not 64 hex digits ({sha!r})")
+        problems.append(f"frame_sha256 is not 64 hex digits ({_show(sha)})")
 
     name = raw.get("name")
     if problems:

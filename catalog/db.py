@@ -30,7 +30,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from planetcal.catalog.cameras import CameraCatalog, CameraRow, cameras_table
-from planetcal.catalog.parts import NAME_RE, PART_SCHEMAS, PART_TABLES, utc_timestamp
+from planetcal.catalog.parts import (
+    NAME_RE,
+    PART_SCHEMAS,
+    PART_TABLES,
+    file_sha256,
+    read_manifest,
+    utc_timestamp,
+)
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -165,20 +172,58 @@ def migrate(
     return current
 
 
+_DUCKDB_MAGIC = b"DUCK"
+_MAGIC_OFFSET = 8  # a DuckDB file starts with an 8-byte checksum, then "DUCK"
+
+# The sandbox of the read-only query path: no file, network or extension access beyond the
+# database file itself (locked after setup so that SQL cannot turn it back on).
+_SANDBOX_CONFIG: dict[str, Any] = {
+    "enable_external_access": False,
+    "autoload_known_extensions": False,
+    "autoinstall_known_extensions": False,
+    "allow_community_extensions": False,
+}
+
+
+def _check_is_duckdb(p: str) -> None:
+    """Refuse a path that is a folder or a file that is not a DuckDB database, in one line
+    naming it (DuckDB's own errors about such files are misleading)."""
+    path = Path(p)
+    if path.is_dir():
+        raise CatalogDBError(f"catalog database {p} is a folder; give the database file")
+    if not path.is_file():
+        return
+    try:
+        with path.open("rb") as f:
+            head = f.read(_MAGIC_OFFSET + len(_DUCKDB_MAGIC))
+    except OSError as exc:
+        raise CatalogDBError(f"cannot read catalog database {p}: {exc}") from exc
+    if head[_MAGIC_OFFSET:] != _DUCKDB_MAGIC:
+        raise CatalogDBError(
+            f"{p} is not a DuckDB database file; give the catalog database "
+            "(created by `planetcal catalog import` or `planetcal run`)"
+        )
+
+
 def open_catalog(
-    path: str | os.PathLike[str], read_only: bool = False
+    path: str | os.PathLike[str], read_only: bool = False, *, sandbox: bool = False
 ) -> duckdb.DuckDBPyConnection:
     """Open the catalog database. Writable opens create the file and migrate it; read-only
-    opens require the file to exist at this code's schema version."""
+    opens require the file to exist at this code's schema version. ``sandbox`` (read-only
+    only) turns off every access to files, the network and extensions other than the
+    database itself and locks the configuration: what :func:`query` runs people's SQL on."""
     p = os.fspath(path)
+    if sandbox and not read_only:
+        raise ValueError("a sandboxed catalog connection is read-only")
     if read_only and not Path(p).exists():
         raise CatalogDBError(
             f"catalog database {p} does not exist (create it with `planetcal catalog import`)"
         )
+    _check_is_duckdb(p)
     if not read_only:
         Path(p).parent.mkdir(parents=True, exist_ok=True)
     try:
-        con = duckdb.connect(p, read_only=read_only)
+        con = duckdb.connect(p, read_only=read_only, config=_SANDBOX_CONFIG if sandbox else {})
     except duckdb.IOException as exc:
         raise CatalogDBError(
             f"cannot open catalog database {p}: {exc} (DuckDB allows one writing process: "
@@ -200,6 +245,8 @@ def open_catalog(
                 )
         else:
             migrate(con, path=p)
+        if sandbox:
+            con.execute("SET lock_configuration = true")
     except BaseException:
         con.close()
         raise
@@ -294,12 +341,36 @@ class IngestResult:
     fingerprint: str = ""
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def _check_manifest(
+    run_dir: Path, run_id: str, hashes: Mapping[tuple[str, str], str]
+) -> dict[tuple[str, str], dict[str, Any]]:
+    """Refuse a run whose folder lost or changed a part its writer recorded in the manifest
+    (see :mod:`planetcal.catalog.parts`); returns the manifest. Parts without an entry
+    (written before manifests existed, or by hand) are accepted."""
+    try:
+        manifest = read_manifest(run_dir)
+    except ValueError as exc:
+        raise IngestError(f"run {run_id!r}: {exc} (nothing was ingested)") from exc
+    missing = sorted(f"{t}/{name}" for (t, name) in manifest if (t, name) not in hashes)
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise IngestError(
+            f"run {run_id!r} is incomplete: {len(missing)} part(s) listed in its manifest are "
+            f"missing from {run_dir / 'parts'} ({shown}); restore them or re-run the run's "
+            "sites (nothing was ingested)"
+        )
+    changed = sorted(
+        f"{t}/{name}"
+        for (t, name), entry in manifest.items()
+        if hashes[(t, name)] != entry["sha256"]
+    )
+    if changed:
+        raise IngestError(
+            f"run {run_id!r}: part(s) {', '.join(changed[:5])} differ from what their writer "
+            "recorded in the manifest (changed by hand, or a writer died mid-way); re-run "
+            "those sites (nothing was ingested)"
+        )
+    return manifest
 
 
 def _run_row(run_dir: Path, run_row: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -389,6 +460,10 @@ def ingest_run(
 ) -> IngestResult:
     """Ingest all parts of one run in ONE transaction and upsert its ``runs`` row.
 
+    A run whose folder lost (or changed) a part listed in its manifest is refused with the
+    reason, the database untouched; so is a folder with no parts at all for a run whose
+    calibrations the catalog already holds.
+
     ``run_row`` (keys :data:`RUN_FIELDS`) defaults to ``RUN_DIR/run.json``. Idempotent: an
     ingest whose parts and run row match the last ingest of that run_id changes nothing;
     otherwise the run's previous rows are replaced. Either all of the run lands or none of
@@ -398,10 +473,12 @@ def ingest_run(
     row = _run_row(rdir, run_row)
     run_id: str = row["run_id"]
     parts = list_parts(rdir)
+    hashes = {(table, p.name): file_sha256(p) for table in PART_TABLES for p in parts[table]}
+    manifest = _check_manifest(rdir, run_id, hashes)
     h = hashlib.sha256()
     for table in PART_TABLES:
         for p in parts[table]:
-            h.update(f"{table}/{p.name}:{_file_sha256(p)}\n".encode())
+            h.update(f"{table}/{p.name}:{hashes[(table, p.name)]}\n".encode())
     h.update(json.dumps(row, sort_keys=True, default=str).encode())
     fingerprint = h.hexdigest()
     tables = _load_parts(run_id, parts)
@@ -413,6 +490,16 @@ def ingest_run(
         if prev and prev[0][0] == fingerprint:
             log.info("run %s already ingested with the same parts: nothing to do", run_id)
             return IngestResult(run_id, True, counts, fingerprint)
+        if not hashes and not manifest:
+            held = con.execute(
+                "SELECT count(*) FROM calibrations WHERE run_id = ?", [run_id]
+            ).fetchall()[0][0]
+            if held:
+                raise IngestError(
+                    f"run {run_id!r} is incomplete: {rdir / 'parts'} holds no parts, but the "
+                    f"catalog holds {held} calibration(s) of this run; restore the run "
+                    "folder (nothing was ingested)"
+                )
         status = tables["calibrations"].column("status").to_pylist()
         row.update(
             n_cameras=len(status),
@@ -453,30 +540,110 @@ def ingest_run(
 
 # --- read-only queries -------------------------------------------------------------------
 
-_READ_ONLY_TYPES = {"SELECT", "EXPLAIN"}
+# Query-tree nodes a read-only statement may contain (DuckDB's serialized SQL); anything
+# else (a DELETE/INSERT/UPDATE inside a CTE, a node type added by a later DuckDB) is refused.
+_READ_ONLY_NODES = frozenset({"SELECT_NODE", "SET_OPERATION_NODE", "RECURSIVE_CTE_NODE", "CTE_NODE"})
+
+
+def _one_line(exc: BaseException) -> str:
+    """A DuckDB error on one line (its caret lines under the SQL dropped)."""
+    lines = [ln.strip() for ln in str(exc).splitlines()]
+    keep = [ln for ln in lines if ln and not ln.startswith("LINE ") and set(ln) != {"^"}]
+    return " ".join(keep)
+
+
+def _node_types(tree: Any) -> set[str]:
+    """Every ``type`` value ending in ``_NODE`` anywhere in a serialized statement."""
+    out: set[str] = set()
+    stack = [tree]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, dict):
+            t = item.get("type")
+            if isinstance(t, str) and t.endswith("_NODE"):
+                out.add(t)
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+    return out
+
+
+def _explained(sql: str) -> str:
+    """The statement an ``EXPLAIN [ANALYZE] [(options)]`` statement explains, found with
+    DuckDB's tokenizer (comments, the EXPLAIN and ANALYZE keywords and the option list
+    skipped)."""
+    tokens = [(off, kind) for off, kind in duckdb.tokenize(sql) if kind != duckdb.token_type.comment]
+    i = 1  # tokens[0] is EXPLAIN: the parser said the statement is one
+    if i < len(tokens) and tokens[i][1] == duckdb.token_type.keyword:
+        word = sql[tokens[i][0] : tokens[i + 1][0] if i + 1 < len(tokens) else len(sql)]
+        if word.strip().lower() == "analyze":
+            i += 1
+    if i < len(tokens) and sql[tokens[i][0]] == "(":
+        depth = 0
+        while i < len(tokens):
+            ch = sql[tokens[i][0]]
+            depth += ch == "("
+            depth -= ch == ")"
+            i += 1
+            if depth == 0:
+                break
+    if i >= len(tokens):
+        raise QueryRefused("EXPLAIN of nothing: give EXPLAIN SELECT ...")
+    return sql[tokens[i][0] :]
+
+
+def _check_read_only(con: duckdb.DuckDBPyConnection, sql: str, explained: bool = False) -> None:
+    """Raise :class:`QueryRefused` unless ``sql`` is exactly one SELECT (or an EXPLAIN of
+    one) whose query tree holds only read-only nodes, judged by DuckDB's parser."""
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise QueryRefused(f"SQL does not parse: {_one_line(exc)}") from None
+    if len(statements) != 1:
+        raise QueryRefused(f"give exactly one SQL statement (got {len(statements)})")
+    kind = statements[0].type
+    if kind == duckdb.StatementType.EXPLAIN and not explained:
+        inner = _explained(sql)
+        try:
+            _check_read_only(con, inner, explained=True)
+        except QueryRefused as exc:
+            raise QueryRefused(f"EXPLAIN is allowed of a SELECT only: {exc}") from None
+        return
+    if kind != duckdb.StatementType.SELECT:
+        raise QueryRefused(
+            f"{kind.name} statements are refused: the query command is read-only "
+            "(use SELECT; the catalog changes only through import and ingest)"
+        )
+    tree = json.loads(con.execute("SELECT json_serialize_sql(?)", [sql]).fetchall()[0][0])
+    if tree.get("error"):
+        raise QueryRefused(f"SQL cannot be checked: {tree.get('error_message', 'unknown error')}")
+    bad = sorted(_node_types(tree) - _READ_ONLY_NODES)
+    if bad:
+        what = ", ".join(b.removesuffix("_NODE").removesuffix("_QUERY").lower() for b in bad)
+        raise QueryRefused(
+            f"the statement writes ({what}, for example in a WITH clause): the query "
+            "command is read-only"
+        )
 
 
 def query(db_path: str | os.PathLike[str], sql: str) -> pa.Table:
     """Run ONE read-only statement (SELECT, including WITH/FROM/DESCRIBE/SHOW forms, or
-    EXPLAIN) on a read-only connection and return its result. Anything else raises
-    :class:`QueryRefused` before it runs."""
-    con = open_catalog(db_path, read_only=True)
+    EXPLAIN of one) on a sandboxed read-only connection and return its result.
+
+    The statement is judged by DuckDB's parser, not by keywords: exactly one statement of
+    type SELECT whose query tree holds no writing node. The connection reads only the
+    catalog file: no other file, no network, no extensions, and its configuration is
+    locked. Anything else raises :class:`QueryRefused` (one line) before it runs."""
+    con = open_catalog(db_path, read_only=True, sandbox=True)
     try:
-        try:
-            statements = con.extract_statements(sql)
-        except duckdb.Error as exc:
-            raise QueryRefused(f"SQL does not parse: {exc}") from exc
-        if len(statements) != 1:
-            raise QueryRefused(f"give exactly one SQL statement (got {len(statements)})")
-        kind = statements[0].type.name
-        if kind not in _READ_ONLY_TYPES:
-            raise QueryRefused(
-                f"{kind} statements are refused: the query command is read-only "
-                "(use SELECT; the catalog changes only through import and ingest)"
-            )
+        _check_read_only(con, sql)
         try:
             return con.sql(sql).to_arrow_table()
+        except duckdb.PermissionException as exc:
+            raise QueryRefused(
+                f"{_one_line(exc)}: the query command reads the catalog's tables only"
+            ) from None
         except duckdb.Error as exc:
-            raise CatalogDBError(f"query failed: {exc}") from exc
+            raise CatalogDBError(f"query failed: {_one_line(exc)}") from None
     finally:
         con.close()

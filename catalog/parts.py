@@ -4,10 +4,18 @@ DuckDB allows one writer process, so Dask workers never open the database: they 
 their rows with :func:`write_part` as Parquet files under ``RUN_DIR/parts/<table>/``, and
 one flow step ingests them (:func:`planetcal.catalog.db.ingest_run`). This module imports
 no DuckDB. The part schemas match the DuckDB tables' columns.
+
+Every part has a manifest entry, ``RUN_DIR/parts/.manifest/<table>/<part>.json`` (its
+sha256 and row count), written right after the part by the same writer: an ingest checks
+that every part a writer finished is still there, unchanged, so a run folder that lost a
+part is refused instead of replacing the run's rows with fewer. One file per part, not
+one shared list, because parts are written by many processes at once.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import re
 import types
@@ -26,6 +34,10 @@ from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
 PART_TABLES: tuple[str, ...] = ("calibrations", "metrics", "imagery")
 """Tables a run writes as Parquet parts."""
+
+MANIFEST_DIR = ".manifest"
+"""The folder under ``RUN_DIR/parts`` that holds one manifest entry per part (its leading
+dot keeps it out of the part listing)."""
 
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]{1,200}")
 _TS = pa.timestamp("us", tz="UTC")
@@ -185,4 +197,53 @@ def write_part(
         raise ValueError(f"{table} part {name!r}: rows do not fit the schema: {exc}") from exc
     dest = Path(run_dir) / "parts" / table / f"{name}.parquet"
     atomic_write(dest, lambda tmp: pq.write_table(arrow, tmp))
+    entry = {"table": table, "part": dest.name, "sha256": file_sha256(dest), "rows": len(clean)}
+    atomic_write(
+        manifest_entry_path(run_dir, table, name),
+        lambda tmp: Path(tmp).write_text(json.dumps(entry, sort_keys=True), "utf-8"),
+    )
     return dest
+
+
+def remove_part(run_dir: str | os.PathLike[str], table: str, part_name: str) -> None:
+    """Delete a part and its manifest entry (a part deleted alone makes its run incomplete,
+    and its ingest refused). Missing files are not an error."""
+    name = part_name.removesuffix(".parquet")
+    (Path(run_dir) / "parts" / table / f"{name}.parquet").unlink(missing_ok=True)
+    manifest_entry_path(run_dir, table, name).unlink(missing_ok=True)
+
+
+def file_sha256(path: Path) -> str:
+    """The sha256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def manifest_entry_path(run_dir: str | os.PathLike[str], table: str, part_name: str) -> Path:
+    """Where the manifest entry of part ``part_name`` of ``table`` lives (upload it with the
+    part when the run folder is staged for a remote store)."""
+    name = part_name.removesuffix(".parquet")
+    return Path(run_dir) / "parts" / MANIFEST_DIR / table / f"{name}.json"
+
+
+def read_manifest(run_dir: str | os.PathLike[str]) -> dict[tuple[str, str], dict[str, Any]]:
+    """The manifest entries of a run, by (table, part file name); empty for a run folder
+    written before parts had manifests. Raises ValueError for an unreadable entry."""
+    root = Path(run_dir) / "parts" / MANIFEST_DIR
+    out: dict[tuple[str, str], dict[str, Any]] = {}
+    if not root.is_dir():
+        return out
+    for table in sorted(p for p in root.iterdir() if p.is_dir() and p.name in PART_SCHEMAS):
+        for f in sorted(table.glob("*.json")):
+            if f.name.startswith("."):
+                continue
+            try:
+                entry = json.loads(f.read_text("utf-8"))
+                key = (table.name, str(entry["part"]))
+                out[key] = {"sha256": str(entry["sha256"]), "rows": int(entry["rows"])}
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"manifest entry {f} cannot be read: {exc}") from exc
+    return out

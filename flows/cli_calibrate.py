@@ -66,9 +66,7 @@ def calibrate_cmd(
     image: Path = typer.Option(..., "--image", help="The camera's still frame (JPEG/PNG)."),
     lat: float = typer.Option(..., "--lat", help="Camera latitude from the catalog, degrees."),
     lon: float = typer.Option(..., "--lon", help="Camera longitude from the catalog, degrees."),
-    provider: str | None = typer.Option(
-        None, "--provider", help="Imagery provider, required: " + PROVIDER_HELP
-    ),
+    provider: str | None = typer.Option(None, "--provider", help="Required. " + PROVIDER_HELP),
     imagery: Path | None = typer.Option(None, "--imagery", help=IMAGERY_HELP),
     out: Path = typer.Option(..., "--out", help="Output folder for the record and its config."),
     store: str | None = store_option(),
@@ -144,51 +142,18 @@ def _calibrate(
     options: CalibrateOptions,
 ) -> Any:
     """The camera's record from the site job of a one-camera site in the shared store."""
-    import pyarrow.parquet as pq
+    from planetcal.tasks.pipeline.one_camera import calibrate_single_camera
+    from planetcal.tasks.pipeline.site_task import SiteTransientError
 
-    from planetcal.tasks.pipeline.site_job import run_site_job
-    from planetcal.tasks.pipeline.site_task import (
-        CameraTask,
-        SiteJobConfig,
-        SiteTask,
-        SiteTransientError,
-        site_marker_key,
-    )
-    from planetcal.tasks.pipeline.sites import group_sites
-    from planetcal.tasks.pipeline.store import open_store
-    from planetcal.tasks.record import CalibrationRecord
-
-    cam = CameraTask(
-        camera_id=cid,
-        lat=lat,
-        lon=lon,
-        image_uri=str(image.resolve()),
-        radius_m=options.search_radius_m,
-        providers=(provider,),
-        imagery_uri=str(imagery.resolve()) if imagery is not None else None,
-    )
-    # The site as `planetcal run` makes it for this camera alone (its centre computed the
-    # same way), so that both find the same imagery and the same cached site model.
-    (plan,) = group_sites([cam])
-    site = SiteTask(plan.site_id, plan.lat, plan.lon, plan.radius_m, (cam,))
-    job = SiteJobConfig(
-        default_providers=(provider,),
-        calibrate=cal,
-        offline=options.offline,
-        reconstruct_timeout_s=options.reconstruct_timeout_s,
-        localize_timeout_s=options.localize_timeout_s,
-    )
-    art = open_store(store)
-    art.delete(site_marker_key(run_id, site.site_id))  # a named run id is calibrated again
     try:
-        result = run_site_job(site, art, run_id, job)
+        return calibrate_single_camera(
+            cid, image, lat, lon, provider, run_id, imagery=imagery, store=store,
+            calibrate_cfg=cal, radius_m=options.search_radius_m, offline=options.offline,
+            reconstruct_timeout_s=options.reconstruct_timeout_s,
+            localize_timeout_s=options.localize_timeout_s,
+        )  # fmt: skip
     except SiteTransientError as e:
         fail(f"{cid}: {e} (try again later)", EXIT_FAILURE)
-    (row,) = pq.read_table(result.parts[0]).to_pylist()
-    log.info("camera %s: run folder %s", cid, art.uri(f"runs/{run_id}"))
-    # The part stores times as timestamps; the record holds them as ISO 8601 text.
-    row = {k: v.isoformat() if isinstance(v, datetime) else v for k, v in row.items()}
-    return CalibrationRecord.from_row(row)
 
 
 def _print_record(rec: Any, files: list[str], fmt: OutputFormat) -> None:

@@ -20,7 +20,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-import click
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -99,10 +98,8 @@ def given(ctx: typer.Context, name: str) -> bool:
     """Whether the option ``name`` (the parameter's name) was given on the command line
     (or by its environment variable), not left at its default."""
     source = ctx.get_parameter_source(name)
-    return source in (
-        click.core.ParameterSource.COMMANDLINE,
-        click.core.ParameterSource.ENVIRONMENT,
-    )
+    # By name: typer hands over its own copy of click (typer._click), with its own enum.
+    return getattr(source, "name", None) in ("COMMANDLINE", "ENVIRONMENT")
 
 
 def check_features(features: str | None) -> None:

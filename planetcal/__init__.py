@@ -42,21 +42,17 @@ __all__ = [
 ]
 
 
-def _provider(provider: str, imagery: str | os.PathLike[str] | None) -> Any:
-    from planetcal.tasks.imagery.providers.registry import open_provider
-
-    return open_provider(provider, root=Path(imagery) if imagery is not None else None)
-
-
-def _calibrate_config(features: str | None, radius_m: float) -> Any:
+def _calibrate_config(features: str | None, radius_m: float, preset: str | None) -> Any:
     import dataclasses
 
     from planetcal.tasks.pipeline.calibrate import CalibrateConfig
-    from planetcal.tasks.sfm.config import ReconstructionConfig
+    from planetcal.tasks.sfm.config import PRESETS
 
-    recon = None
+    if preset is not None and preset not in PRESETS:
+        raise ValueError(f"unknown reconstruction preset {preset!r}; choose from {sorted(PRESETS)}")
+    recon = PRESETS[preset] if preset is not None else None
     if features is not None:
-        base = ReconstructionConfig()
+        base = recon if recon is not None else PRESETS["default"]
         recon = base.with_(features=dataclasses.replace(base.features, name=features))  # type: ignore[arg-type]
     return CalibrateConfig(search_radius_m=radius_m, reconstruction=recon)
 
@@ -67,35 +63,45 @@ def calibrate_camera(
     lon: float,
     *,
     provider: str,
-    out: str | os.PathLike[str],
     imagery: str | os.PathLike[str] | None = None,
+    store: str | os.PathLike[str] | None = None,
     camera_id: str | None = None,
     features: str | None = None,
+    preset: str | None = None,
     radius_m: float = 40.0,
+    run_id: str = "api",
 ) -> CalibrationRecord:
-    """Calibrate one traffic camera from its still frame and catalog position.
+    """Calibrate one traffic camera from its still frame and catalog position, exactly as
+    ``planetcal run`` would (the same site job, the same store).
 
     Args:
         frame: the camera's still frame (JPEG or PNG).
         lat, lon: the camera's WGS84 position from its catalog, degrees.
         provider: an imagery provider name (``planetcal providers list``), e.g. ``local``.
-        out: work folder; site models and calibrations are cached in it by content hash.
         imagery: the folder of a folder-based provider (``local``, ``synthetic``).
+        store: the artifact store (a folder or an fsspec URL) where site models and
+            calibrations are cached; default the store every command shares
+            (``$PLANETCAL_STORE``, else ``~/.cache/planetcal/store``).
         camera_id: the id written into the record (default: the frame's file stem).
         features: ``aliked``, ``xfeat`` or ``sift`` (default: the configured default).
+        preset: a reconstruction preset (``default``, ``paper``, ``fast``, ``small``).
         radius_m: imagery search radius around the camera, metres.
+        run_id: the run id written into the record; its run folder is in the store.
 
     Returns:
-        The :class:`~planetcal.tasks.record.CalibrationRecord`; its ``status`` is
-        ``accepted``, ``rejected`` (``reason`` says which gates) or ``failed``. Never raises
-        for the camera's own failure.
+        The CalibrationRecord (planetcal.tasks.record); its ``status`` is ``accepted``,
+        ``rejected`` (``reason`` says which gates) or ``failed``. Raises only when a
+        provider is unavailable (SiteTransientError): try again later.
     """
-    from planetcal.tasks.pipeline.calibrate import calibrate_camera as _calibrate
+    from planetcal.tasks.pipeline.one_camera import calibrate_single_camera
 
     path = Path(frame)
-    cfg = _calibrate_config(features, radius_m)
-    prov = _provider(provider, imagery)
-    return _calibrate(camera_id or path.stem, path, lat, lon, prov, Path(out), cfg)
+    return calibrate_single_camera(
+        camera_id or path.stem, path, lat, lon, provider, run_id,
+        imagery=Path(imagery) if imagery is not None else None,
+        store=os.fspath(store) if store is not None else None,
+        calibrate_cfg=_calibrate_config(features, radius_m, preset), radius_m=radius_m,
+    )  # fmt: skip
 
 
 def build_site(
@@ -103,32 +109,48 @@ def build_site(
     lon: float,
     *,
     provider: str,
-    out: str | os.PathLike[str],
     imagery: str | os.PathLike[str] | None = None,
+    store: str | os.PathLike[str] | None = None,
     features: str | None = None,
+    preset: str | None = None,
     radius_m: float = 40.0,
 ) -> SiteModel:
-    """Build (or reuse from ``out``) the geo-registered site model around (lat, lon).
+    """Build (or reuse from the store) the geo-registered site model around (lat, lon).
 
-    Imagery within ``radius_m`` is searched, selected and fetched from ``provider``, cut
-    into perspective views, reconstructed with the rig constraint and registered to ECEF.
-    Raises :class:`ValueError` when no imagery is found there.
+    Imagery within ``radius_m`` metres is searched, selected and fetched from
+    ``provider`` (``imagery``: the folder of a folder-based provider), cut into
+    perspective views, reconstructed with the rig constraint and registered to ECEF, in a
+    child process, under the same store key ``planetcal run`` uses (``store`` as in
+    :func:`calibrate_camera`; ``features`` and ``preset`` as there). Raises ValueError when no usable imagery is found and
+    RuntimeError when the reconstruction fails.
     """
-    from planetcal.tasks.imagery.providers.selection import select_imagery
-    from planetcal.tasks.pipeline.calibrate import build_or_load_site
+    import tempfile
 
-    cfg = _calibrate_config(features, radius_m)
-    prov = _provider(provider, imagery)
+    from planetcal.tasks.imagery.providers.registry import open_provider
+    from planetcal.tasks.imagery.providers.selection import select_imagery
+    from planetcal.tasks.pipeline.children import build_site_model
+    from planetcal.tasks.pipeline.site_task import SiteJobConfig, resolve_config
+    from planetcal.tasks.pipeline.store import open_store
+    from planetcal.tasks.sfm.site_model import SiteModel
+
+    cfg = _calibrate_config(features, radius_m, preset)
+    prov = open_provider(provider, root=Path(imagery) if imagery is not None else None)
     chosen = select_imagery(prov.search(lat, lon, radius_m), lat, lon, cfg.selection)
-    if not chosen:
+    if len(chosen) < 2:
         raise ValueError(
-            f"no street-level imagery from provider {provider!r} within {radius_m} m of "
-            f"({lat:.6f}, {lon:.6f}): widen radius_m or add imagery"
+            f"{len(chosen)} usable image(s) from provider {provider!r} within {radius_m} m of "
+            f"({lat:.6f}, {lon:.6f}); a site model needs 2 or more: widen radius_m or add imagery"
         )
-    dest = Path(out) / "imagery"
-    images = [(r, Path(prov.fetch(r, dest))) for r in chosen]
-    site, _ = build_or_load_site(images, Path(out), cfg.reconstruction, origin=None)
-    return site
+    art = open_store(os.fspath(store) if store is not None else None)
+    fetched = Path(art.cache_dir) / "fetched" / provider
+    images = [(r, Path(prov.fetch(r, fetched))) for r in chosen]
+    job = resolve_config(SiteJobConfig(calibrate=cfg))
+    (Path(art.cache_dir) / "work").mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=Path(art.cache_dir) / "work") as work:
+        _, site_dir, _, info = build_site_model(art, images, job, Path(work))
+    if info.get("status") != "ok":
+        raise RuntimeError(f"site model {info.get('status')}: {info.get('reason', '')}")
+    return SiteModel.load(site_dir)
 
 
 def open_results(db: str | os.PathLike[str]) -> duckdb.DuckDBPyConnection:

@@ -34,7 +34,7 @@ from planetcal.catalog.db import (
     schema_version,
 )
 from planetcal.catalog.example import example_cameras
-from planetcal.catalog.parts import PART_SCHEMAS, imagery_row, write_part
+from planetcal.catalog.parts import PART_SCHEMAS, imagery_row, remove_part, write_part
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
@@ -288,8 +288,9 @@ def test_ingest_is_complete_and_idempotent(tmp_path: Path) -> None:
     assert again.skipped and again.fingerprint == first.fingerprint
     assert snapshot(db) == before  # not even ingested_at moved
 
-    # A changed run (a camera dropped) replaces the run's rows instead of adding to them.
-    (run / "parts" / "calibrations" / "site1.parquet").unlink()
+    # A changed run (a site rewritten with no cameras) replaces the run's rows instead of
+    # adding to them. (A part deleted by hand is refused: tests/reliability.)
+    write_part(run, "calibrations", [], "site1")
     third = ingest_run(db, run, row)
     assert not third.skipped and third.rows["calibrations"] == 5
     n = query(db, "SELECT count(*) AS n FROM calibrations WHERE run_id = 'r1'")
@@ -312,7 +313,7 @@ def test_ingest_reads_run_json_and_checks_parts(tmp_path: Path) -> None:
     write_part(run2, "metrics", [{"run_id": "r1", "name": "stray", "value": 0.0}], "zz")
     with pytest.raises(IngestError, match="other run"):
         ingest_run(db, run2, {"run_id": "r2"})
-    (run2 / "parts" / "metrics" / "zz.parquet").unlink()
+    remove_part(run2, "metrics", "zz")
     write_part(run2, "calibrations", [record("cam-0", "r2")], "dup")
     with pytest.raises(IngestError, match="calibrated twice.*cam-0"):
         ingest_run(db, run2, {"run_id": "r2"})

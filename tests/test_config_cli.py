@@ -147,6 +147,41 @@ def test_run_options_come_from_config_and_set(tmp_path: Path) -> None:
     assert not (tmp_path / "d.duckdb").exists()
 
 
+def test_options_given_reach_the_flow_over_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import planetcal.flows.cli_run as cli_run
+
+    seen: list[dict[str, Any]] = []
+
+    def fake_flow(params: dict[str, Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
+        seen.append(params)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(cli_run, "run_flow", fake_flow)
+    cat = write_cameras([{"camera_id": "c0", "lat": LAT, "lon": LON, "image_uri": "x.jpg"}],
+                        tmp_path / "c.parquet")  # fmt: skip
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text("[run]\nsite_retries = 4\nmax_age_days = 7\nall_cameras = false\n")
+    base = ["run", "--catalog", str(cat), "--db", str(tmp_path / "d.duckdb"), "--config", str(cfg)]
+    assert _invoke(*base).exit_code == 0
+    assert (seen[-1]["site_retries"], seen[-1]["max_age_days"], seen[-1]["all_cameras"]) == (
+        4, 7.0, False)  # fmt: skip
+    res = _invoke(*base, "--retries", "0", "--all", "--providers", "mapillary",
+                  "--features", "xfeat", "--preset", "small", "--store", "memory://x")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    p = seen[-1]
+    assert (p["site_retries"], p["max_age_days"], p["all_cameras"]) == (0, 7.0, True)
+    assert p["default_providers"] == ["mapillary"] and p["reconstruction_preset"] == "small"
+    assert p["config"] == [["reconstruction.features.name", "xfeat"]] and p["store"] == "memory://x"
+    json.dumps(p)  # a flow's parameters must be JSON-able (deployments hold them)
+    _invoke(*base, "--retries", "0", "--set", "run.site_retries=2")
+    assert seen[-1]["site_retries"] == 2  # --set beats the option
+    res = _invoke(*base, "--out", str(tmp_path / "old"))
+    assert res.exit_code == 0 and seen[-1]["store"] == str(tmp_path / "old")
+    assert "--out is deprecated" in res.output
+
+
 # -- one store for every command --------------------------------------------------------
 
 

@@ -240,7 +240,7 @@ def test_end_to_end_tiny_world_via_cli(
     catalog = write_cameras(rows, tmp_path / "cams.parquet")
     db = tmp_path / "catalog.duckdb"
     store = tmp_path / "store"
-    args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(store),
+    args = ["run", "--catalog", str(catalog), "--db", str(db), "--store", str(store),
             "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
 
     res = CliRunner().invoke(app, args)
@@ -347,7 +347,7 @@ def test_mixed_real_and_synthetic_catalog(
     real_ids = {r["camera_id"] for r in real}
     catalog = write_cameras(rows + real, tmp_path / "mixed.parquet")
     db = tmp_path / "catalog.duckdb"
-    args = ["run", "--catalog", str(catalog), "--db", str(db), "--out", str(tmp_path / "store"),
+    args = ["run", "--catalog", str(catalog), "--db", str(db), "--store", str(tmp_path / "store"),
             "--dask-address", session_cluster.address, "--preset", "small", "--retries", "0"]  # fmt: skip
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 1, res.output  # the run completed, and some cameras failed

@@ -195,3 +195,42 @@ def test_no_import_cycles() -> None:
         if v not in index:
             strongconnect(v)
     assert cycles == []
+
+
+@pytest.mark.slow
+def test_public_api_end_to_end_shares_the_store(tmp_path: Path) -> None:
+    """build_site then calibrate_camera on the tiny world: one site model in the store,
+    reused by the calibration, and the accepted camera within the gates' quality."""
+    import json
+
+    import pyarrow.parquet as pq
+    from synth_cache import synth_world
+
+    world = synth_world("tiny", 0)
+    gt = json.loads((world / "ground_truth.json").read_text())
+    cam = gt["cameras"][0]
+    row = next(
+        r for r in pq.read_table(world / "cameras.parquet").to_pylist()
+        if r["camera_id"] == cam["camera_id"]
+    )  # fmt: skip
+    store = tmp_path / "store"
+    with pytest.raises(ValueError, match="unknown reconstruction preset"):
+        planetcal.build_site(row["lat"], row["lon"], provider="synthetic", preset="nope")
+    rec = planetcal.calibrate_camera(
+        world / cam["image"], row["lat"], row["lon"], provider="synthetic", imagery=world,
+        store=store, camera_id=cam["camera_id"], preset="small",
+    )  # fmt: skip
+    assert rec.status in ("accepted", "rejected") and rec.config_hash, rec.reason
+    built = sorted(p.name for p in (store / "sites").iterdir())
+    assert len(built) == 1
+    site = planetcal.build_site(
+        row["lat"], row["lon"], provider="synthetic", imagery=world, store=store,
+        preset="small", radius_m=row.get("radius_m") or 40.0,
+    )  # fmt: skip
+    assert site.frame is not None
+    if rec.status == "accepted":
+        true_fx = cam["intrinsics"]["fx"]
+        assert abs(rec.fx - true_fx) / true_fx < 0.05
+        d = planetcal.ground_distance(rec, cam["marker_pairs"][0]["a_px"],
+                                      cam["marker_pairs"][0]["b_px"])  # fmt: skip
+        assert d == pytest.approx(cam["marker_pairs"][0]["distance_m"], rel=0.05)
