@@ -13,9 +13,9 @@ pairs inside one frame, incremental mapping with fixed rig and intrinsics.
 Then what a user adds to get metres: a plain Sim3 to the panoramas' reported GPS with
 ``pycolmap.align_reconstruction_to_locations`` (targets shifted away from the origin
 first: it can fail with few positions centred on the origin), and the road plane with
-our :func:`tasks.sfm.ground_plane.fit_ground_plane` (with a wider tilt and height band than
+our :func:`planetcal.tasks.sfm.ground_plane.fit_ground_plane` (with a wider tilt and height band than
 ours: see ``PeerConfig.ground``). The result is written as a site model
-(:mod:`tasks.sfm.site_model` layout, COLMAP's own keypoints and descriptors), so the SAME
+(:mod:`planetcal.tasks.sfm.site_model` layout, COLMAP's own keypoints and descriptors), so the SAME
 localization and evaluation as ours run on it unchanged.
 
     .venv/bin/python -m benchmarks.colmap_peer --world DIR --out DIR [--matcher exhaustive]
@@ -48,7 +48,7 @@ from planetcal.tasks.sfm.retrieval import RetrievalConfig, RetrievalIndex
 log = get_logger("benchmarks.colmap_peer")
 
 # COLMAP stores SIFT descriptors as uint8 of the unit-norm RootSIFT vector times 512; our
-# SIFT (tasks.sfm.features.sift) uses the float unit-norm RootSIFT vector: divide to compare.
+# SIFT (planetcal.tasks.sfm.features.sift) uses the float unit-norm RootSIFT vector: divide to compare.
 COLMAP_DESCRIPTOR_SCALE = 512.0
 
 
@@ -153,7 +153,7 @@ def run_peer(
     """COLMAP's panorama pipeline on ``images`` (spherical ones; others are skipped), then
     GPS Sim3 + road plane, written as a site model in ``out_dir`` (atomically).
 
-    Stages are recorded in the current :class:`~tasks.pipeline.profiling.Profiler`, if any, as
+    Stages are recorded in the current :class:`~planetcal.tasks.pipeline.profiling.Profiler`, if any, as
     cutting, extraction, matching, mapping, registration, plane, write. Never raises for
     the site's own failure: returns status ``rejected`` with the reason.
     """

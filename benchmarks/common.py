@@ -183,7 +183,7 @@ def bench_command(module: str, argv: Sequence[str] | None = None) -> str:
 
 def config_hashes(config: Any) -> Any:
     """``config`` as it goes into ``meta``: a dataclass config -> its hash
-    (:func:`tasks.config.config_hash`); a dict -> the same per value; a string (a hash
+    (:func:`planetcal.tasks.config.config_hash`); a dict -> the same per value; a string (a hash
     already) or None as given."""
     from planetcal.tasks.config import config_hash
 
@@ -307,7 +307,7 @@ def load_note(
 
 
 def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
-    """The synthetic world of ``cfg`` (a ``tasks.simulate.SynthConfig``) in ``dest``, and the
+    """The synthetic world of ``cfg`` (a ``planetcal.tasks.simulate.config.SynthConfig``) in ``dest``, and the
     seconds generating it took now (0 when it was there). A folder without a manifest, or
     whose manifest names another config hash (an older preset, a changed generator
     parameter), is generated again: a benchmark must not score a stale world."""
@@ -334,7 +334,7 @@ def cached_world(cfg: Any, dest: Path) -> tuple[Path, float]:
 
 
 def tuned_recon_config(base_preset: str, tuning: dict[str, Any] | None = None) -> Any:
-    """``tasks.sfm.config.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
+    """``planetcal.tasks.sfm.config.PRESETS[base_preset]`` with the benchmarks' knobs applied; a knob
     that is absent or None keeps the preset's value: ``features`` (name), ``max_keypoints``
     (per view), ``resize_max`` (longest side the extractor sees, px), ``views`` (per
     panorama), ``view_px`` (square view size), ``view_pitch`` (degrees, up +),

@@ -17,7 +17,7 @@ on a few pairs.
 
 The pairs are what the site pipeline matches: views cut from the panoramas of a synthetic
 ``standard`` site (1024x1024, 12 per panorama), masked, features extracted, pairs selected
-by geometry + retrieval (tasks.sfm.retrieval), then ``--pairs`` of them drawn at random. Every
+by geometry + retrieval (planetcal.tasks.sfm.retrieval), then ``--pairs`` of them drawn at random. Every
 mode runs on every pair, interleaved pair by pair, so load from other users of the box
 falls on all modes alike. Per pair: process CPU seconds (the load-robust figure), wall
 seconds, matches, RANSAC-fundamental inliers, and the overlap with the full-depth matches
@@ -124,7 +124,7 @@ def world(args: argparse.Namespace) -> Path:
 
 
 def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str, Any]]:
-    """Masked 1024x1024 views (tasks.panorama's default cut) of the first site's panoramas:
+    """Masked 1024x1024 views (planetcal.tasks.imagery.panorama's default cut) of the first site's panoramas:
     dicts with name, group, image (H, W, 3) uint8, mask (H, W) bool, geometry inputs."""
     import json
 
@@ -170,7 +170,7 @@ def cut_views(world_dir: Path, max_panoramas: int, cache: Path) -> list[dict[str
 
 
 def select_site_pairs(views: list[dict[str, Any]], feats: list[Features]) -> list[tuple[int, int]]:
-    """The pipeline's pairs (geometry + retrieval, tasks.sfm.retrieval) as view index pairs."""
+    """The pipeline's pairs (geometry + retrieval, planetcal.tasks.sfm.retrieval) as view index pairs."""
     from planetcal.tasks.sfm.retrieval import (
         RetrievalConfig,
         RetrievalIndex,

@@ -6,24 +6,24 @@
 The Lund street (OpenSfM's ``lund`` data set, ``--data``, by default
 ``../shared/data/opensfm-lund`` beside the checkout; 29 phone photos 1024x768 with EXIF GPS
 and focal) is reconstructed once with all 29 photos (the reference) by the project's own
-:func:`tasks.sfm.reconstruct.reconstruct_site`, with the configuration of the Lund test in
+:func:`planetcal.tasks.sfm.reconstruct.reconstruct_site`, with the configuration of the Lund test in
 ``tests/test_reconstruct_e2e.py`` (the ``default`` preset with SIFT, 4096 keypoints at
 1024 px, Lowe ratio 0.85). Five photos spread along the street (centres of five equal
 bins of the registered photos in capture order, i.e. file-name order: the photos carry no
 capture time) are then held out in turn: the site is rebuilt from the other 28 and the
-held-out photo is localized with :func:`tasks.localization.localize.localize_frame` from
+held-out photo is localized with :func:`planetcal.tasks.localization.localize.localize_frame` from
 its pixels alone (a decoded RGB array: no EXIF, so focal, principal point and distortion
-are all unknown) and gated with :func:`tasks.localization.gates.apply_gates`, as
+are all unknown) and gated with :func:`planetcal.tasks.localization.gates.apply_gates`, as
 ``tasks/pipeline/calibrate.py`` does,
 with its EXIF GPS as the catalog location (the position gate's prior; it does not enter
 the estimate).
 
 Every model uses the same ENU origin (the mean EXIF position of the 29 photos, the rule of
-``tasks.sfm.reconstruct.default_origin`` for a photo-only site), so figures compare directly:
+``planetcal.tasks.sfm.inputs.default_origin`` for a photo-only site), so figures compare directly:
 
 * focal error (%) of the mean of fx and fy against the EXIF focal, 995.6 px: EXIF
   ``FocalLengthIn35mmFilm`` 35 mm on the 36 mm film width, 35 / 36 x 1024 (the rule of
-  ``tasks.imagery.providers.local``; ``FocalLength`` 4.3 mm has no ``FocalPlaneXResolution`` to
+  ``planetcal.tasks.imagery.providers.local``; ``FocalLength`` 4.3 mm has no ``FocalPlaneXResolution`` to
   give the sensor width, so the 35 mm figure is the only route to pixels); and against the
   photo's focal as the full model's bundle adjustment refined it;
 * position error (m, horizontal and vertical, ENU) against the photo's EXIF GPS (a phone
@@ -90,7 +90,7 @@ def exif_focal(path: Path, width: int, height: int) -> dict[str, Any]:
     """The photo's EXIF focal in pixels.
 
     ``focal_px``: ``FocalLengthIn35mmFilm`` (mm) / 36 mm x the longer image side (px), the
-    film-width rule ``tasks.imagery.providers.local`` uses; ``focal_px_diagonal``: the same figure
+    film-width rule ``planetcal.tasks.imagery.providers.local`` uses; ``focal_px_diagonal``: the same figure
     on the 43.3 mm film diagonal x the image diagonal (px), the other common reading;
     ``sensor_width_mm``: the width implied by ``FocalLength`` and the 35 mm figure.
     """
@@ -132,7 +132,7 @@ def choose_holdouts(names_in_order: list[str], registered: set[str], n: int) -> 
 
 def common_origin(records: list[Any]) -> Any:
     """ENU origin of every model: mean EXIF lat/lon/alt of the photos (metres, WGS84),
-    as ``tasks.sfm.reconstruct.default_origin`` places a photo-only site."""
+    as ``planetcal.tasks.sfm.inputs.default_origin`` places a photo-only site."""
     from planetcal.tasks.geo import EnuFrame
 
     alts = [r.alt for r in records if r.alt is not None]

@@ -47,7 +47,7 @@ log = get_logger("benchmarks.reconstruction_ablation")
 
 
 def evaluate(site_dir: Path, gt_site: dict[str, Any]) -> dict[str, Any]:
-    """Compare a site model with the ground truth of its site (tasks.evaluate.evaluate_site)."""
+    """Compare a site model with the ground truth of its site (planetcal.tasks.evaluate.metrics.evaluate_site)."""
     return evaluate_site(SiteModel.load(site_dir), gt_site)
 
 

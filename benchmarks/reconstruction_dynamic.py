@@ -1,5 +1,5 @@
 """Fraction of a site model's 3D points on moving objects, before and after the
-consistency filter (tasks.sfm.masks), on a synthetic world.
+consistency filter (planetcal.tasks.sfm.masks), on a synthetic world.
 
     .venv/bin/python -m benchmarks.reconstruction_dynamic --world DIR --site-dir SITE_DIR
 
@@ -37,7 +37,7 @@ from planetcal.tasks.sfm.site_model import SiteModel  # noqa: E402
 
 
 def read_ply_xyz(path: Path) -> np.ndarray:
-    """Points (N, 3) of a PLY written by tasks.sfm.site_model.write_ply."""
+    """Points (N, 3) of a PLY written by planetcal.tasks.sfm.site_model.write_ply."""
     data = path.read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
     n = int(

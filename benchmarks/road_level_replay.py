@@ -1,8 +1,8 @@
 """Replay the metric scale's road level on site models already built, under other settings of
 the road-level search (``GroundPlaneConfig``), against the worlds' ground truth.
 
-A change to :func:`tasks.sfm.ground_plane.road_levels_under_track` or
-:func:`tasks.sfm.ground_plane.road_level` changes every site's scale, and measuring it end to end
+A change to :func:`planetcal.tasks.sfm.ground_plane.road_levels_under_track` or
+:func:`planetcal.tasks.sfm.ground_plane.road_level` changes every site's scale, and measuring it end to end
 means rebuilding every site model (over an hour here). The scale cue needs only the site's
 points, its panorama centres and the capture track, all in the stored model: undo the
 applied height factor, search the levels again with each setting, combine with the GPS scale

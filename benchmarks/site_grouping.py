@@ -1,5 +1,5 @@
 """Benchmark: grouping a country-scale camera list into sites
-(tasks.pipeline.sites.group_sites).
+(planetcal.tasks.pipeline.sites.group_sites).
 
 Imports OpenTrafficCamMap's USA.json (7,029 cameras; ``--source``, by default
 ``../shared/data/opentrafficcammap`` beside the checkout), groups the imported cameras

@@ -10,8 +10,8 @@ stage -- imagery (search, select, fetch), decode, cutting, masks, extraction, re
 per camera the localization (its own extraction and matching nested) -- with pairs
 matched, registered fraction, the registered panorama centres against the truth and the
 localization issue's accuracy figures (:func:`tasks.evaluate.metrics.evaluate`). Timings come
-from :mod:`tasks.pipeline.profiling` wrapped around the pipeline's functions
-(:func:`tasks.pipeline.profiling.instrument`), not from edits to them; the site's own
+from :mod:`planetcal.tasks.pipeline.profiling` wrapped around the pipeline's functions
+(:func:`planetcal.tasks.pipeline.profiling.instrument`), not from edits to them; the site's own
 ``stats.timings`` are kept beside them as a cross-check.
 
 Then, in the same run: the peer (:mod:`benchmarks.colmap_peer`, COLMAP's panorama recipe
@@ -345,7 +345,7 @@ def localize_cameras(
 
 
 def evaluation(world: Path, site_id: str, records: list[Any]) -> dict[str, Any]:
-    """The localization issue's figures for this site's cameras (tasks.evaluate)."""
+    """The localization issue's figures for this site's cameras (planetcal.tasks.evaluate.metrics)."""
     from planetcal.tasks.evaluate.metrics import evaluate
 
     gt = ground_truth(world)
@@ -1096,7 +1096,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "mutual nearest neighbours, NAME:features by the features' own matcher (NAME alone: "
         "ReconstructionConfig.pair_matcher's default, nearest neighbours for ALIKED)",
     )
-    ap.add_argument("--recon-preset", default="default", help="tasks.sfm.config.PRESETS name")
+    ap.add_argument("--recon-preset", default="default", help="planetcal.tasks.sfm.config.PRESETS name")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     ap.add_argument(
         "--name", default=None, help="result files NAME.json/.md (default: site_speed_FEATURES)"

@@ -1,2 +1,2 @@
-"""planetcal's catalogs: the Parquet camera catalog (input, :mod:`catalog.cameras`) and the
-DuckDB results catalog (output, :mod:`catalog.db`)."""
+"""planetcal's catalogs: the Parquet camera catalog (input, :mod:`planetcal.catalog.cameras`) and the
+DuckDB results catalog (output, :mod:`planetcal.catalog.db`)."""

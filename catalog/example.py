@@ -33,7 +33,7 @@ _EXAMPLE: tuple[tuple[str, float, float, float | None], ...] = (
 
 
 def example_cameras() -> list[CameraRow]:
-    """The example cameras, valid against :data:`catalog.cameras.CAMERA_SCHEMA`."""
+    """The example cameras, valid against :data:`planetcal.catalog.cameras.CAMERA_SCHEMA`."""
     rows = []
     for i, (name, lat, lon, heading) in enumerate(_EXAMPLE):
         site = name.rsplit("-", 1)[0]

@@ -38,7 +38,7 @@ from planetcal.catalog.db import (
 from planetcal.catalog.example import write_example_catalog
 from planetcal.flows.cli_options import OutputFormat, emit_rows, format_option
 
-# Same values as flows.cli (not imported from there: flows.cli imports this module).
+# Same values as planetcal.flows.cli (not imported from there: planetcal.flows.cli imports this module).
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2

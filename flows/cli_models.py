@@ -14,7 +14,7 @@ import typer
 
 from planetcal.tasks.sfm.features.models import MODEL_SETS, models_dir, read_manifest, verify_models
 
-# Same values as flows.cli (not imported from there: flows.cli imports this module).
+# Same values as planetcal.flows.cli (not imported from there: planetcal.flows.cli imports this module).
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2

@@ -1,5 +1,5 @@
 """The OpenCV camera model (``fx fy cx cy k1 k2 p1 p2``), as ``cv2.projectPoints`` and
-COLMAP's ``OPENCV`` model define it. Pixel coordinates follow :mod:`tasks.geo`
+COLMAP's ``OPENCV`` model define it. Pixel coordinates follow :mod:`planetcal.tasks.geo`
 (pixel centres at +0.5, COLMAP's convention)."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The per-camera calibration cache: its key, its entries, and its use by the site job
-(``planetcal run``) and by :func:`tasks.calibrate.calibrate_camera` (``planetcal
+(``planetcal run``) and by :func:`planetcal.tasks.pipeline.calibrate.calibrate_camera` (``planetcal
 calibrate``). Localization and reconstruction are replaced by fakes that count their
 calls; what is tested is which inputs make a hit and which a miss."""
 

@@ -1,4 +1,4 @@
-"""Unit tests of tasks.profiling: stage timing, nesting, peak RSS, decorators, instrument."""
+"""Unit tests of planetcal.tasks.pipeline.profiling: stage timing, nesting, peak RSS, decorators, instrument."""
 
 from __future__ import annotations
 

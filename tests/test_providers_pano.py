@@ -1,4 +1,4 @@
-"""Cube faces -> equirectangular, levelling and tile stitching (tasks.geo conventions)."""
+"""Cube faces -> equirectangular, levelling and tile stitching (planetcal.tasks.geo conventions)."""
 
 from __future__ import annotations
 

@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 def cube_faces_from_equirect(pano: np.ndarray, size: int) -> dict[str, np.ndarray]:
-    """Six S x S faces (tasks.providers.pano_math's orientation) sampled from an
+    """Six S x S faces (planetcal.tasks.imagery.providers.pano_math's orientation) sampled from an
     equirectangular panorama (H, 2H, 3); bilinear, columns wrapping at the seam."""
     h, w = pano.shape[:2]
     u, v = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)

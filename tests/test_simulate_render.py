@@ -142,7 +142,7 @@ def test_renderer_rejects_empty_scene() -> None:
 
 def test_fast_ray_paths_match_the_camera_models() -> None:
     """The renderer's fast paths (separable equirect grid, few-step undistortion) give the
-    same rays as tasks.geo and tasks.camera."""
+    same rays as planetcal.tasks.geo and planetcal.tasks.camera."""
     from planetcal.tasks.geo import ray_from_equirect
     from planetcal.tasks.simulate.render import CameraRays, PanoramaRays
 

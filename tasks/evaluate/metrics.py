@@ -375,7 +375,7 @@ def site_offset_ecef(site: Any, gt_site: dict[str, Any]) -> FloatArray | None:
 
 
 def evaluate_site(site: Any, gt_site: dict[str, Any]) -> dict[str, Any]:
-    """Compare a site model (``tasks.site_model.SiteModel``) with its site's ground truth
+    """Compare a site model (``planetcal.tasks.sfm.site_model.SiteModel``) with its site's ground truth
     (a ``ground_truth.json`` site entry); frames are reconciled through ECEF.
 
     Returns views registered of total, panorama centre errors (horizontal RMSE, metres)

@@ -12,7 +12,7 @@ would produce confident nonsense, so a fetched frame is judged (:func:`judge_fra
 * ``frozen``: byte-identical (sha256) to the previous fetch of this camera (live URLs and
   streams only: a local still file is the same on every run by nature).
 
-Every failure, of fetching (:mod:`tasks.imagery.frames`) or of these checks, raises
+Every failure, of fetching (:mod:`planetcal.tasks.imagery.frames`) or of these checks, raises
 :class:`FrameError` with a short ``reason`` code (for the calibration record's reason) and
 a detail naming the camera's URL with credentials and query removed (:func:`redact_uri`).
 """

@@ -6,7 +6,7 @@ the panorama's centre. View ``j`` looks at compass azimuth ``360 * j / T`` degre
 levelled with the provider's pitch and roll, so every panorama yields the same rig: the
 views differ from view 0 by fixed yaw rotations, whatever the panorama's heading.
 
-Conventions follow :mod:`tasks.geo`: camera axes x right, y down, z forward; pixel
+Conventions follow :mod:`planetcal.tasks.geo`: camera axes x right, y down, z forward; pixel
 centres at +0.5 (``cv2.remap`` addresses centres by integers, hence the ``-0.5``).
 
 Speed: for a levelled panorama (provider pitch and roll 0, the usual case) view ``j`` is

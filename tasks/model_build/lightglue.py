@@ -156,7 +156,7 @@ def matcher_graph(net: Any) -> Any:
 
 
 def adaptive_graphs(net: Any) -> tuple[Any, Any, Any]:
-    """LightGlue split for adaptive depth and width, driven by tasks.sfm.features.learned.
+    """LightGlue split for adaptive depth and width, driven by planetcal.tasks.sfm.features.learned.
 
     Three graphs: ``enc`` (input projection and positional encoding), ``layer`` (any one
     transformer layer, chosen by the ``layer`` input: the layers' weights are stacked and
@@ -340,7 +340,7 @@ def split_layer_graphs(layer_graph: Any) -> tuple[Any, Any]:
     confidence and matchability heads).
 
     A view's first self block depends on that view alone, so the run time computes it once
-    per view and reuses it in every pair the view is in (tasks.sfm.features.learned); later
+    per view and reuses it in every pair the view is in (planetcal.tasks.sfm.features.learned); later
     layers run ``self`` on each view's surviving points, then ``cross``.
     """
     torch = import_torch()

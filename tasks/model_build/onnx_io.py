@@ -18,7 +18,7 @@ Graphs (all float32, batch 1):
 ``lighterglue.onnx``  like LightGlue with 64-d descriptors, 6 layers.
 ``<matcher>_enc.onnx``, ``<matcher>_layer.onnx``, ``<matcher>_assign.onnx``  the same matcher
                       split for adaptive depth and width (LightGlue's early stop and point
-                      pruning, run by tasks.sfm.features.learned between layer calls); the
+                      pruning, run by planetcal.tasks.sfm.features.learned between layer calls); the
                       layer and assignment graphs take the layer index as an input and
                       gather that layer's stacked weights, so one graph serves every layer.
 ``<matcher>_self.onnx``, ``<matcher>_cross.onnx``  the layer graph cut in two: one view's

@@ -1,5 +1,5 @@
 """Calibrate one camera end to end: imagery -> site model (cached) -> localization -> gates
--> :class:`~tasks.record.CalibrationRecord`.
+-> :class:`~planetcal.tasks.record.CalibrationRecord`.
 
 :func:`calibrate_camera` never raises for the camera's own failure (unreadable frame,
 wrong frame size, no imagery, no site model, too few points, a stage error): it returns a
@@ -9,12 +9,12 @@ config type) still raise.
 
 The calibration cache: localizing a camera whose inputs did not change gives the same
 record (RANSAC is seeded), so an ``accepted`` or ``rejected`` record is kept in an
-:class:`~tasks.store.ArtifactStore` under :func:`calibration_cache_key` (the frame's
+:class:`~planetcal.tasks.pipeline.store.ArtifactStore` under :func:`calibration_cache_key` (the frame's
 bytes, the site model's content, the localization and gate configs, the camera prior,
 the ONNX models' manifest, library versions, and this code) and reused on a re-run
 (:func:`cached_calibration`), re-stamped with the new run. ``failed`` records are never
 kept: a crash or a time-out may pass. Both ``planetcal calibrate``
-(:func:`calibrate_camera`) and the site job (:mod:`tasks.site_job`) use it.
+(:func:`calibrate_camera`) and the site job (:mod:`planetcal.tasks.pipeline.site_job`) use it.
 """
 
 from __future__ import annotations
@@ -82,9 +82,9 @@ class CalibrateConfig:
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     gates: GateConfig = field(default_factory=GateConfig)
     search_radius_m: float = 40.0
-    # A tasks.sfm.config.ReconstructionConfig; None = its defaults.
+    # A planetcal.tasks.sfm.config.ReconstructionConfig; None = its defaults.
     reconstruction: Any = None
-    # A tasks.providers.selection config; None = its defaults.
+    # A planetcal.tasks.imagery.providers.selection config; None = its defaults.
     selection: Any = None
 
 
@@ -396,7 +396,7 @@ _SITE_HASH_MEMO_MAX = 16
 
 
 def site_content_hash(site_dir: Path) -> str:
-    """:func:`tasks.store.dir_content_hash` of a site model folder, memoized per process
+    """:func:`planetcal.tasks.pipeline.store.dir_content_hash` of a site model folder, memoized per process
     while none of its files' paths, inodes, sizes or modification times change."""
     root = Path(site_dir).resolve()
     sig_items: list[tuple[str, int, int, int]] = []

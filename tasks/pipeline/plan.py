@@ -1,8 +1,8 @@
 """What a run would do, before it does it: sites, cameras, imagery searches, compute time.
 
 :func:`plan_run` groups a catalog's enabled cameras into sites exactly as a run does
-(:func:`tasks.sites.group_sites`), counts the imagery searches per provider (one per site and
-provider, as :mod:`tasks.site_job` searches), the frames to fetch by kind, and estimates the
+(:func:`planetcal.tasks.pipeline.sites.group_sites`), counts the imagery searches per provider (one per site and
+provider, as :mod:`planetcal.tasks.pipeline.site_job` searches), the frames to fetch by kind, and estimates the
 compute from per-site benchmark figures:
 
     seconds(site) = imagery_s_per_site + reconstruct_s_per_site + overhead_s_per_site
@@ -78,7 +78,7 @@ BENCHMARK_KEYS: dict[str, tuple[str, ...]] = {
 
 
 class PlannedCamera(HasPosition, Protocol):
-    """What the planner reads of a camera (``catalog.cameras.CameraRow`` has it all)."""
+    """What the planner reads of a camera (``planetcal.catalog.cameras.CameraRow`` has it all)."""
 
     @property
     def image_uri(self) -> str: ...
@@ -99,7 +99,7 @@ class PlanConfig:
 
     max_gap_m: float = DEFAULT_MAX_GAP_M
     max_span_m: float = DEFAULT_MAX_SPAN_M
-    # The run's providers for cameras that name none (tasks.site_job.SiteJobConfig's).
+    # The run's providers for cameras that name none (planetcal.tasks.pipeline.site_task.SiteJobConfig's).
     default_providers: tuple[str, ...] = ("mapillary", "panoramax")
     benchmarks_dir: Path | None = None  # None: the packaged cost_figures.json
     workers: tuple[int, ...] = (2, 100, 1000)
@@ -159,7 +159,7 @@ def _find_numbers(obj: Any, keys: frozenset[str]) -> Iterable[tuple[str, float]]
 
 
 def _site_job_figures(obj: Any) -> Iterable[tuple[str, float]]:
-    """Figures from site-job results (``tasks.site_job.SiteJobResult`` as JSON: the per-site
+    """Figures from site-job results (``planetcal.tasks.pipeline.site_task.SiteJobResult`` as JSON: the per-site
     markers of a run folder), found at any depth: ``timings_s`` with the stage times."""
     if isinstance(obj, list):
         for v in obj:

@@ -18,7 +18,7 @@ Three ways to use it::
         with prof.stage("cutting"):          # explicit
             ...
         run_stage()                          # @profiled("mapping") records into prof
-        with instrument(tasks.reconstruct, "verify_and_map", "mapping"):
+        with instrument(planetcal.tasks.sfm.reconstruct, "verify_and_map", "mapping"):
             reconstruct_site(...)            # another module's function, timed per call
     prof.to_dict()
 

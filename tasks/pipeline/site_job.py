@@ -4,16 +4,16 @@
 an artifact store, a run id and a frozen :class:`SiteJobConfig`, and returns a small
 :class:`SiteJobResult`. In order:
 
-1. each camera's still frame is fetched and judged (:func:`tasks.frames.fetch_frame`);
+1. each camera's still frame is fetched and judged (:func:`planetcal.tasks.imagery.frames.fetch_frame`);
 2. street imagery is searched around the site with the cameras' providers, selected
-   (:func:`tasks.providers.selection.select_imagery`) and fetched;
-3. the site model is built by :func:`tasks.sfm.reconstruct.reconstruct_site`, **cached in the
+   (:func:`planetcal.tasks.imagery.providers.selection.select_imagery`) and fetched;
+3. the site model is built by :func:`planetcal.tasks.sfm.reconstruct.reconstruct_site`, **cached in the
    store under the content hash of the imagery ids and the reconstruction config**, so a
    re-run with the same imagery does no reconstruction;
 4. each camera is localized in the model and gated (:mod:`planetcal.tasks.pipeline.calibrate`), **unless
    the calibration cache of the store holds its record** for the same frame bytes, site
    model content, localization/gate configs, camera prior, models and code
-   (:func:`tasks.calibrate.calibration_cache_key`): then that record is reused, re-stamped
+   (:func:`planetcal.tasks.pipeline.calibrate.calibration_cache_key`): then that record is reused, re-stamped
    with this run, and the camera's ``camera.calibration_cached`` metric is 1;
 5. the records go to Parquet parts under the run's folder
    (:func:`planetcal.catalog.parts.write_part`), and a small per-site marker says the site is done.

@@ -1,6 +1,6 @@
 """The reconstructed site in metres: geo-registration to ENU, the capture height as a second
-scale cue, and the road plane (orchestrating :mod:`tasks.sfm.georegister` and
-:mod:`tasks.sfm.ground_plane` over a pycolmap model)."""
+scale cue, and the road plane (orchestrating :mod:`planetcal.tasks.sfm.georegister` and
+:mod:`planetcal.tasks.sfm.ground_plane` over a pycolmap model)."""
 
 from __future__ import annotations
 

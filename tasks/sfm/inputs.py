@@ -108,7 +108,7 @@ def _check_inputs(
 
 def cube_face_order(rec: ImageryRecord) -> tuple[str, ...]:
     """The faces of a ``cubemap`` record's strip, left to right: the record's
-    ``extra["face_order"]`` (Bing writes it) or :data:`tasks.imagery.panorama.CUBE_FACES`."""
+    ``extra["face_order"]`` (Bing writes it) or :data:`planetcal.tasks.imagery.panorama.CUBE_FACES`."""
     order = rec.extra.get("face_order") or CUBE_FACES
     return tuple(str(f) for f in order)
 

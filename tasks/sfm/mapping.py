@@ -89,7 +89,7 @@ def verify_and_map(
     )
     out = work / "sparse"
     out.mkdir()
-    # The views' JPEGs (:func:`tasks.sfm.views.save_view`): with ``cfg.write_views`` COLMAP
+    # The views' JPEGs (:func:`planetcal.tasks.sfm.views.save_view`): with ``cfg.write_views`` COLMAP
     # reads each registered view at image_dir/<image name> for the points' colours.
     image_dir = work / "views"
     image_dir.mkdir(exist_ok=True)

@@ -1,16 +1,16 @@
 """Reconstruction: street-level imagery -> a metric, geo-registered site model.
 
 :func:`reconstruct_site` is the stage's entry and runs the steps, each in a module of its
-own: check and order the imagery (:mod:`tasks.sfm.inputs`); cut panoramas into a rig of
-perspective views, mask them and extract local features (:mod:`tasks.sfm.views`); pairs by
-retrieval and GPS/frusta (:mod:`tasks.sfm.retrieval`) and their matches; the pycolmap
-database (:mod:`tasks.sfm.database`); geometric verification and incremental mapping, each
+own: check and order the imagery (:mod:`planetcal.tasks.sfm.inputs`); cut panoramas into a rig of
+perspective views, mask them and extract local features (:mod:`planetcal.tasks.sfm.views`); pairs by
+retrieval and GPS/frusta (:mod:`planetcal.tasks.sfm.retrieval`) and their matches; the pycolmap
+database (:mod:`planetcal.tasks.sfm.database`); geometric verification and incremental mapping, each
 panorama one rig frame with fixed rig-relative poses and fixed intrinsics
-(:mod:`tasks.sfm.mapping`); dynamic-object rejection by consistency (:mod:`tasks.sfm.masks`);
+(:mod:`planetcal.tasks.sfm.mapping`); dynamic-object rejection by consistency (:mod:`planetcal.tasks.sfm.masks`);
 geo-registration to ENU, the capture height as a second scale cue and the road plane
-(:mod:`tasks.sfm.georegister_site`); and the site model written atomically
-(:mod:`tasks.sfm.site_model`) under its cache key (:mod:`tasks.sfm.cache`). What shapes the
-model is :class:`tasks.sfm.config.ReconstructionConfig`.
+(:mod:`planetcal.tasks.sfm.georegister_site`); and the site model written atomically
+(:mod:`planetcal.tasks.sfm.site_model`) under its cache key (:mod:`planetcal.tasks.sfm.cache`). What shapes the
+model is :class:`planetcal.tasks.sfm.config.ReconstructionConfig`.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def _in_threads(fn: Callable[[_T], _R], items: list[_T], workers: int) -> list[_
 
     The threads do not see the caller's profiler (a context variable): stages that run
     side by side cannot be told apart in process CPU time, so the caller times the whole
-    phase (:func:`tasks.pipeline.profiling.stage`)."""
+    phase (:func:`planetcal.tasks.pipeline.profiling.stage`)."""
     if workers <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recon") as pool:

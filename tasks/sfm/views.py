@@ -52,8 +52,8 @@ def cube_faces_from_strip(
     strip: NDArray[np.generic], order: tuple[str, ...] = CUBE_FACES
 ) -> dict[str, NDArray[np.generic]]:
     """Six S x S faces from a ``cubemap`` image (S, 6 S, C): faces side by side in ``order``
-    (how the ``bing`` provider stores them; face orientation as in :mod:`tasks.imagery.panorama`
-    and :mod:`tasks.imagery.providers.pano_math`). Raises ValueError naming the expected layout."""
+    (how the ``bing`` provider stores them; face orientation as in :mod:`planetcal.tasks.imagery.panorama`
+    and :mod:`planetcal.tasks.imagery.providers.pano_math`). Raises ValueError naming the expected layout."""
     h, w = strip.shape[:2]
     if w != 6 * h or sorted(order) != sorted(CUBE_FACES):
         raise ValueError(

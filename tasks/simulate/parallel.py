@@ -4,7 +4,7 @@ A :class:`RenderPool` renders :class:`RenderJob` s (a panorama or a camera frame
 site's static scene plus the job's own moving objects) and hands back the 8-bit images in
 job order. Each job carries everything random it needs (its moving objects, its sky, and a
 copy of the generator positioned at its sensor-noise draws, see
-:func:`tasks.simulate.sensor.skip_noise`), so an image's bytes depend only on its job: the
+:func:`planetcal.tasks.simulate.sensor.skip_noise`), so an image's bytes depend only on its job: the
 same seed gives the same bytes with 1 worker or many.
 
 Worker count: ``workers`` argument, else ``$PLANETCAL_RENDER_WORKERS``, else
@@ -62,7 +62,7 @@ class RenderJob:
     ``position`` (3,) ENU metres; ``extra_meshes`` / ``extra_textures``: this capture's
     moving objects (texture ids continue the static scene's list); ``sky`` (h, w) cloud
     cover or None; ``noise_rng``: the generator for :func:`to_srgb8`'s sensor noise (a copy
-    from :func:`tasks.simulate.sensor.skip_noise`), ``noise_sigma`` in 8-bit units."""
+    from :func:`planetcal.tasks.simulate.sensor.skip_noise`), ``noise_sigma`` in 8-bit units."""
 
     position: F64
     R_world_from: F64

@@ -1,9 +1,9 @@
 """Ray-casting renderer for the synthetic world (open3d ``RaycastingScene`` + numpy).
 
 Each output pixel's ray comes from the camera model itself: equirectangular panoramas
-through :func:`tasks.geo.ray_from_equirect`, traffic cameras through
-:meth:`tasks.camera.CameraIntrinsics.ray_from_pixel` (the distorted pixel's own ray), so
-a rendered frame follows the conventions of :mod:`tasks.geo` exactly.
+through :func:`planetcal.tasks.geo.ray_from_equirect`, traffic cameras through
+:meth:`planetcal.tasks.camera.CameraIntrinsics.ray_from_pixel` (the distorted pixel's own ray), so
+a rendered frame follows the conventions of :mod:`planetcal.tasks.geo` exactly.
 
 Anti-aliasing: textures are mipmapped and sampled trilinearly at the level matching
 the pixel's footprint on the surface, and pixels on geometric edges (object, depth or
@@ -416,10 +416,10 @@ def _rotate(v: F64, R: F64) -> F64:
 
 
 class PanoramaRays:
-    """Pixel -> world ray function of a 2:1 equirectangular panorama (tasks.geo convention).
+    """Pixel -> world ray function of a 2:1 equirectangular panorama (planetcal.tasks.geo convention).
 
     ``grid(start, stop)`` gives the rays of pixel centres ``start..stop`` (row-major) fast:
-    :func:`tasks.geo.ray_from_equirect` is separable (azimuth from the column, elevation from
+    :func:`planetcal.tasks.geo.ray_from_equirect` is separable (azimuth from the column, elevation from
     the row), so a centre row and a centre column of it are combined instead of
     evaluating trigonometry per pixel."""
 

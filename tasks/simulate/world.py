@@ -136,7 +136,7 @@ def generate_world(
     ``workers``: processes rendering the images (None: ``$PLANETCAL_RENDER_WORKERS``, else
     the CPU count, capped, or 1 for a world too small to repay starting workers; always 1
     inside a daemonic process such as a Dask worker). The world's bytes do not depend on
-    it (:mod:`tasks.simulate.parallel`).
+    it (:mod:`planetcal.tasks.simulate.parallel`).
     """
     t_start = time.perf_counter()
     out = Path(out_dir)

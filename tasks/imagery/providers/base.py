@@ -27,7 +27,7 @@ class ImageryRecord:
     """One street-level image as a provider describes it.
 
     Angles in degrees (heading: compass azimuth of a panorama's centre column or a
-    photo's optical axis; pitch up +; roll as in :mod:`tasks.geo`), positions WGS84,
+    photo's optical axis; pitch up +; roll as in :mod:`planetcal.tasks.geo`), positions WGS84,
     intrinsics in pixels of the full-size image when known.
     """
 

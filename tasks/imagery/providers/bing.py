@@ -25,7 +25,7 @@ Protocol:
    ``tileId`` is the L-digit quadkey (digit = x bit + 2 y bit, most significant first).
    The bubble key is ``base4(id)`` zero-padded to 16 digits. The faces are stitched and
    converted to an equirectangular panorama
-   (:func:`tasks.imagery.providers.pano_math.cube_to_equirect`, front face = heading =
+   (:func:`planetcal.tasks.imagery.providers.pano_math.cube_to_equirect`, front face = heading =
    centre column), levelled with ``pi``/``ro`` when ``level=True``;
    with ``as_cube=True`` the six faces are written side by side (front, right, back, left,
    up, down) as a ``cubemap`` record instead.

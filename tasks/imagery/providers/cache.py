@@ -14,7 +14,7 @@ caching imagery.
 
 In offline mode (:class:`CachedProvider` with ``offline=True``) only the cache answers: a
 search is answered from an earlier search whose circle covers the new one, a fetch from
-cached pixels; anything else is a :class:`~tasks.imagery.providers.base.ProviderError` that says
+cached pixels; anything else is a :class:`~planetcal.tasks.imagery.providers.base.ProviderError` that says
 so.
 """
 

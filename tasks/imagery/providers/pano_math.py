@@ -1,5 +1,5 @@
 """Pixel work the panorama providers share: tile stitching, cube to equirectangular,
-levelling. Conventions are :mod:`tasks.geo`'s: the panorama frame has ``x`` right, ``y``
+levelling. Conventions are :mod:`planetcal.tasks.geo`'s: the panorama frame has ``x`` right, ``y``
 down, ``z`` along the centre column; equirectangular pixel centres at +0.5.
 
 Cube faces (as Bing Streetside serves them, and as ``cubemap`` records store them) are
@@ -37,7 +37,7 @@ FACES: tuple[str, ...] = CUBE_FACES
 def face_axes(face: str) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """(d, r, u) unit vectors (3,) of a cube face in the panorama frame: where it looks, its
     image right and its image down (the columns of
-    :func:`tasks.imagery.panorama.pano_from_cube_face`)."""
+    :func:`planetcal.tasks.imagery.panorama.pano_from_cube_face`)."""
     R = pano_from_cube_face(face)
     return R[:, 2].copy(), R[:, 0].copy(), R[:, 1].copy()
 
@@ -110,7 +110,7 @@ def cube_to_equirect(faces: Mapping[str, Image], width: int | None = None) -> Im
 def level_equirect(img: Image, pitch_deg: float, roll_deg: float) -> Image:
     """Resample a panorama taken with (pitch up +, roll) so that it is level.
 
-    With ``world_from_pano = world_from_pano_rotation(h, p, r)`` (:mod:`tasks.geo`), the
+    With ``world_from_pano = world_from_pano_rotation(h, p, r)`` (:mod:`planetcal.tasks.geo`), the
     levelled panorama has ``world_from_pano_rotation(h, 0, 0)``: same heading, so only the
     rotation ``pano_from_level = Rz(-roll) Rx(-pitch)`` (independent of the heading) is
     applied.

@@ -1,7 +1,7 @@
 """Find imagery providers through the ``planetcal.providers`` entry-point group.
 
 A provider is any class with a ``name`` and the two methods of
-:class:`~tasks.imagery.providers.base.ImageryProvider`; a package makes it available by naming it
+:class:`~planetcal.tasks.imagery.providers.base.ImageryProvider`; a package makes it available by naming it
 in its ``pyproject.toml`` (see ``docs/providers.md``)::
 
     [project.entry-points."planetcal.providers"]

@@ -1,7 +1,7 @@
 """The ``synthetic`` provider: a synthetic world's street imagery (``planetcal synth``).
 
 A synth world writes all its panoramas as one local-provider folder, ``WORLD/imagery``
-(``images/`` + ``images.csv``), so this is :class:`~tasks.imagery.providers.local.LocalProvider`
+(``images/`` + ``images.csv``), so this is :class:`~planetcal.tasks.imagery.providers.local.LocalProvider`
 under another name. ``root`` may be the world folder (holding ``imagery/``) or the
 ``imagery/`` folder itself.
 """

@@ -1,7 +1,7 @@
 """Local features and matchers: ALIKED+LightGlue, XFeat+LighterGlue (ONNX) and SIFT.
 
 :func:`get_extractor` and :func:`get_matcher` dispatch on ``FeatureConfig.name`` and keep
-one instance per config per process. The learned models (``tasks.sfm.features.learned``) are
+one instance per config per process. The learned models (``planetcal.tasks.sfm.features.learned``) are
 used only when they are built; otherwise SIFT is used, with a warning that says so.
 """
 

@@ -51,7 +51,7 @@ class FeatureConfig:
 class Features:
     """Keypoints of one image.
 
-    keypoints: (N, 2) float32 pixels, centres at +0.5 (tasks.geo); descriptors: (N, D)
+    keypoints: (N, 2) float32 pixels, centres at +0.5 (planetcal.tasks.geo); descriptors: (N, D)
     float32; scores: (N,) float32; image_size: (width, height) in pixels.
     """
 

@@ -1,7 +1,7 @@
 """Learned features on the CPU through onnxruntime: ALIKED-n16 + LightGlue, XFeat + LighterGlue.
 
-The ONNX graphs come from ``planetcal models build`` (tasks.model_build.build); this module
-needs no torch. Sessions are created once per process (tasks.sfm.features.models.get_session).
+The ONNX graphs come from ``planetcal models build`` (planetcal.tasks.model_build.build); this module
+needs no torch. Sessions are created once per process (planetcal.tasks.sfm.features.models.get_session).
 Matchers run LightGlue's adaptive depth and width by default (``FeatureConfig.matcher_mode``)
 and compute each view's pair-independent part once for all its pairs (:class:`_ViewCache`);
 ``python -m benchmarks.features_speed`` measures every mode on a synthetic site's pairs.
@@ -9,7 +9,7 @@ and compute each view's pair-independent part once for all its pairs (:class:`_V
 Image handling, the same for both extractors: the (H, W, 3) uint8 RGB image is resized so
 that its longest side is at most ``cfg.resize_max`` and both sides are multiples of 32 (the
 networks' stride; the aspect ratio changes by at most 16 px per side), keypoints are found
-there and mapped back to full-size pixels with tasks.geo's convention (pixel centres at
+there and mapped back to full-size pixels with planetcal.tasks.geo's convention (pixel centres at
 +0.5): ``u_full = (x_resized + 0.5) * W / w``. The optional mask (H, W) bool, True where
 features are allowed, is applied before keypoint selection, so masked regions do not use
 up the ``cfg.max_keypoints`` budget.
@@ -152,7 +152,7 @@ class _OnnxExtractor:
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
         """Raw graph outputs: keypoints (N,2) in network pixels (centres at integers),
         scores (N,), descriptors (N,D); best score first."""
-        # The session of this thread's share of the cores (tasks.sfm.features.models.
+        # The session of this thread's share of the cores (planetcal.tasks.sfm.features.models.
         # ort_threads_shared_by): the default one unless views are extracted side by side.
         settings = extractor_settings()
         session = (
@@ -213,7 +213,7 @@ class _OnnxExtractor:
         """Give back the memory arena of every session of this extractor's graph: after a
         site's views, whose arenas (about 1.4 GB for ALIKED's 1,024-px views on two
         threads) the site's cameras would otherwise carry through their localization. A
-        blank 32 px image runs with arena shrinkage (tasks.sfm.features.models.
+        blank 32 px image runs with arena shrinkage (planetcal.tasks.sfm.features.models.
         arena_released_after_runs), which frees every chunk no run holds."""
         tensor, allowed, _ = self.prepare(np.zeros((STRIDE, STRIDE, 3), np.uint8), None)
         feeds = {"image": tensor, "allowed": allowed, "max_keypoints": np.array([1], np.int64)}

@@ -1,6 +1,6 @@
 """The ONNX models cache: where it is, what it holds, and onnxruntime sessions over it.
 
-``planetcal models build`` (tasks.model_build, the only place torch is used) writes
+``planetcal models build`` (planetcal.tasks.model_build, the only place torch is used) writes
 ``<models_dir>/manifest.json`` beside the ONNX files and the licence texts; this module
 reads them without torch. Sessions are created once per process and file.
 """
@@ -255,7 +255,7 @@ def arena_released_after_runs() -> Iterator[None]:
     frame extracted by ALIKED at 1,920 px grew the process by 1.1 GB, and by 1.0 GB more
     on the second run of the same frame; with shrinkage it ended each run within 0.5 GB
     of where it started, at no more CPU time. A site's views keep theirs until the last
-    view (tasks.sfm.features.learned._OnnxExtractor.release_arenas): shrinking after each
+    view (planetcal.tasks.sfm.features.learned._OnnxExtractor.release_arenas): shrinking after each
     view cost 15-20 % of ALIKED's extraction CPU (8 views, two threads)."""
     before = getattr(_arena_release, "on", False)
     _arena_release.on = True

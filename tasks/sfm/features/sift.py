@@ -25,7 +25,7 @@ def _gray(image: NDArray[np.uint8]) -> NDArray[Any]:
 class SiftExtractor:
     """OpenCV SIFT on the image resized so its longest side is at most ``cfg.resize_max``.
 
-    Keypoints come back in full-size pixels with centres at +0.5 (tasks.geo); descriptors
+    Keypoints come back in full-size pixels with centres at +0.5 (planetcal.tasks.geo); descriptors
     are RootSIFT (L1-normalised, square-rooted: Euclidean distance then compares them as the
     Hellinger kernel does), (N, 128) float32; scores are the detector responses.
     """
