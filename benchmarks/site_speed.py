@@ -1096,7 +1096,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "mutual nearest neighbours, NAME:features by the features' own matcher (NAME alone: "
         "ReconstructionConfig.pair_matcher's default, nearest neighbours for ALIKED)",
     )
-    ap.add_argument("--recon-preset", default="default", help="planetcal.tasks.sfm.config.PRESETS name")
+    ap.add_argument(
+        "--recon-preset", default="default", help="planetcal.tasks.sfm.config.PRESETS name"
+    )
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
     ap.add_argument(
         "--name", default=None, help="result files NAME.json/.md (default: site_speed_FEATURES)"

@@ -267,7 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--world", type=Path, default=None, help="use this world for synthcutc variants"
     )
-    ap.add_argument("--recon-preset", default="default", help="planetcal.tasks.sfm.config.PRESETS name")
+    ap.add_argument(
+        "--recon-preset", default="default", help="planetcal.tasks.sfm.config.PRESETS name"
+    )
     ap.add_argument(
         "--features",
         default=None,

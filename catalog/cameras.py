@@ -8,6 +8,11 @@ degrees clockwise from north for ``heading_deg``, metres for ``radius_m``.
 
 Relative ``image_uri`` and ``imagery_uri`` values are relative to the catalog file's
 folder; :meth:`CameraCatalog.resolve` turns them into a path or URL.
+
+Every field is bounded (lengths, ranges, no control characters); a bad row is reported
+with its row, id, the columns at fault and how to fix each (:data:`FIXES`), and
+:func:`write_error_report` writes them all to a CSV file. The module is longer than most
+because the schema, every row check and its fix belong together: they are one contract.
 """
 
 from __future__ import annotations
@@ -221,7 +226,7 @@ class RowError:
         return tuple(FIXES.get(f, "") for f in dict.fromkeys(self.fields))
 
     def __str__(self) -> str:
-        who = f"camera {self.camera_id!r}" if self.camera_id is not None else "camera <no id>"
+        who = f"camera {_show(self.camera_id)}" if self.camera_id is not None else "camera <no id>"
         return f"row {self.row} ({who}): {self.reason}"
 
 
@@ -342,12 +347,17 @@ def _providers(value: Any, known: frozenset[str] | None) -> tuple[tuple[str, ...
     for item in items:
         if not isinstance(item, str) or not item.strip():
             return (), f"providers has an empty or non-string name ({_show(item)})"
+        p = text_problem(item.strip(), "providers name", MAX_NAME_CHARS)
+        if p:
+            return (), p
         names.append(item.strip())
+    if len(names) > MAX_TAGS:
+        return (), f"providers lists {len(names)} names (at most {MAX_TAGS})"
     if known is not None:
         unknown = [n for n in names if n not in known]
         if unknown:
             return (), (
-                f"unknown provider name(s) {', '.join(repr(u) for u in unknown)} "
+                f"unknown provider name(s) {', '.join(_show(u) for u in unknown)} "
                 f"(known: {', '.join(sorted(known))})"
             )
     return tuple(dict.fromkeys(names)), None
@@ -384,80 +394,101 @@ def _tags(value: Any) -> tuple[dict[str, str], str | None]:
             return {}, f"tags is not a map ({_show(value)})"
     if not isinstance(value, dict):
         return {}, f"tags is not a map ({_show(value)})"
+    if len(value) > MAX_TAGS:
+        return {}, f"tags has {len(value)} keys (at most {MAX_TAGS})"
     out: dict[str, str] = {}
     for k, v in value.items():
         if not isinstance(k, str):
             return {}, f"tags has a non-string key ({_show(k)})"
-        out[k] = "" if v is None else str(v)
+        text = "" if v is None else str(v)
+        p = text_problem(k, "tags key", MAX_NAME_CHARS) or text_problem(
+            text, f"tags value of {_show(k)}", MAX_TAG_VALUE_CHARS
+        )
+        if p:
+            return {}, p
+        out[k] = text
     return out, None
 
 
-def validate_row(
-    raw: Mapping[str, Any], known: frozenset[str] | None = None
-) -> tuple[CameraRow | None, list[str]]:
-    """Check one raw row (column name -> value). Returns the row, or None and every
-    problem found. Uniqueness of ``camera_id`` is the caller's business."""
-    problems: list[str] = []
-    cid = raw.get("camera_id")
+def _camera_id_problem(cid: Any) -> str | None:
     if cid is None:
-        problems.append("camera_id is missing")
-    elif not isinstance(cid, str):
-        problems.append(f"camera_id is not a string ({cid!r})")
-    elif not CAMERA_ID_PATTERN.fullmatch(cid):
-        if not cid:
-            problems.append("camera_id is empty")
-        elif len(cid) > 128:
-            problems.append(f"camera_id is {len(cid)} characters long (at most 128)")
-        else:
-            bad = sorted({c for c in cid if not CAMERA_ID_PATTERN.fullmatch(c)})
-            problems.append(f"camera_id has characters outside [A-Za-z0-9_.-]: {''.join(bad)!r}")
+        return "camera_id is missing"
+    if not isinstance(cid, str):
+        return f"camera_id is not a string ({_show(cid)})"
+    if not cid:
+        return "camera_id is empty"
+    if len(cid) > 128:
+        return f"camera_id is {len(cid)} characters long (at most 128)"
+    if not CAMERA_ID_PATTERN.fullmatch(cid):
+        bad = sorted({c for c in cid if not CAMERA_ID_PATTERN.fullmatch(c)})
+        return f"camera_id has characters outside [A-Za-z0-9_.-]: {_show(''.join(bad))}"
+    if cid[0] in ".-":
+        # ".", ".." and ".x" name folders or hidden files; "-rf" reads as an option.
+        return f"camera_id {cid!r} starts with {cid[0]!r}"
+    return None
+
+
+def check_row(
+    raw: Mapping[str, Any], known: frozenset[str] | None = None
+) -> tuple[CameraRow | None, list[tuple[str, str]]]:
+    """Check one raw row (column name -> value). Returns the row, or None and every
+    problem found as (column, message). Uniqueness of ``camera_id`` is the caller's
+    business."""
+    problems: list[tuple[str, str]] = []
+
+    def add(column: str, problem: str | None) -> None:
+        if problem:
+            problems.append((column, problem))
+
+    cid = raw.get("camera_id")
+    add("camera_id", _camera_id_problem(cid))
 
     lat, p = _number(raw.get("lat"), "lat", True)
-    if p:
-        problems.append(p)
-    elif lat is not None and not -90.0 <= lat <= 90.0:
-        problems.append(f"lat {lat!r} is outside [-90, 90]")
+    add("lat", p)
+    if not p and lat is not None and not -90.0 <= lat <= 90.0:
+        add("lat", f"lat {lat!r} is outside [-90, 90]")
     lon, p = _number(raw.get("lon"), "lon", True)
-    if p:
-        problems.append(p)
-    elif lon is not None and not -180.0 <= lon <= 180.0:
-        problems.append(f"lon {lon!r} is outside [-180, 180]")
+    add("lon", p)
+    if not p and lon is not None and not -180.0 <= lon <= 180.0:
+        add("lon", f"lon {lon!r} is outside [-180, 180]")
 
     image_uri = raw.get("image_uri")
-    p = uri_problem(image_uri, "image_uri")
-    if p:
-        problems.append(p)
+    add("image_uri", uri_problem(image_uri, "image_uri"))
 
     heading, p = _number(raw.get("heading_deg"), "heading_deg", False)
-    if p:
-        problems.append(p)
+    add("heading_deg", p)
+    if not p and heading is not None:
+        if not -360.0 <= heading <= 360.0:
+            add("heading_deg", f"heading_deg {heading!r} is outside [-360, 360]")
+        else:
+            # A compass azimuth: -90 and 270 are one direction; values in [0, 360) stay
+            # exactly as written.
+            heading %= 360.0
     radius, p = _number(raw.get("radius_m"), "radius_m", False)
-    if p:
-        problems.append(p)
-    elif radius is not None and radius <= 0:
-        problems.append(f"radius_m {radius!r} is not positive")
+    add("radius_m", p)
+    if not p and radius is not None and radius <= 0:
+        add("radius_m", f"radius_m {radius!r} is not positive")
+    elif not p and radius is not None and radius > MAX_RADIUS_M:
+        add("radius_m", f"radius_m {radius!r} is above {MAX_RADIUS_M:g} m")
 
     providers, p = _providers(raw.get("providers"), known)
-    if p:
-        problems.append(p)
+    add("providers", p)
     enabled, p = _enabled(raw.get("enabled"))
-    if p:
-        problems.append(p)
+    add("enabled", p)
     tags, p = _tags(raw.get("tags"))
-    if p:
-        problems.append(p)
+    add("tags", p)
 
     imagery_uri = raw.get("imagery_uri")
     if imagery_uri is not None:
-        p = uri_problem(imagery_uri, "imagery_uri", folder=True)
-        if p:
-            problems.append(p)
+        add("imagery_uri", uri_problem(imagery_uri, "imagery_uri", folder=True))
 
     sha = raw.get("frame_sha256")
     if sha is not None and not (isinstance(sha, str) and _SHA256_RE.fullmatch(sha)):
-        problems.append(f"frame_sha256 is not 64 hex digits ({_show(sha)})")
+        add("frame_sha256", f"frame_sha256 is not 64 hex digits ({_show(sha)})")
 
     name = raw.get("name")
+    if name is not None:
+        add("name", text_problem(str(name), "name", MAX_NAME_CHARS))
     if problems:
         return None, problems
     assert isinstance(cid, str) and isinstance(image_uri, str)
@@ -481,6 +512,14 @@ def validate_row(
     )
 
 
+def validate_row(
+    raw: Mapping[str, Any], known: frozenset[str] | None = None
+) -> tuple[CameraRow | None, list[str]]:
+    """:func:`check_row` with the problems as messages only (each starts with its column)."""
+    row, problems = check_row(raw, known)
+    return row, [msg for _, msg in problems]
+
+
 def validate_rows(
     raws: Iterable[Mapping[str, Any]], known: frozenset[str] | None = None
 ) -> tuple[list[CameraRow], list[RowError]]:
@@ -490,19 +529,63 @@ def validate_rows(
     errors: list[RowError] = []
     first_row: dict[str, int] = {}
     for i, raw in enumerate(raws):
-        row, problems = validate_row(raw, known)
+        row, problems = check_row(raw, known)
         cid = raw.get("camera_id")
         if isinstance(cid, str):
             if cid in first_row:
-                problems.append(f"duplicate camera_id (first at row {first_row[cid]})")
+                problems.append(
+                    ("camera_id", f"duplicate camera_id (first at row {first_row[cid]})")
+                )
                 row = None
             else:
                 first_row[cid] = i
         if row is None:
-            errors.append(RowError(i, cid if isinstance(cid, str) else None, "; ".join(problems)))
+            errors.append(
+                RowError(
+                    i,
+                    cid if isinstance(cid, str) else None,
+                    "; ".join(msg for _, msg in problems),
+                    tuple(col for col, _ in problems),
+                )
+            )
         else:
             good.append(row)
     return good, errors
+
+
+SHOWN_ERRORS = 50
+"""How many bad rows a person is shown before the summary (the rest go to the report)."""
+
+REPORT_COLUMNS: tuple[str, ...] = ("row", "camera_id", "fields", "reason", "fix")
+
+
+def error_summary(errors: Iterable[RowError]) -> dict[str, int]:
+    """How many bad rows each column spoiled, commonest first."""
+    counts: dict[str, int] = {}
+    for e in errors:
+        for f in dict.fromkeys(e.fields or ("row",)):
+            counts[f] = counts.get(f, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
+def write_error_report(errors: Iterable[RowError], path: str | os.PathLike[str]) -> Path:
+    """Write every bad row to a CSV file (:data:`REPORT_COLUMNS`: 0-based row, camera_id,
+    the columns at fault, the reason and how to fix it), atomically; returns the path."""
+    import csv
+
+    dest = Path(path)
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", encoding="utf-8", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(REPORT_COLUMNS)
+            for e in errors:
+                cid = "" if e.camera_id is None else e.camera_id[: _SHOWN_CHARS * 4]
+                w.writerow([e.row, cid, " ".join(dict.fromkeys(e.fields)), e.reason,
+                            "; ".join(x for x in e.fixes if x)])  # fmt: skip
+
+    atomic_write(dest, write)
+    return dest
 
 
 def _provider_names(providers: Collection[str] | None) -> frozenset[str] | None:

@@ -38,6 +38,7 @@ from planetcal.catalog.parts import (
     read_manifest,
     utc_timestamp,
 )
+from planetcal.catalog.sql_check import one_line, read_only_problem
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -353,7 +354,9 @@ def _check_manifest(
         raise IngestError(f"run {run_id!r}: {exc} (nothing was ingested)") from exc
     missing = sorted(f"{t}/{name}" for (t, name) in manifest if (t, name) not in hashes)
     if missing:
-        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        shown = ", ".join(missing[:5]) + (
+            f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        )
         raise IngestError(
             f"run {run_id!r} is incomplete: {len(missing)} part(s) listed in its manifest are "
             f"missing from {run_dir / 'parts'} ({shown}); restore them or re-run the run's "
@@ -540,91 +543,6 @@ def ingest_run(
 
 # --- read-only queries -------------------------------------------------------------------
 
-# Query-tree nodes a read-only statement may contain (DuckDB's serialized SQL); anything
-# else (a DELETE/INSERT/UPDATE inside a CTE, a node type added by a later DuckDB) is refused.
-_READ_ONLY_NODES = frozenset({"SELECT_NODE", "SET_OPERATION_NODE", "RECURSIVE_CTE_NODE", "CTE_NODE"})
-
-
-def _one_line(exc: BaseException) -> str:
-    """A DuckDB error on one line (its caret lines under the SQL dropped)."""
-    lines = [ln.strip() for ln in str(exc).splitlines()]
-    keep = [ln for ln in lines if ln and not ln.startswith("LINE ") and set(ln) != {"^"}]
-    return " ".join(keep)
-
-
-def _node_types(tree: Any) -> set[str]:
-    """Every ``type`` value ending in ``_NODE`` anywhere in a serialized statement."""
-    out: set[str] = set()
-    stack = [tree]
-    while stack:
-        item = stack.pop()
-        if isinstance(item, dict):
-            t = item.get("type")
-            if isinstance(t, str) and t.endswith("_NODE"):
-                out.add(t)
-            stack.extend(item.values())
-        elif isinstance(item, list):
-            stack.extend(item)
-    return out
-
-
-def _explained(sql: str) -> str:
-    """The statement an ``EXPLAIN [ANALYZE] [(options)]`` statement explains, found with
-    DuckDB's tokenizer (comments, the EXPLAIN and ANALYZE keywords and the option list
-    skipped)."""
-    tokens = [(off, kind) for off, kind in duckdb.tokenize(sql) if kind != duckdb.token_type.comment]
-    i = 1  # tokens[0] is EXPLAIN: the parser said the statement is one
-    if i < len(tokens) and tokens[i][1] == duckdb.token_type.keyword:
-        word = sql[tokens[i][0] : tokens[i + 1][0] if i + 1 < len(tokens) else len(sql)]
-        if word.strip().lower() == "analyze":
-            i += 1
-    if i < len(tokens) and sql[tokens[i][0]] == "(":
-        depth = 0
-        while i < len(tokens):
-            ch = sql[tokens[i][0]]
-            depth += ch == "("
-            depth -= ch == ")"
-            i += 1
-            if depth == 0:
-                break
-    if i >= len(tokens):
-        raise QueryRefused("EXPLAIN of nothing: give EXPLAIN SELECT ...")
-    return sql[tokens[i][0] :]
-
-
-def _check_read_only(con: duckdb.DuckDBPyConnection, sql: str, explained: bool = False) -> None:
-    """Raise :class:`QueryRefused` unless ``sql`` is exactly one SELECT (or an EXPLAIN of
-    one) whose query tree holds only read-only nodes, judged by DuckDB's parser."""
-    try:
-        statements = con.extract_statements(sql)
-    except duckdb.Error as exc:
-        raise QueryRefused(f"SQL does not parse: {_one_line(exc)}") from None
-    if len(statements) != 1:
-        raise QueryRefused(f"give exactly one SQL statement (got {len(statements)})")
-    kind = statements[0].type
-    if kind == duckdb.StatementType.EXPLAIN and not explained:
-        inner = _explained(sql)
-        try:
-            _check_read_only(con, inner, explained=True)
-        except QueryRefused as exc:
-            raise QueryRefused(f"EXPLAIN is allowed of a SELECT only: {exc}") from None
-        return
-    if kind != duckdb.StatementType.SELECT:
-        raise QueryRefused(
-            f"{kind.name} statements are refused: the query command is read-only "
-            "(use SELECT; the catalog changes only through import and ingest)"
-        )
-    tree = json.loads(con.execute("SELECT json_serialize_sql(?)", [sql]).fetchall()[0][0])
-    if tree.get("error"):
-        raise QueryRefused(f"SQL cannot be checked: {tree.get('error_message', 'unknown error')}")
-    bad = sorted(_node_types(tree) - _READ_ONLY_NODES)
-    if bad:
-        what = ", ".join(b.removesuffix("_NODE").removesuffix("_QUERY").lower() for b in bad)
-        raise QueryRefused(
-            f"the statement writes ({what}, for example in a WITH clause): the query "
-            "command is read-only"
-        )
-
 
 def query(db_path: str | os.PathLike[str], sql: str) -> pa.Table:
     """Run ONE read-only statement (SELECT, including WITH/FROM/DESCRIBE/SHOW forms, or
@@ -636,14 +554,16 @@ def query(db_path: str | os.PathLike[str], sql: str) -> pa.Table:
     locked. Anything else raises :class:`QueryRefused` (one line) before it runs."""
     con = open_catalog(db_path, read_only=True, sandbox=True)
     try:
-        _check_read_only(con, sql)
+        why = read_only_problem(con, sql)
+        if why:
+            raise QueryRefused(why)
         try:
             return con.sql(sql).to_arrow_table()
         except duckdb.PermissionException as exc:
             raise QueryRefused(
-                f"{_one_line(exc)}: the query command reads the catalog's tables only"
+                f"{one_line(exc)}: the query command reads the catalog's tables only"
             ) from None
         except duckdb.Error as exc:
-            raise CatalogDBError(f"query failed: {_one_line(exc)}") from None
+            raise CatalogDBError(f"query failed: {one_line(exc)}") from None
     finally:
         con.close()

@@ -42,7 +42,9 @@ def _stdout() -> Console:
 
 
 def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
-    Console(stderr=True, highlight=False).print(Text(f"error: {message}", style="bold red"))
+    Console(stderr=True, highlight=False, soft_wrap=True).print(
+        Text(f"error: {message}", style="bold red")
+    )
     return typer.Exit(code)
 
 
@@ -248,7 +250,7 @@ def plan_command(
         raise _fail(str(exc)) from exc
     print_plan(plan, fmt)
     if cat.errors:
-        Console(stderr=True, highlight=False).print(
+        Console(stderr=True, highlight=False, soft_wrap=True).print(
             Text(f"{len(cat.errors)} bad row(s) left out of the plan", style="red")
         )
     raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)

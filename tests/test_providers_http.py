@@ -165,5 +165,11 @@ def test_secrets_are_redacted_from_logs_and_errors(
     assert "***" in str(info.value) and info.value.__cause__ is None
     assert "***" in caplog.text  # httpx's request lines were there, redacted
     assert_secret_absent(secret, caplog, extra=str(info.value) + repr(info.value.args))
-    register_secret("abc")  # too short to redact safely: ignored
-    assert redact("abc") == "abc"
+
+    # A token shorter than 4 characters is redacted where it stands alone, not inside
+    # longer words (the registry is swapped so that it stays out of other tests).
+    from planetcal.tasks.imagery.providers import http as http_layer
+
+    monkeypatch.setattr(http_layer, "_secrets", set())
+    register_secret("abc")
+    assert redact("key=abc&x=1 abcd dabc") == "key=***&x=1 abcd dabc"

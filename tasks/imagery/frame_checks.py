@@ -73,6 +73,7 @@ class FrameConfig:
     max_pixels: int = 8192 * 8192
     min_side_px: int = 64
     stream_timeout_s: float = 30.0  # hard limit on decoding one frame from a stream
+    deadline_s: float = 120.0  # hard limit on one download, every attempt and redirect included
     hls_backend: Literal["auto", "ffmpeg", "opencv"] = "auto"
     ffmpeg_binary: str = "ffmpeg"
     analysis_px: int = 320

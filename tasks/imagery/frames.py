@@ -9,7 +9,10 @@ A camera's ``image_uri`` is one of
   to be a playlist): one frame is decoded with the ``ffmpeg`` binary (or, without it,
   OpenCV's FFmpeg backend), under a hard time limit.
 
-Downloads get connect/read time-outs, retries with exponential back-off on time-outs,
+Downloads get connect/read time-outs and a total deadline (``FrameConfig.deadline_s``, so a
+server that trickles bytes cannot hold a site), redirects checked hop by hop against
+``FrameConfig.allowed_hosts`` (at most :data:`MAX_REDIRECTS`), retries with exponential
+back-off on time-outs,
 connection failures, 429 and 5xx (never on other 4xx), a byte limit enforced while
 streaming, and the image checks of the provider layer
 (:mod:`tasks.imagery.providers.images`: decodable, pixel limit); an HTML/text error page
@@ -52,6 +55,7 @@ from planetcal.tasks.imagery.frame_checks import (
     judge_frame,
     redact_uri,
 )
+from planetcal.tasks.imagery.providers.http import Deadline, host_fence
 from planetcal.tasks.imagery.providers.images import (
     ImageLimits,
     InvalidImageError,
@@ -81,6 +85,8 @@ HLS_CONTENT_TYPES = (
 )
 _STILL_CONTENT_TYPES = ("image/", "application/octet-stream", "binary/octet-stream")
 _TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
+MAX_REDIRECTS = 10
+"""Redirect hops one frame download follows; more is a loop or a misconfigured server."""
 
 
 @dataclass(frozen=True)
@@ -226,17 +232,55 @@ def http_get(uri: str, cfg: FrameConfig) -> tuple[bytes, str | None, int]:
     )
     headers = {"User-Agent": cfg.user_agent, "Accept": "image/*, */*;q=0.5"}
     tries = {"n": 0}
+    deadline = Deadline(cfg.deadline_s)
+
+    def late() -> FrameError:
+        return FrameError(
+            "timeout",
+            f"no complete answer within the deadline of {cfg.deadline_s:g} s "
+            f"({tries['n']} attempt(s)); the camera's server is too slow",
+            uri,
+        )
+
+    def off_fence(host: str, url: str) -> FrameError:
+        return FrameError(
+            "network",
+            f"redirected to host {host}, which is not in FrameConfig.allowed_hosts "
+            f"({', '.join(cfg.allowed_hosts or ()) or 'none'}): network access is restricted",
+            uri,
+        )
 
     def _log_retry(state: RetryCallState) -> None:
         exc = state.outcome.exception() if state.outcome else None
         log.debug("retrying %s after attempt %d: %r", redact_uri(uri), state.attempt_number, exc)
 
     def _get() -> tuple[bytes, str | None]:
+        if deadline.passed:
+            raise late()
         tries["n"] += 1
+        try:
+            return _get_once()
+        except httpx.TooManyRedirects:
+            raise FrameError(
+                "network", f"more than {MAX_REDIRECTS} redirects (a redirect loop?)", uri
+            ) from None
+        except httpx.HTTPError:
+            if deadline.passed:
+                raise late() from None
+            raise
+
+    def _get_once() -> tuple[bytes, str | None]:
         with (
-            httpx.Client(timeout=timeout, headers=headers, follow_redirects=True) as client,
-            client.stream("GET", uri) as resp,
+            httpx.Client(
+                timeout=deadline.cap(timeout),
+                headers=headers,
+                follow_redirects=True,
+                max_redirects=MAX_REDIRECTS,
+                event_hooks={"request": [host_fence(cfg.allowed_hosts, off_fence)]},
+            ) as client,
+            client.stream("GET", uri, extensions={"trace": deadline.trace}) as resp,
         ):
+            deadline.watch(resp.extensions.get("network_stream"))
             if resp.status_code in _TRANSIENT_STATUS:
                 raise _TransientHTTPError(resp.status_code)
             if resp.status_code >= 400:
@@ -260,19 +304,24 @@ def http_get(uri: str, cfg: FrameConfig) -> tuple[bytes, str | None, int]:
                     raise FrameError(
                         "too_large", f"body exceeds max_bytes={cfg.max_bytes} bytes", uri
                     )
+                if deadline.passed:
+                    raise late()
                 chunks.append(chunk)
             return b"".join(chunks), ctype
 
+    backoff = wait_exponential(multiplier=cfg.backoff_s, max=cfg.max_backoff_s)
     retrying = Retrying(
         stop=stop_after_attempt(max(1, cfg.attempts)),
-        wait=wait_exponential(multiplier=cfg.backoff_s, max=cfg.max_backoff_s),
+        # No wait outlasts the deadline (the next attempt then reports it).
+        wait=lambda state: min(backoff(state), max(deadline.remaining(), 0.0)),
         retry=retry_if_exception(_is_transient),
         before_sleep=_log_retry,
         reraise=True,
     )
     # Raised ``from None``: httpx's exceptions carry the request URL, which may hold keys.
     try:
-        data, ctype = retrying(_get)
+        with deadline:
+            data, ctype = retrying(_get)
     except FrameError:
         raise
     except httpx.InvalidURL as exc:

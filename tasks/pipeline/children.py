@@ -18,7 +18,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import planetcal
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.pipeline.site_task import (
@@ -35,8 +34,9 @@ from planetcal.tasks.record import CalibrationRecord
 
 log = get_logger(__name__)
 
-# The folder holding the planetcal package, for the children's import path.
-PACKAGE_PARENT = Path(planetcal.__file__).resolve().parent.parent
+# The folder holding the planetcal package (planetcal/tasks/pipeline/ lies under it, in a
+# checkout through planetcal/'s links), for the children's import path.
+PACKAGE_PARENT = Path(__file__).absolute().parents[3]
 
 
 def run_child(

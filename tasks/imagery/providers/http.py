@@ -1,6 +1,11 @@
 """The HTTP layer every network provider goes through.
 
-* A timeout on every request (:attr:`HttpConfig.timeout_s`).
+* A timeout on every read (:attr:`HttpConfig.timeout_s`) and a total deadline on every
+  request, retries and waits included (:attr:`HttpConfig.deadline_s`, :class:`Deadline`):
+  a server that trickles a byte every few seconds is cut off at the deadline.
+* Redirects are followed up to :attr:`HttpConfig.max_redirects` hops (a loop ends with a
+  clear error), each hop's host checked against :attr:`HttpConfig.allowed_hosts` exactly
+  like the first URL.
 * Retries with exponential backoff and jitter on 429, 5xx and connection errors, honouring
   ``Retry-After`` (seconds or an HTTP date, capped by :attr:`HttpConfig.max_retry_after_s`);
   after the last attempt, :class:`~tasks.imagery.providers.base.ProviderUnavailable` with the
@@ -12,16 +17,23 @@
   credential read is registered with :func:`register_secret` and redacted from every log
   record of the process (a log-record factory) and from every exception message this
   module raises (exceptions are raised ``from None`` so that no library exception holding
-  a URL with a key in it rides along as ``__cause__``).
+  a URL with a key in it rides along as ``__cause__``). Secrets shorter than 4 characters
+  are redacted where they stand alone (not inside a longer word), so that a 2-character
+  token does not turn every message into asterisks.
 * Image downloads are streamed with a byte limit and validated
   (:mod:`tasks.imagery.providers.images`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import email.utils
+import json
 import logging
+import math
 import random
+import re
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -52,6 +64,9 @@ REDACTED = "***"
 
 # --- secrets and redaction ----------------------------------------------------------
 
+SHORT_SECRET_CHARS = 4
+"""Secrets shorter than this are redacted only where they stand alone (see module doc)."""
+
 _secrets: set[str] = set()
 _secrets_lock = threading.Lock()
 _factory_installed = False
@@ -59,23 +74,40 @@ _factory_installed = False
 
 def register_secret(value: str | None) -> None:
     """Redact ``value`` from every log record and from this layer's exceptions."""
-    if not value or len(value) < 4:
+    if not value:
         return
     with _secrets_lock:
         _secrets.add(value)
     _install_log_redaction()
 
 
-def redact(text: str) -> str:
-    """``text`` with every registered secret (and its URL-encoded form) replaced."""
-    if not _secrets:
-        return text
+def _forms(secret: str) -> set[str]:
+    """The ways a secret is echoed: as is, URL-encoded (path and query styles), and
+    escaped inside a Python repr or a JSON string (a token holding a quote)."""
     from urllib.parse import quote, quote_plus
 
-    for s in sorted(_secrets, key=len, reverse=True):
-        for form in {s, quote(s, safe=""), quote_plus(s)}:
-            if form in text:
+    forms = {secret, quote(secret, safe=""), quote(secret), quote_plus(secret)}
+    forms.add(json.dumps(secret)[1:-1])
+    forms.add(json.dumps(secret, ensure_ascii=False)[1:-1])
+    forms.add(repr(secret)[1:-1])
+    return {f for f in forms if f}
+
+
+def redact(text: str) -> str:
+    """``text`` with every registered secret (and its encoded forms) replaced."""
+    if not _secrets:
+        return text
+    with _secrets_lock:
+        secrets = sorted(_secrets, key=len, reverse=True)
+    for s in secrets:
+        for form in sorted(_forms(s), key=len, reverse=True):
+            if form not in text:
+                continue
+            if len(s) >= SHORT_SECRET_CHARS:
                 text = text.replace(form, REDACTED)
+            else:
+                pattern = rf"(?<![A-Za-z0-9]){re.escape(form)}(?![A-Za-z0-9])"
+                text = re.sub(pattern, REDACTED, text)
     return text
 
 
@@ -134,6 +166,120 @@ class HttpConfig:
     user_agent: str = "planetcal (+https://github.com/planetcal)"
     image_limits: ImageLimits = field(default_factory=ImageLimits)
     max_json_bytes: int = 32 * 1024 * 1024
+    # The whole of one request, every attempt, redirect and wait included: above the
+    # longest legitimate path (4 Retry-After waits of max_retry_after_s plus transfers).
+    deadline_s: float = 600.0
+    max_redirects: int = 10
+    # None: any host. A tuple: the only hosts a request or any of its redirects may reach.
+    allowed_hosts: tuple[str, ...] | None = None
+
+
+# --- deadlines ---------------------------------------------------------------------------
+
+
+class Deadline:
+    """A wall-clock limit on one whole fetch (all attempts, redirects and waits).
+
+    Per-read timeouts do not bound a fetch whose server sends a byte every few seconds;
+    this does. Use as a context manager around the fetch; pass :meth:`trace` as the
+    request's ``trace`` extension (httpcore calls it with every connection it opens) and
+    :meth:`cap` the request's timeouts. When the deadline passes, a timer thread shuts the
+    sockets of the fetch down, so a read blocked in the middle of headers or body returns
+    at once; :attr:`passed` then tells the caller why its request failed."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = float(seconds)
+        self._end = time.monotonic() + self.seconds
+        self._lock = threading.Lock()
+        self._streams: list[Any] = []
+        self._expired = False
+        self._done = False
+        self._timer: threading.Timer | None = None
+
+    def remaining(self) -> float:
+        """Seconds left (negative once passed)."""
+        return self._end - time.monotonic()
+
+    @property
+    def passed(self) -> bool:
+        return self._expired or self.remaining() <= 0
+
+    def cap(self, timeout: httpx.Timeout) -> httpx.Timeout:
+        """``timeout`` with no part longer than the time left."""
+        left = max(self.remaining(), 0.001)
+
+        def c(v: float | None) -> float:
+            return left if v is None else min(v, left)
+
+        return httpx.Timeout(
+            connect=c(timeout.connect), read=c(timeout.read), write=c(timeout.write),
+            pool=c(timeout.pool),
+        )  # fmt: skip
+
+    def trace(self, event: str, info: Mapping[str, Any]) -> None:
+        """httpcore's ``trace`` extension: watch every connection the fetch opens."""
+        if event in ("connection.connect_tcp.complete", "connection.start_tls.complete"):
+            self.watch(info.get("return_value"))
+
+    def watch(self, stream: Any) -> None:
+        """Cut ``stream`` (an httpcore network stream) when the deadline passes."""
+        if stream is None:
+            return
+        with self._lock:
+            self._streams.append(stream)
+            expired = self._expired and not self._done
+        if expired:
+            self._cut(stream)
+
+    def __enter__(self) -> Deadline:
+        if math.isfinite(self.seconds):
+            self._timer = threading.Timer(max(self.remaining(), 0.0), self._expire)
+            self._timer.daemon = True
+            self._timer.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._done = True
+            self._streams.clear()
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _expire(self) -> None:
+        with self._lock:
+            if self._done:
+                return
+            self._expired = True
+            streams = list(self._streams)
+        for st in streams:
+            self._cut(st)
+
+    @staticmethod
+    def _cut(stream: Any) -> None:
+        try:
+            sock = stream.get_extra_info("socket")
+        except Exception:
+            sock = None
+        if sock is None:
+            return
+        with contextlib.suppress(OSError):  # already closed
+            sock.shutdown(socket.SHUT_RDWR)
+
+
+def host_fence(
+    allowed: tuple[str, ...] | None, refuse: Callable[[str, str], BaseException]
+) -> Callable[[httpx.Request], None]:
+    """An httpx ``request`` event hook (called for the first request and for every redirect
+    hop) that raises ``refuse(host, url)`` for a host not in ``allowed`` (None: any)."""
+
+    def check(request: httpx.Request) -> None:
+        if allowed is None:
+            return
+        host = request.url.host
+        if host not in allowed:
+            raise refuse(host, str(request.url))
+
+    return check
 
 
 # --- rate limiting ----------------------------------------------------------------------
@@ -230,11 +376,23 @@ class HttpClient:
         self.credential_env = tuple(credential_env)
         self._sleep = sleep
         self._limiter = rate_limiter(provider, self.cfg.rate_per_s)
-        timeout = httpx.Timeout(self.cfg.timeout_s, connect=self.cfg.connect_timeout_s)
+        self._timeout = httpx.Timeout(self.cfg.timeout_s, connect=self.cfg.connect_timeout_s)
+
+        def refuse(host: str, url: str) -> ProviderError:
+            return ProviderError(
+                redact(
+                    f"{self.provider}: a request went to host {host} (URL {url}), which is "
+                    f"not in the allowed hosts ({', '.join(self.cfg.allowed_hosts or ()) or 'none'})"
+                    ": network access is restricted"
+                )
+            )
+
         self._client = httpx.Client(
-            timeout=timeout,
+            timeout=self._timeout,
             headers={"User-Agent": self.cfg.user_agent, **dict(headers or {})},
             follow_redirects=True,
+            max_redirects=self.cfg.max_redirects,
+            event_hooks={"request": [host_fence(self.cfg.allowed_hosts, refuse)]},
             transport=transport,
         )
         self.requests_sent = 0
@@ -297,13 +455,23 @@ class HttpClient:
         headers: Mapping[str, str] | None,
         accept: Callable[[httpx.Response], None] | None,
         max_bytes: int,
+        deadline: Deadline,
     ) -> tuple[httpx.Response, bytes]:
         self._limiter.wait()
+        if deadline.passed:
+            raise self._deadline_error(what, deadline)
         self.requests_sent += 1
         try:
             with self._client.stream(
-                method, url, params=params, json=json_body, headers=headers
+                method,
+                url,
+                params=params,
+                json=json_body,
+                headers=headers,
+                timeout=deadline.cap(self._timeout),
+                extensions={"trace": deadline.trace},
             ) as resp:
+                deadline.watch(resp.extensions.get("network_stream"))
                 if resp.status_code in RETRY_STATUS:
                     resp.read()
                     raise _Retryable(
@@ -330,11 +498,33 @@ class HttpClient:
                             f"{self.provider}: {what}: response exceeds the limit of "
                             f"{max_bytes} bytes"
                         )
+                    if deadline.passed:
+                        raise self._deadline_error(what, deadline, total)
                     chunks.append(chunk)
                 return resp, b"".join(chunks)
+        except httpx.TooManyRedirects:
+            raise ProviderError(
+                redact(
+                    f"{self.provider}: {what}: more than {self.cfg.max_redirects} redirects "
+                    "(a redirect loop?); the service's URL is wrong"
+                )
+            ) from None
         except (httpx.TransportError, httpx.StreamError) as exc:
+            if deadline.passed:
+                raise self._deadline_error(what, deadline) from None
             # Connection refused/reset, time-outs, a body cut short of its Content-Length.
             raise _Retryable(redact(f"{what}: {type(exc).__name__}: {exc}")) from None
+
+    def _deadline_error(
+        self, what: str, deadline: Deadline, received: int | None = None
+    ) -> ProviderUnavailable:
+        got = f" ({received} bytes received)" if received is not None else ""
+        return ProviderUnavailable(
+            redact(
+                f"{self.provider}: {what}: no complete answer within the deadline of "
+                f"{deadline.seconds:g} s{got}; the service is too slow, try again later"
+            )
+        )
 
     def request(
         self,
@@ -354,18 +544,22 @@ class HttpClient:
         ``accept`` may raise to refuse a response before its body is read (content type).
         """
         limit = max_bytes if max_bytes is not None else self.cfg.max_json_bytes
+        deadline = Deadline(self.cfg.deadline_s)
         retrying = Retrying(
             stop=stop_after_attempt(max(1, self.cfg.max_attempts)),
-            wait=self._wait_s,
+            # No wait outlasts the deadline (the next attempt then reports it).
+            wait=lambda state: min(self._wait_s(state), max(deadline.remaining(), 0.0)),
             retry=retry_if_exception(lambda e: isinstance(e, _Retryable)),
             before_sleep=self._before_sleep,
             sleep=self._sleep,
             reraise=True,
         )
         try:
-            resp, body = retrying(
-                self._once, method, url, what, params, json, headers, accept, limit
-            )
+            with deadline:
+                resp, body = retrying(
+                    self._once, method, url, what, params, json, headers, accept, limit,
+                    deadline,
+                )  # fmt: skip
         except _Retryable as exc:
             raise ProviderUnavailable(
                 f"{self.provider}: {exc.reason} (gave up after {self.cfg.max_attempts} "
