@@ -198,10 +198,11 @@ def write_part(
     dest = Path(run_dir) / "parts" / table / f"{name}.parquet"
     atomic_write(dest, lambda tmp: pq.write_table(arrow, tmp))
     entry = {"table": table, "part": dest.name, "sha256": file_sha256(dest), "rows": len(clean)}
-    atomic_write(
-        manifest_entry_path(run_dir, table, name),
-        lambda tmp: Path(tmp).write_text(json.dumps(entry, sort_keys=True), "utf-8"),
-    )
+
+    def write_entry(tmp: str) -> None:
+        Path(tmp).write_text(json.dumps(entry, sort_keys=True), "utf-8")
+
+    atomic_write(manifest_entry_path(run_dir, table, name), write_entry)
     return dest
 
 
@@ -227,6 +228,17 @@ def manifest_entry_path(run_dir: str | os.PathLike[str], table: str, part_name: 
     part when the run folder is staged for a remote store)."""
     name = part_name.removesuffix(".parquet")
     return Path(run_dir) / "parts" / MANIFEST_DIR / table / f"{name}.json"
+
+
+def manifest_entry_of(part: str | os.PathLike[str]) -> Path | None:
+    """The manifest entry of a part file ``RUN_DIR/parts/<table>/<name>.parquet``; None for
+    a path that is not a part."""
+    path = Path(part)
+    if path.suffix != ".parquet" or path.parent.name not in PART_SCHEMAS:
+        return None
+    if path.parent.parent.name != "parts":
+        return None
+    return manifest_entry_path(path.parent.parent.parent, path.parent.name, path.stem)
 
 
 def read_manifest(run_dir: str | os.PathLike[str]) -> dict[tuple[str, str], dict[str, Any]]:

@@ -24,7 +24,14 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from planetcal.catalog.cameras import CameraCatalog, CatalogFileError, read_cameras
+from planetcal.catalog.cameras import (
+    SHOWN_ERRORS,
+    CameraCatalog,
+    CatalogFileError,
+    error_summary,
+    read_cameras,
+    write_error_report,
+)
 from planetcal.catalog.db import (
     SCHEMA_VERSION,
     CatalogDBError,
@@ -75,17 +82,32 @@ def _read(path: str) -> CameraCatalog:
         raise _fail(str(exc)) from exc
 
 
-def _report(cat: CameraCatalog, console: Console) -> None:
-    """A table of every bad row, then a one-line summary."""
+def _report(cat: CameraCatalog, console: Console, report: Path | None = None) -> None:
+    """The first bad rows as a table, a summary by column, and a one-line count; every bad
+    row goes to ``report`` (a CSV file), and to ``<catalog>.errors.csv`` in the current
+    folder when there are more than the table shows."""
     if cat.errors:
-        table = Table(title=f"{len(cat.errors)} bad row(s) in {cat.source}", show_lines=False)
+        shown = cat.errors[:SHOWN_ERRORS]
+        more = len(cat.errors) - len(shown)
+        title = f"{len(cat.errors)} bad row(s) in {cat.source}" + (
+            f" (the first {len(shown)})" if more else ""
+        )
+        table = Table(title=title, show_lines=False)
         table.add_column("row", justify="right", no_wrap=True)
         table.add_column("camera_id", overflow="fold")
         table.add_column("reason", overflow="fold")
-        for e in cat.errors:
-            cid = Text("<missing>", style="dim") if e.camera_id is None else Text(e.camera_id)
-            table.add_row(str(e.row), cid, Text(e.reason))
+        table.add_column("fix", overflow="fold")
+        for e in shown:
+            cid = Text("<missing>", style="dim") if e.camera_id is None else Text(e.camera_id[:128])
+            table.add_row(str(e.row), cid, Text(e.reason), Text("; ".join(f for f in e.fixes if f)))
         console.print(table)
+        by_field = ", ".join(f"{k} {v}" for k, v in error_summary(cat.errors).items())
+        console.print(Text(f"bad rows by column: {by_field}"))
+        if report is None and more:
+            report = Path(f"{Path(str(cat.source)).stem}.errors.csv")
+        if report is not None:
+            write_error_report(cat.errors, report)
+            console.print(Text(f"all {len(cat.errors)} bad rows written to {report}"))
     style = "red" if cat.errors else "green"
     console.print(
         Text(
@@ -115,14 +137,21 @@ def _emit_report(
 def validate_command(
     path: str = typer.Argument(..., help=PATH_HELP),
     fmt: OutputFormat = format_option(),
+    report: Path | None = typer.Option(
+        None,
+        "--report",
+        help="Write every bad row (row, camera_id, fields, reason, fix) to "
+        "this CSV file (default with more than 50 bad rows: <catalog>.errors.csv here).",
+    ),
 ) -> None:
-    """Check a camera catalog and list every bad row with its reason.
+    """Check a camera catalog: the first bad rows with their reason and fix, a summary, and
+    the full list in a CSV report.
 
     Exit 0 when all rows are good, 1 when any row is bad, 2 when the file cannot be read or
     lacks a required column."""
     cat = _read(path)
     if fmt is OutputFormat.table:
-        _report(cat, _stdout())
+        _report(cat, _stdout(), report)
     else:
         _emit_report(cat, fmt)
     raise typer.Exit(EXIT_FAILURE if cat.errors else EXIT_OK)

@@ -46,6 +46,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from planetcal.catalog.parts import manifest_entry_of
 from planetcal.tasks.imagery.frames import FrameError, fetch_frame
 from planetcal.tasks.imagery.providers.base import ImageryRecord, ProviderError, ProviderUnavailable
 from planetcal.tasks.log import file_handler, get_logger
@@ -88,8 +89,11 @@ def publish_parts(store: ArtifactStore, run_id: str, run_dir: Path, paths: Seque
     if store.is_local:
         return
     for p in paths:
-        rel = Path(p).resolve().relative_to(run_dir.resolve()).as_posix()
-        store.put_file(Path(p), f"{run_key(run_id)}/{rel}")
+        # Each part with its manifest entry, so the ingest can tell an incomplete run.
+        for f in (Path(p), manifest_entry_of(Path(p))):
+            if f is not None and f.is_file():
+                rel = f.resolve().relative_to(run_dir.resolve()).as_posix()
+                store.put_file(f, f"{run_key(run_id)}/{rel}")
 
 
 def _select(site: SiteTask, records: list[ImageryRecord], selection_cfg: Any) -> list[Any]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hostile_http import hostile_server, ok, redirect, trickle_body, trickle_headers
+from hostile_http import Behaviour, hostile_server, ok, redirect, trickle_body, trickle_headers
 
 from planetcal.tasks.imagery.frames import FrameConfig, FrameError, fetch_frame
 from planetcal.tasks.imagery.providers import http as http_layer
@@ -49,7 +49,9 @@ def one_line(exc: BaseException) -> str:
 @pytest.mark.parametrize(
     "behaviour", [trickle_body(0.5), trickle_headers(0.5)], ids=["body", "headers"]
 )
-def test_trickling_frame_server_is_cut_at_the_deadline(behaviour, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_trickling_frame_server_is_cut_at_the_deadline(
+    behaviour: Behaviour, tmp_path: Path
+) -> None:
     with hostile_server({"/cam.jpg": behaviour}) as srv:
         t0 = time.monotonic()
         with pytest.raises(FrameError) as err:
@@ -64,7 +66,7 @@ def test_trickling_frame_server_is_cut_at_the_deadline(behaviour, tmp_path: Path
 @pytest.mark.parametrize(
     "behaviour", [trickle_body(0.5), trickle_headers(0.5)], ids=["body", "headers"]
 )
-def test_trickling_provider_server_is_cut_at_the_deadline(behaviour) -> None:  # type: ignore[no-untyped-def]
+def test_trickling_provider_server_is_cut_at_the_deadline(behaviour: Behaviour) -> None:
     with hostile_server({"/meta": behaviour}) as srv:
         client = HttpClient("t-drip", CLIENT)
         t0 = time.monotonic()

@@ -10,7 +10,12 @@ import pytest
 from typer.testing import CliRunner
 
 from planetcal.catalog.db import IngestError, ingest_run, query
-from planetcal.catalog.parts import manifest_entry_path, read_manifest, write_part
+from planetcal.catalog.parts import (
+    manifest_entry_of,
+    manifest_entry_path,
+    read_manifest,
+    write_part,
+)
 from planetcal.flows.cli import app
 from planetcal.tasks.record import CalibrationRecord
 
@@ -57,6 +62,9 @@ def test_manifest_lists_every_part(tmp_path: Path) -> None:
         ("metrics", "site0.parquet"), ("metrics", "site1.parquet"),
     ]  # fmt: skip
     assert read_manifest(tmp_path)[("calibrations", "site0.parquet")]["rows"] == 6
+    part = tmp_path / "parts" / "metrics" / "site1.parquet"
+    assert manifest_entry_of(part) == manifest_entry_path(tmp_path, "metrics", "site1")
+    assert manifest_entry_of(tmp_path / "logs" / "site1.log") is None
 
 
 def test_a_deleted_part_is_refused_and_rows_stay(ingested: tuple[Path, Path]) -> None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import email.utils
+import functools
 import json
 import logging
 import math
@@ -81,7 +82,8 @@ def register_secret(value: str | None) -> None:
     _install_log_redaction()
 
 
-def _forms(secret: str) -> set[str]:
+@functools.lru_cache(maxsize=256)
+def _forms(secret: str) -> frozenset[str]:
     """The ways a secret is echoed: as is, URL-encoded (path and query styles), and
     escaped inside a Python repr or a JSON string (a token holding a quote)."""
     from urllib.parse import quote, quote_plus
@@ -90,7 +92,7 @@ def _forms(secret: str) -> set[str]:
     forms.add(json.dumps(secret)[1:-1])
     forms.add(json.dumps(secret, ensure_ascii=False)[1:-1])
     forms.add(repr(secret)[1:-1])
-    return {f for f in forms if f}
+    return frozenset(f for f in forms if f)
 
 
 def redact(text: str) -> str:
