@@ -266,7 +266,9 @@ def test_cli_import_list_sites_and_plan(shared_data: Path, tmp_path: Path) -> No
     sites = json.loads((tmp_path / "sites.json").read_text())
     assert sum(len(s["camera_ids"]) for s in sites) == cat.n_rows
 
-    res = runner.invoke(app, ["catalog", "plan", str(out), "--format", "markdown", "--workers", "2,100,1000"])
+    res = runner.invoke(
+        app, ["catalog", "plan", str(out), "--format", "markdown", "--workers", "2,100,1000"]
+    )
     assert res.exit_code == 0, res.output
     assert "| 1,000 |" in res.output and "imagery searches" in res.output
 
