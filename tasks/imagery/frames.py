@@ -25,16 +25,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import re
-import shutil
-import subprocess
 import tempfile
-import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
-from urllib.parse import unquote, urljoin, urlsplit
+from urllib.parse import unquote, urlsplit
 
 import cv2
 import httpx
@@ -55,12 +51,13 @@ from planetcal.tasks.imagery.frame_checks import (
     judge_frame,
     redact_uri,
 )
-from planetcal.tasks.imagery.providers.http import Deadline, host_fence
+from planetcal.tasks.imagery.providers.fetch_limits import Deadline, host_fence
 from planetcal.tasks.imagery.providers.images import (
     ImageLimits,
     InvalidImageError,
     validate_image_bytes,
 )
+from planetcal.tasks.imagery.streams import check_playlist_hosts, grab_stream_frame
 from planetcal.tasks.log import get_logger
 
 __all__ = [
@@ -429,143 +426,13 @@ def _finish_stream(
         if not playlist.lstrip().startswith(b"#EXTM3U"):
             raise FrameError("stream", "not an HLS playlist (no #EXTM3U header)", uri)
         if cfg.allowed_hosts is not None:
-            _check_playlist_hosts(playlist, uri, cfg.allowed_hosts)
+            check_playlist_hosts(playlist, uri, cfg.allowed_hosts)
     img = grab_stream_frame(source, cfg, local=local, uri_for_errors=uri)
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise FrameError("stream", "could not encode the decoded frame as PNG", uri)
     data = buf.tobytes()
     return _judge_and_write(img, data, ".png", "hls", None, uri, dest, cfg, previous, 1)
-
-
-def _check_playlist_hosts(playlist: bytes, uri: str, allowed: tuple[str, ...]) -> None:
-    """Refuse a playlist that names segments or variant playlists on hosts not allowed
-    (ffmpeg, not this process, would fetch them)."""
-    for line in playlist.decode("utf-8", "replace").splitlines():
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        try:
-            host = urlsplit(urljoin(uri, line)).hostname
-        except ValueError:
-            host = None
-        if host not in allowed:
-            raise FrameError(
-                "network",
-                f"the playlist names media on host {host}, not in FrameConfig.allowed_hosts",
-                uri,
-            )
-
-
-def grab_stream_frame(
-    source: str, cfg: FrameConfig, local: bool = False, uri_for_errors: str = ""
-) -> NDArray[np.uint8]:
-    """Decode one frame (H, W, 3) BGR uint8 from an HLS playlist URL or file."""
-    uri = uri_for_errors or source
-    backend = cfg.hls_backend
-    if backend == "auto":
-        backend = "ffmpeg" if shutil.which(cfg.ffmpeg_binary) else "opencv"
-    if backend == "ffmpeg":
-        return _grab_ffmpeg(source, cfg, local, uri)
-    return _grab_opencv(source, cfg, uri)
-
-
-def _grab_ffmpeg(source: str, cfg: FrameConfig, local: bool, uri: str) -> NDArray[np.uint8]:
-    exe = shutil.which(cfg.ffmpeg_binary)
-    if exe is None:
-        raise FrameError(
-            "stream",
-            f"ffmpeg binary {cfg.ffmpeg_binary!r} not found; install ffmpeg (apt-get install "
-            "ffmpeg) or set hls_backend='opencv'",
-            uri,
-        )
-    # A playlist names further URLs; allow only what this kind of source needs, so a remote
-    # playlist cannot make ffmpeg read local files.
-    protocols = "file,crypto,data" if local else "http,https,tcp,tls,crypto,data"
-    rw_timeout_us = str(int(max(cfg.read_timeout_s, 0.1) * 1e6))
-    with tempfile.TemporaryDirectory(prefix="planetcal-hls-") as tmp:
-        out = Path(tmp) / "frame.png"
-        # Warnings name the failing segment ("Failed to open segment 0"), errors only the input.
-        cmd = [exe, "-nostdin", "-hide_banner", "-loglevel", "warning"]
-        cmd += ["-protocol_whitelist", protocols]
-        if not local:
-            cmd += ["-rw_timeout", rw_timeout_us, "-user_agent", cfg.user_agent]
-        cmd += ["-i", source, "-an", "-frames:v", "1", "-f", "image2", "-c:v", "png", "-y"]
-        cmd += [str(out)]
-        t0 = time.monotonic()
-        try:
-            proc = subprocess.run(  # noqa: S603 - fixed argv, no shell
-                cmd, capture_output=True, timeout=cfg.stream_timeout_s, check=False
-            )
-        except subprocess.TimeoutExpired as exc:
-            raise FrameError(
-                "timeout", f"no frame from the stream within {cfg.stream_timeout_s:g} s", uri
-            ) from exc
-        elapsed = time.monotonic() - t0
-        err = proc.stderr.decode("utf-8", "replace").strip().splitlines()
-        last = "; ".join(_strip_ffmpeg_prefix(line) for line in err[-3:])
-        if proc.returncode != 0 or not out.is_file():
-            lowered = " ".join(err).lower()
-            reason: FrameReason = "stream"
-            # ffmpeg's HLS demuxer reports a segment whose read hit -rw_timeout only as
-            # "Failed to open segment"; a refused connection fails at once, a timeout late.
-            segment_failed = "failed to open segment" in lowered or "error when loading" in lowered
-            http_error = re.search(r"http error (\d{3})|server returned (\d{3})", lowered)
-            if http_error:
-                reason = "http_status"
-            elif "timed out" in lowered or (segment_failed and elapsed >= 0.9 * cfg.read_timeout_s):
-                reason = "timeout"
-            elif any(
-                s in lowered
-                for s in ("connection refused", "failed to resolve", "network is unreachable")
-            ):
-                reason = "network"
-            if http_error:
-                # The first HTTP error names the cause; later lines only its consequences.
-                first = next(
-                    line for line in err if re.search(r"(?i)http error|server returned", line)
-                )
-                last = f"{_strip_ffmpeg_prefix(first)}; {last}"
-            raise FrameError(
-                reason,
-                f"ffmpeg could not decode a frame (exit {proc.returncode}, {elapsed:.1f} s): "
-                f"{last or 'no output'}",
-                uri,
-            )
-        img = cv2.imread(str(out), cv2.IMREAD_COLOR)
-        log.debug("grabbed a frame from %s in %.2f s", redact_uri(uri), time.monotonic() - t0)
-    if img is None:
-        raise FrameError("stream", "ffmpeg wrote a frame OpenCV cannot read", uri)
-    return np.asarray(img, dtype=np.uint8)
-
-
-def _strip_ffmpeg_prefix(line: str) -> str:
-    # "[hls @ 0x55d...] Failed to open segment 0" -> "hls: Failed to open segment 0"; URLs
-    # inside ffmpeg's messages lose credentials and query strings too.
-    if line.startswith("[") and "]" in line:
-        tag, rest = line[1:].split("]", 1)
-        line = f"{tag.split(' @ ')[0]}: {rest.strip()}"
-    return " ".join(redact_uri(w) if "://" in w else w for w in line.split())
-
-
-def _grab_opencv(source: str, cfg: FrameConfig, uri: str) -> NDArray[np.uint8]:
-    timeout_ms = int(cfg.stream_timeout_s * 1000)
-    params = [
-        cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
-        timeout_ms,
-        cv2.CAP_PROP_READ_TIMEOUT_MSEC,
-        int(cfg.read_timeout_s * 1000),
-    ]
-    cap = cv2.VideoCapture(source, cv2.CAP_FFMPEG, params)
-    try:
-        if not cap.isOpened():
-            raise FrameError("stream", "OpenCV's FFmpeg backend could not open the stream", uri)
-        ok, img = cap.read()
-    finally:
-        cap.release()
-    if not ok or img is None:
-        raise FrameError("stream", "OpenCV opened the stream but decoded no frame", uri)
-    return np.asarray(img, dtype=np.uint8)
 
 
 def _judge_and_write(
