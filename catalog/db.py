@@ -34,11 +34,11 @@ from planetcal.catalog.parts import (
     NAME_RE,
     PART_SCHEMAS,
     PART_TABLES,
-    file_sha256,
     read_manifest,
     utc_timestamp,
 )
 from planetcal.catalog.sql_check import one_line, read_only_problem
+from planetcal.tasks.config import file_sha256
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)

@@ -14,7 +14,6 @@ one shared list, because parts are written by many processes at once.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -29,6 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from planetcal.catalog._atomic import atomic_write
+from planetcal.tasks.config import file_sha256
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
@@ -212,15 +212,6 @@ def remove_part(run_dir: str | os.PathLike[str], table: str, part_name: str) -> 
     name = part_name.removesuffix(".parquet")
     (Path(run_dir) / "parts" / table / f"{name}.parquet").unlink(missing_ok=True)
     manifest_entry_path(run_dir, table, name).unlink(missing_ok=True)
-
-
-def file_sha256(path: Path) -> str:
-    """The sha256 (hex) of a file's bytes."""
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def manifest_entry_path(run_dir: str | os.PathLike[str], table: str, part_name: str) -> Path:

@@ -15,9 +15,9 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 from planetcal.catalog.cameras import CameraCatalog, CameraRow
+from planetcal.tasks.config import file_sha256
 from planetcal.tasks.pipeline.site_task import CameraTask, SiteTask
 from planetcal.tasks.pipeline.sites import group_sites
-from planetcal.tasks.pipeline.store import sha256_file
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ def current_frame_sha256(catalog: CameraCatalog, row: CameraRow, policy: DuePoli
         return None
     path = Path(uri.removeprefix("file://"))
     try:
-        return sha256_file(path) if path.is_file() else None
+        return file_sha256(path) if path.is_file() else None
     except OSError:
         return None
 

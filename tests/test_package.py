@@ -43,9 +43,15 @@ def test_no_source_file_imports_a_generic_top_level_name() -> None:
 
 
 def test_the_wheel_holds_only_the_planetcal_namespace_and_its_data(tmp_path: Path) -> None:
+    # Built from a copy, so that setuptools' build/ and egg-info never land in the checkout.
+    import shutil
+
+    src = tmp_path / "src"
+    skip = shutil.ignore_patterns(".venv", "build", ".git", "*.egg-info", "__pycache__", ".*_cache")
+    shutil.copytree(REPO, src, symlinks=True, ignore=skip)
     proc = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(tmp_path), str(REPO)],
+         "-w", str(tmp_path), str(src)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]

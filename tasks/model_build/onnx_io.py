@@ -33,11 +33,11 @@ The export is deterministic: rebuilding with the same packages gives the same sh
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 from pathlib import Path
 from typing import Any
 
+from planetcal.tasks.config import file_sha256
 from planetcal.tasks.model_build.sources import SOURCES, package_file
 from planetcal.tasks.model_build.torch_import import ExportError, import_torch
 
@@ -166,15 +166,6 @@ def export_graph(module: Any, args: tuple[Any, ...], path: Path, io: dict[str, A
         raise ExportError(f"{path.name}: Einsum nodes left in the graph: {einsums}")
 
 
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of the file at ``path``."""
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def model_entry(path: Path, io: dict[str, Any], set_name: str) -> dict[str, Any]:
     """The manifest entry of the graph written at ``path``: its file, sha256 and size, its
     model set, the package and weights it was converted from, and its inputs and outputs."""
@@ -182,14 +173,14 @@ def model_entry(path: Path, io: dict[str, Any], set_name: str) -> dict[str, Any]
     weights = package_file(src.module, src.weights)
     return {
         "file": path.name,
-        "sha256": sha256_file(path),
+        "sha256": file_sha256(path),
         "bytes": path.stat().st_size,
         "set": set_name,
         "source": {
             "package": src.package,
             "version": importlib.metadata.version(src.package),
             "weights": src.weights,
-            "weights_sha256": sha256_file(weights),
+            "weights_sha256": file_sha256(weights),
         },
         "inputs": io["inputs"],
         "outputs": io["outputs"],

@@ -31,6 +31,7 @@ from typing import Any
 
 import fsspec
 
+from planetcal.tasks.config import file_sha256
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.settings import cache_root
 from planetcal.tasks.settings import default_store_url as default_store_url
@@ -49,15 +50,6 @@ def _check_key(key: str) -> str:
     if not key or any(part in ("", ".", "..") for part in key.split("/")):
         raise StoreError(f"bad artifact key {key!r}: use a relative path like 'sites/ab12'")
     return key
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes (streams; for frames and imagery)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 # Files in a site-model folder that are not part of its content: the completion marker,
@@ -86,7 +78,7 @@ def dir_content_hash(local_dir: Path) -> str:
             or rel.endswith(_NOT_CONTENT_SUFFIXES)
         ):
             continue
-        h.update(rel.encode() + b"\0" + sha256_file(f).encode() + b"\n")
+        h.update(rel.encode() + b"\0" + file_sha256(f).encode() + b"\n")
     return h.hexdigest()
 
 

@@ -4,11 +4,10 @@ matches the stored model's reuses it."""
 
 from __future__ import annotations
 
-import hashlib
 from functools import lru_cache
 from pathlib import Path
 
-from planetcal.tasks.config import config_hash, content_hash
+from planetcal.tasks.config import config_hash, content_hash, file_sha256
 from planetcal.tasks.geo import EnuFrame
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.sfm.config import ReconstructionConfig
@@ -31,14 +30,10 @@ def _file_digest(path: Path) -> str:
 
 @lru_cache(maxsize=4096)
 def _digest_of(path: str, size: int, mtime_ns: int) -> str:
-    h = hashlib.sha256()
     try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
+        return file_sha256(path)
     except OSError:
         return "missing"
-    return h.hexdigest()
 
 
 def site_cache_key(

@@ -8,7 +8,6 @@ reads them without torch. Sessions are created once per process and file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import threading
@@ -18,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from planetcal.tasks.config import file_sha256
 from planetcal.tasks.log import get_logger
 
 log = get_logger(__name__)
@@ -158,14 +158,6 @@ def split_layers_available(name: str, root: Path | None = None) -> bool:
     return name in SPLIT_LAYER_MODELS and files_available(SPLIT_LAYER_MODELS[name], root)
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def verify_models(root: Path | None = None, load: bool = True) -> list[str]:
     """Problems found in the cache: missing files, sha256 mismatches, sessions that fail.
 
@@ -187,7 +179,7 @@ def verify_models(root: Path | None = None, load: bool = True) -> list[str]:
         if not path.is_file():
             problems.append(f"{key}: {path} is missing")
             continue
-        digest = _sha256(path)
+        digest = file_sha256(path)
         if digest != entry.get("sha256"):
             problems.append(
                 f"{key}: sha256 of {path} is {digest}, manifest says {entry.get('sha256')} "
