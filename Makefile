@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 MODELS_STAMP := $(VENV)/.models-built
-SYSTEM_PACKAGES := libusb-1.0-0 libgomp1 ffmpeg
+SYSTEM_PACKAGES := libusb-1.0-0 libgomp1 ffmpeg chromium fonts-dejavu-core
 
 .PHONY: demo test lint typecheck system-deps venv models clean bench
 

@@ -86,13 +86,9 @@ def replay_site(
     """The stored scale error and each variant's replayed one (fractions) for one site model;
     None where the stored scale did not come from a level under the track."""
     from planetcal.tasks.evaluate.metrics import evaluate_site
-    from planetcal.tasks.sfm.ground_plane import (
-        GroundPlaneConfig,
-        blended_scale_factor,
-        height_agrees_with_gps,
-        road_level,
-        road_levels_under_track,
-    )
+    from planetcal.tasks.sfm.config import ReconstructionConfig
+    from planetcal.tasks.sfm.georegister_site import RunHeight, combine_scale_cues, run_road
+    from planetcal.tasks.sfm.ground_plane import GroundPlaneConfig
     from planetcal.tasks.sfm.site_model import SINGLE_RUN_PLY, SiteModel, read_ply_xyz
 
     site = SiteModel.load(site_dir)
@@ -105,46 +101,65 @@ def replay_site(
         reg.get("road_level_points") and not single_run_ply.is_file()
     ):
         return None
-    camera_h = float(doc["config"]["camera_height_m"])
     fields = {f.name for f in dataclasses.fields(GroundPlaneConfig)}
     stored_cfg = {k: v for k, v in doc["config"]["ground"].items() if k in fields}
     base = GroundPlaneConfig(**{**_BEFORE_FIELD, **stored_cfg})
-    base = dataclasses.replace(base, camera_height_m=camera_h)
+    scale = doc["stats"].get("scale", {})
     applied = float(reg["scale_factor_applied"])
     sig_gps = max(float(reg["scale_sigma_gps"]), 1e-3)
-    centres, segments = track_of(site)
+    # Each capture run's own track and known height, as the pipeline's cue takes them.
+    run_of = {g: run for run, known in scale.get("runs", {}).items() for g in known["panoramas"]}
+    by_run: dict[str, dict[tuple[str, str], list[np.ndarray]]] = {}
+    for img in site.reconstruction.images.values():
+        view = doc["views"].get(img.name, {})
+        if img.has_pose and view.get("group") in run_of:
+            key = (view.get("captured_at") or "", view["group"])
+            by_run.setdefault(run_of[view["group"]], {}).setdefault(key, []).append(
+                np.asarray(img.projection_center(), float)
+            )
     points = np.array([p.xyz for p in site.reconstruction.points3D.values()], dtype=np.float64)
-    pivot = centres.mean(axis=0)
+    centres_all = np.array(
+        [np.mean(cs, axis=0) for views in by_run.values() for cs in views.values()]
+    )
+    pivot = centres_all.mean(axis=0)
     # Back to the GPS scale the levels were searched at (the height factor is applied about
     # the panoramas' mean centre).
     points_gps = pivot + (points - pivot) / applied
-    centres_gps = pivot + (centres - pivot) / applied
     single_gps = (
         pivot + (read_ply_xyz(single_run_ply) - pivot) / applied
         if single_run_ply.is_file()
-        else np.zeros((0, 3))
+        else None
     )
+    tracks = {}
+    for date, views in by_run.items():
+        cs = np.array([np.mean(views[k], axis=0) for k in sorted(views)])
+        tracks[date] = (pivot + (cs - pivot) / applied, [(k, k + 1) for k in range(len(cs) - 1)])
     stored = float(evaluate_site(site, gt_site)["scale_error_pct"]) / 100.0
     out: dict[str, Any] = {"stored": stored, "variants": {}}
     for name, overrides in variants.items():
-        cfg = dataclasses.replace(base, **overrides)
-        levels = road_levels_under_track(points_gps, centres_gps, segments, cfg)
-        road = road_level(levels, camera_h, sig_gps, cfg.road_yield_ratio)
-        if road is None and len(single_gps):
-            # As the pipeline does: only then the single-run points join.
-            levels = road_levels_under_track(
-                np.concatenate([points_gps, single_gps]), centres_gps, segments, cfg
-            )
-            road = road_level(levels, camera_h, sig_gps, cfg.road_yield_ratio)
+        cfg = ReconstructionConfig(ground=dataclasses.replace(base, **overrides))
+        cues: list[tuple[float, float]] = []
+        levels: list[Any] = []
+        heights: list[float] = []
+        for date, known in scale.get("runs", {}).items():
+            rh = RunHeight(known["known_m"], known["known_sigma_m"], known["source"])
+            if date not in tracks:
+                continue
+            road, found = run_road(points_gps, single_gps, *tracks[date], rh, cfg, sig_gps)
+            levels += found
+            if road is not None and rh.source != "unknown":
+                heights.append(road.height)
+                sig_r = float(np.hypot(road.sigma / road.height, rh.known_sigma_m / rh.known_m))
+                cues.append((rh.known_m / road.height, sig_r))
         rec: dict[str, Any] = {
             "levels": [(lv.height, lv.support, lv.strength) for lv in levels],
-            "road_height": None if road is None else road.height,
+            "road_height": float(np.median(heights)) if heights else None,
         }
         factor = 1.0
-        if road is not None:
-            sig_h = road.sigma / road.height
-            if height_agrees_with_gps(road.height, camera_h, sig_gps, sig_h):
-                factor = blended_scale_factor(road.height, camera_h, sig_gps, sig_h)
+        if cues:
+            alarm = cfg.georegistration.check_false_alarm
+            f, _, agree, _ = combine_scale_cues(cues, sig_gps, alarm)
+            factor = f if agree else 1.0
         rec["scale_error"] = (1.0 + stored) * factor / applied - 1.0
         out["variants"][name] = rec
     return out

@@ -13,6 +13,7 @@ People read with :func:`query`, which opens the file read-only and runs only SEL
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -529,10 +530,13 @@ def ingest_run(
                 before_commit()
             con.execute("COMMIT")
         except BaseException as exc:
-            con.execute("ROLLBACK")
-            if isinstance(exc, duckdb.Error):
+            # DuckDB ends the transaction itself when a write fails (a full disk): then
+            # ROLLBACK has nothing to undo, and its error must not hide the cause.
+            with contextlib.suppress(duckdb.Error):
+                con.execute("ROLLBACK")
+            if isinstance(exc, duckdb.Error | OSError):
                 raise IngestError(
-                    f"ingest of run {run_id!r} failed, nothing written: {exc}"
+                    f"ingest of run {run_id!r} failed, nothing written: {one_line(exc)}"
                 ) from exc
             raise
     finally:

@@ -32,7 +32,9 @@ from planetcal.tasks.config import file_sha256
 from planetcal.tasks.imagery.providers.base import ImageryRecord
 from planetcal.tasks.record import RECORD_FIELDS, CalibrationRecord
 
-PART_TABLES: tuple[str, ...] = ("calibrations", "metrics", "imagery")
+PART_TABLES: tuple[str, ...] = (
+    "calibrations", "metrics", "imagery", "view_checks", "traffic_crossings", "traffic_counts",
+)  # fmt: skip
 """Tables a run writes as Parquet parts."""
 
 MANIFEST_DIR = ".manifest"
@@ -103,6 +105,63 @@ PART_SCHEMAS: dict[str, pa.Schema] = {
             ("camera_id", pa.string()),
         ]
     ),
+    # planetcal.tasks.watch: one row per camera per watch run.
+    "view_checks": pa.schema(
+        [("run_id", pa.string()), ("camera_id", pa.string()), ("checked_at", _TS)]
+        + [
+            (n, pa.string())
+            for n in (
+                "outcome",
+                "reason",
+                "frame_sha256",
+                "reference_run_id",
+                "reference_frame_sha256",
+                "preset_run_id",
+            )
+        ]
+        + [("rotation_deg", pa.float64()), ("zoom_ratio", pa.float64())]
+        + [(n, pa.int32()) for n in ("n_features", "n_matches", "n_inliers")]
+        + [
+            (n, pa.float64())
+            for n in (
+                "residual_px",
+                "cpu_s",
+                "derived_qw",
+                "derived_qx",
+                "derived_qy",
+                "derived_qz",
+                "derived_tx",
+                "derived_ty",
+                "derived_tz",
+                "derived_heading_deg",
+                "derived_tilt_deg",
+                "derived_roll_deg",
+            )
+        ]
+    ),  # fmt: skip
+    # planetcal.tasks.traffic.catalog: speed-trap crossings and their counts per period.
+    "traffic_crossings": pa.schema(
+        [(n, pa.string()) for n in ("run_id", "camera_id", "trap_id")]
+        + [
+            ("track_id", pa.int32()),
+            ("t", _TS),
+            ("t_s", pa.float64()),
+            ("direction", pa.int32()),
+            ("lane", pa.int32()),
+        ]
+        + [(n, pa.float64()) for n in ("speed_mps", "speed_sigma_mps", "heading_deg", "offset_m")]
+        + [("calibration_run_id", pa.string()), ("source", pa.string())]
+    ),  # fmt: skip
+    "traffic_counts": pa.schema(
+        [(n, pa.string()) for n in ("run_id", "camera_id", "trap_id")]
+        + [
+            ("direction", pa.int32()),
+            ("period_start", _TS),
+            ("period_s", pa.float64()),
+            ("n_crossings", pa.int32()),
+        ]
+        + [(n, pa.float64()) for n in ("mean_speed_mps", "median_speed_mps", "p85_speed_mps")]
+    ),  # fmt: skip
 }
 """Arrow schemas of the Parquet parts, matching the DuckDB tables' columns."""
 
@@ -110,6 +169,26 @@ REQUIRED_PART_COLUMNS: dict[str, tuple[str, ...]] = {
     "calibrations": ("camera_id", "run_id", "status"),
     "metrics": ("run_id", "name"),
     "imagery": ("provider", "image_id", "run_id"),
+    "view_checks": ("run_id", "camera_id", "checked_at", "outcome"),
+    "traffic_crossings": (
+        "run_id",
+        "camera_id",
+        "trap_id",
+        "track_id",
+        "t",
+        "t_s",
+        "direction",
+        "speed_mps",
+    ),
+    "traffic_counts": (
+        "run_id",
+        "camera_id",
+        "trap_id",
+        "direction",
+        "period_start",
+        "period_s",
+        "n_crossings",
+    ),
 }
 """Part columns that may not be NULL (NOT NULL in the DDL): checked where parts are written."""
 

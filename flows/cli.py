@@ -36,6 +36,12 @@ COMMAND_MODULES: tuple[str, ...] = (
     "planetcal.flows.cli_reconstruct",
     "planetcal.flows.cli_models",
     "planetcal.flows.cli_env",
+    "planetcal.flows.cli_measure",
+    "planetcal.flows.cli_export",
+    "planetcal.flows.cli_inspect",
+    "planetcal.flows.cli_report",
+    "planetcal.flows.cli_traffic",
+    "planetcal.flows.cli_watch",
 )
 
 

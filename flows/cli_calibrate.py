@@ -205,6 +205,9 @@ def evaluate_cmd(
         emit_rows([{"metric": k, "value": v} for k, v in _flat(s).items()], fmt)
     else:
         typer.echo(report.to_markdown())
+        for c in report.cameras:
+            if c.status != "accepted":
+                typer.echo(f"{c.camera_id}: {c.status}" + (f" ({c.reason})" if c.reason else ""))
         typer.echo(f"wrote {out} and {md}")
         typer.echo(json.dumps({k: s[k] for k in ("num_cameras", "num_accepted", "num_evaluated")}))
     raise typer.Exit(EXIT_OK)

@@ -171,9 +171,52 @@ def run_flow(
 
 
 def _check_catalog(catalog: str) -> None:
-    """Refuse a local catalog path that does not exist before starting Prefect and Dask."""
+    """Refuse a catalog that is missing or cannot be read (a CSV file, say) before Prefect
+    and Dask start, so that the error is the only line."""
+    from planetcal.catalog.cameras import CatalogFileError, read_cameras
+
     if "://" not in catalog and not Path(catalog).expanduser().is_file():
         fail(f"camera catalog {catalog!r} does not exist (give a Parquet file or URL)")
+    try:
+        read_cameras(catalog)
+    except CatalogFileError as e:
+        fail(str(e))
+
+
+def _check_outputs(db: Path, store: str | None) -> None:
+    """Refuse a ``--db`` or ``--store`` that cannot be written before anything starts."""
+    from planetcal.catalog.db import CatalogDBError, open_catalog
+    from planetcal.tasks.pipeline.store import ArtifactStore, StoreError, default_store_url
+
+    if db.exists():
+        try:
+            open_catalog(db).close()
+        except CatalogDBError as e:
+            fail(str(e))
+    elif not db.parent.is_dir() and db.parent.exists():
+        fail(f"--db {db}: {db.parent} is not a folder")
+    try:
+        ArtifactStore(store if store else default_store_url())
+    except StoreError as e:
+        fail(str(e))
+
+
+def _check_scheduler(address: str, timeout_s: float = 10.0) -> None:
+    """Refuse a ``--dask-address`` nothing answers at, naming it (Dask's own error is a
+    long traceback after a long wait)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    if parts.scheme not in ("tcp", "tls") or not parts.hostname or not parts.port:
+        fail(f"--dask-address {address!r} is not a scheduler address like tcp://HOST:8786")
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=timeout_s).close()
+    except OSError as e:
+        fail(
+            f"cannot reach the Dask scheduler at {address}: {e.strerror or e}; start it, or "
+            "leave --dask-address out for a local cluster"
+        )
 
 
 # The run section's keys of the options `run` and `serve` share, by parameter name.
@@ -227,6 +270,7 @@ def flow_params(
         "offline": options.offline,
         "reconstruct_timeout_s": options.reconstruct_timeout_s,
         "localize_timeout_s": options.localize_timeout_s,
+        "site_timeout_s": options.site_timeout_s,
         "resume": options.resume,
         "config": overrides.for_sections(CALIBRATION_SECTIONS).to_doc(),
     }
@@ -245,6 +289,17 @@ CATALOG_HELP = "Parquet camera catalog (path or fsspec URL)."
 DB_HELP = "DuckDB results catalog (created when missing)."
 PRESET_HELP = "Reconstruction preset: default, paper, fast or small."
 PROVIDERS_HELP = "Default imagery providers of cameras that name none (comma list)."
+DUE_HELP = "Only cameras due for these reasons (repeat): view-changed, stale, frame-changed, ..."
+
+
+def due_kinds_or_exit(kinds: list[str]) -> list[str] | None:
+    """The ``--due`` kinds, checked (None: every reason)."""
+    from planetcal.flows.due import DUE_KINDS
+
+    bad = [k for k in kinds if k not in DUE_KINDS]
+    if bad:
+        fail(f"--due {bad[0]!r} is not a due reason; use one of {', '.join(DUE_KINDS)}")
+    return list(kinds) or None
 
 
 def run_command(
@@ -264,6 +319,7 @@ def run_command(
         None, "--cluster", help="Cluster spec: infra/dask/<name>.yaml name or a YAML path."
     ),
     all_cameras: bool = typer.Option(False, "--all", help="Recalibrate every enabled camera."),
+    due: list[str] = typer.Option([], "--due", help=DUE_HELP),
     dry_run: bool = typer.Option(False, "--dry-run", help="Show the plan and cost; run nothing."),
     max_age_days: float = typer.Option(90.0, help="Recalibrate accepted cameras older than this."),
     retry_after_hours: float = typer.Option(
@@ -298,11 +354,29 @@ def run_command(
     if dry_run:
         _dry_run(catalog, workers, options, fmt)
         return
+    from planetcal.catalog.db import CatalogDBError
+    from planetcal.catalog.run_state import run_lock
+    from planetcal.flows.reaper import RunInterrupted, ensure_reaper
+    from planetcal.tasks.pipeline.store import StoreError
+
     params = flow_params(catalog, db, store, options, preset, overrides)
+    params["due_only"] = due_kinds_or_exit(due)
     try:
-        summary = run_flow(params, workers, threads, dask_address, cluster, not no_progress)
-    except (CatalogFileError, ValueError) as e:
-        fail(str(e))
+        # Taken here as well as in the flow (and before the database is opened), so that a
+        # second run at the same instant is one line.
+        with run_lock(db):
+            _check_outputs(db, store)
+            if dask_address:
+                _check_scheduler(dask_address)
+            ensure_reaper()
+            summary = run_flow(params, workers, threads, dask_address, cluster, not no_progress)
+    except RunInterrupted as e:
+        fail(f"run {e}; it is marked interrupted: run the same command again to resume it",
+             128 + e.signum)  # fmt: skip
+    except (CatalogFileError, CatalogDBError, StoreError, ValueError) as e:
+        fail(" ".join(str(e).split()))
+    except OSError as e:  # a full disk or a lost mount mid-run: the run resumes once fixed
+        fail(f"run stopped: {e}; fix it and run the same command again to resume the run")
     _print_summary(summary, fmt)
     if summary["counts"].get("failed") or summary["bad_rows"]:
         raise typer.Exit(EXIT_FAILURE)
@@ -350,11 +424,11 @@ def serve_command(
 ) -> None:
     """Serve the recalibrate flow on a cron schedule (Prefect serve; blocks).
 
-    Without PREFECT_API_URL the runs go to Prefect's ephemeral API.
-
-    Point PREFECT_API_URL at a Prefect server to see them in its UI.
+    Needs a Prefect server: set PREFECT_API_URL (e.g. http://127.0.0.1:4200/api after
+    `prefect server start`); its UI shows the runs.
     """
     from prefect.schedules import Cron
+    from prefect.settings import PREFECT_API_URL
 
     if dask_address and cluster:
         fail("give either --dask-address or --cluster, not both")
@@ -365,6 +439,16 @@ def serve_command(
     overrides = overrides_or_exit(config, sets, _option_pairs(ctx, features, providers))
     sections = resolve_or_exit(RunOptions(), overrides, preset)
     options: RunOptions = sections["run"]
+    if not PREFECT_API_URL.value():
+        # Prefect's ephemeral API lives only while one flow runs: a schedule on it never fires.
+        fail(
+            "serve needs a Prefect server to schedule on: start one (`prefect server start`) "
+            "and set PREFECT_API_URL=http://127.0.0.1:4200/api"
+        )
+    _check_catalog(catalog)
+    _check_outputs(db, store)
+    if dask_address:
+        _check_scheduler(dask_address)
     set_cluster_env(workers, threads, dask_address, cluster)
     from planetcal.flows.recalibrate import recalibrate
 

@@ -35,11 +35,16 @@ def _range(text: str | None, option: str) -> tuple[float, float] | None:
 
 
 def synth_command(
-    out: Path = typer.Option(
-        ..., "--out", "-o", help="Output folder (must not exist or be empty)."
+    ctx: typer.Context,
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Output folder (must not exist or be empty)."
     ),
     preset: str = typer.Option(
-        "standard", "--preset", "-p", help="tiny, easy, standard, hard or synthcutc."
+        "standard",
+        "--preset",
+        "-p",
+        help="tiny, easy, standard, hard, synthcutc, or the issue-34 worlds crossroads, "
+        "crossroads32, phone, phone-nometa.",
     ),
     seed: int | None = typer.Option(None, "--seed", help="Random seed (default: the preset's)."),
     overwrite: bool = typer.Option(
@@ -68,8 +73,15 @@ def synth_command(
         "the bytes are the same for any number).",
     ),
 ) -> None:
-    """Generate a synthetic world: imagery folder, camera catalog, frames and ground truth."""
+    """Generate a synthetic world: imagery folder, camera catalog, frames and ground truth
+    (`planetcal synth traffic`: a traffic video of one of its cameras)."""
     from planetcal.tasks.simulate import OutputExistsError, generate_world, preset_config
+
+    if ctx.invoked_subcommand is not None:
+        return
+    if out is None:
+        typer.echo("error: missing option --out: the folder to write the world into", err=True)
+        raise typer.Exit(EXIT_USAGE)
 
     overrides: dict[str, Any] = {
         "seed": seed,
@@ -103,6 +115,44 @@ def synth_command(
         typer.echo(f"preview: {summary.out_dir / 'preview.png'}")
 
 
+def traffic_command(
+    world: Path = typer.Option(..., "--world", "-w", help="A synthetic world's folder."),
+    camera: str = typer.Option(..., "--camera", "-c", help="Camera id of that world."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (new or empty)."),
+    duration: float = typer.Option(30.0, "--duration-s", help="Clip length in seconds."),
+    fps: float = typer.Option(25.0, "--fps", help="Frames per second."),
+    width: int = typer.Option(0, "--width", help="Video width (0: the camera's own)."),
+    frames: bool = typer.Option(False, "--frames", help="JPEG frames instead of video.mp4."),
+    flow: float = typer.Option(700.0, "--flow", help="Vehicles per lane and hour."),
+    seed: int = typer.Option(0, "--seed", help="Random seed of the traffic."),
+) -> None:
+    """Render a traffic video of one camera with its ground truth (trajectories, trap
+    crossings)."""
+    from planetcal.tasks.simulate.traffic import TrafficConfig
+    from planetcal.tasks.simulate.traffic_video import render_traffic
+
+    try:
+        cfg = TrafficConfig(
+            seed=seed,
+            fps=fps,
+            duration_s=duration,
+            width=width,
+            container="frames" if frames else "mp4",
+            flow_veh_per_h=flow,
+        )
+        clip = render_traffic(world, camera, out, cfg)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_USAGE) from None
+    typer.echo(
+        f"wrote {clip.video}: {clip.n_frames} frames, {clip.n_vehicles} vehicles, "
+        f"{clip.n_crossings} trap crossings ({clip.background_s + clip.frames_s:.1f} s)"
+    )
+
+
 def register(app: typer.Typer) -> None:
-    """Add the top-level ``synth`` command to ``app``."""
-    app.command("synth")(synth_command)
+    """Add the ``synth`` command (and its ``synth traffic``) to ``app``."""
+    synth_app = typer.Typer(invoke_without_command=True, add_completion=False)
+    synth_app.callback()(synth_command)
+    synth_app.command("traffic")(traffic_command)
+    app.add_typer(synth_app, name="synth")

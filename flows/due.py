@@ -3,14 +3,18 @@
 A camera is due when it was never calibrated; when its last accepted calibration is older
 than ``max_age_days``; when its frame changed since that calibration (``frame_sha256``);
 when a failure or rejection's retry time has come (the wait doubles per consecutive
-failure, up to a cap); or always, with ``all_cameras``. The due cameras are grouped into
+failure, up to a cap); when its latest view check after that calibration says it moved
+(``view changed``, :mod:`planetcal.tasks.watch`); or always, with ``all_cameras``. A view
+check that found the current frame's view unchanged silences ``frame changed`` (a live
+URL's bytes differ on every fetch). ``only`` keeps the reasons of the given kinds
+(:data:`DUE_KINDS`). The due cameras are grouped into
 sites (:func:`planetcal.tasks.pipeline.sites.group_sites`), largest first.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -29,6 +33,23 @@ class DuePolicy:
     retry_after_hours: float = 24.0  # first retry of a failed/rejected camera
     max_retry_after_hours: float = 24.0 * 30  # back-off cap
     hash_local_frames: bool = True  # detect changed frames of local files by their sha256
+    only: tuple[str, ...] = ()  # due kinds to keep (DUE_KINDS); empty: every reason
+
+
+DUE_KINDS: dict[str, str] = {
+    "never-calibrated": "never calibrated",
+    "frame-changed": "frame changed",
+    "view-changed": "view changed",
+    "stale": "stale",
+    "retry": "retry",
+    "all": "all",
+}
+"""``run --due`` kinds and the reasons (their first words) each keeps."""
+
+
+def due_kind(reason: str) -> str:
+    """The :data:`DUE_KINDS` kind of a due reason."""
+    return next((k for k, prefix in DUE_KINDS.items() if reason.startswith(prefix)), reason)
 
 
 @dataclass(frozen=True)
@@ -41,6 +62,11 @@ class CameraHistory:
     last_accepted_at: datetime | None = None
     accepted_frame_sha256: str | None = None
     failures_since_accepted: int = 0
+    check_outcome: str | None = None  # the latest view check (planetcal watch)
+    check_at: datetime | None = None
+    check_reason: str = ""
+    check_frame_sha256: str | None = None
+    check_preset: bool = False  # the check found an earlier calibrated view (made current)
 
 
 HISTORY_SQL = """
@@ -63,6 +89,12 @@ FROM last l LEFT JOIN acc a USING (camera_id) LEFT JOIN fails f USING (camera_id
 """
 
 
+CHECKS_SQL = """
+SELECT camera_id, outcome, checked_at, reason, frame_sha256, preset_run_id
+FROM latest_view_checks
+"""
+
+
 def load_history(db: str | Path) -> dict[str, CameraHistory]:
     """Per camera, its last outcome and last accepted calibration (empty for a new db)."""
     from planetcal.catalog.db import query
@@ -79,6 +111,13 @@ def load_history(db: str | Path) -> dict[str, CameraHistory]:
             accepted_frame_sha256=r["accepted_sha"],
             failures_since_accepted=int(r["failures"] or 0),
         )
+    for r in query(db, CHECKS_SQL).to_pylist():
+        if r["camera_id"] in out:
+            out[r["camera_id"]] = replace(
+                out[r["camera_id"]], check_outcome=r["outcome"], check_at=r["checked_at"],
+                check_reason=r["reason"] or "", check_frame_sha256=r["frame_sha256"],
+                check_preset=r["preset_run_id"] is not None,
+            )  # fmt: skip
     return out
 
 
@@ -94,10 +133,15 @@ def due_reason(
     if hist is None or hist.last_at is None:
         return "never calibrated"
     if hist.last_accepted_at is not None:
+        checked = hist.check_at is not None and hist.check_at > hist.last_accepted_at
+        if checked and hist.check_outcome == "moved" and not hist.check_preset:
+            return f"view changed ({hist.check_reason})" if hist.check_reason else "view changed"
+        unchanged = checked and hist.check_outcome == "unchanged"
         if (
             frame_sha256
             and hist.accepted_frame_sha256
             and frame_sha256 != hist.accepted_frame_sha256
+            and not (unchanged and hist.check_frame_sha256 == frame_sha256)
         ):
             return "frame changed"
         age = now - hist.last_accepted_at
@@ -145,7 +189,7 @@ def select_due(
         if hist is not None and hist.accepted_frame_sha256 and not policy.all_cameras:
             sha = current_frame_sha256(catalog, row, policy)
         reason = due_reason(hist, policy, now, sha)
-        if reason:
+        if reason and (not policy.only or due_kind(reason) in policy.only):
             out.append((row, reason))
     return out
 

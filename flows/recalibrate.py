@@ -25,6 +25,7 @@ folder's ``config.toml`` (:mod:`planetcal.flows.runs` describes the folder).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -41,20 +42,24 @@ from prefect.cache_policies import NO_CACHE
 from prefect.futures import as_completed
 
 from planetcal.catalog.cameras import read_cameras
+from planetcal.catalog.run_state import run_lock
 from planetcal.flows.due import DuePolicy, load_history, plan_sites, select_due
+from planetcal.flows.reaper import RunInterrupted, ensure_reaper, stop_on_signals
 from planetcal.flows.runs import (
     count_values,
     find_resumable,
     ingest_dir,
     new_run_id,
+    reconcile_plan,
     site_failed,
+    site_plan_key,
     sites_from_plan,
     top_reasons,
 )
 from planetcal.flows.task_runner import default_task_runner, share_ephemeral_api
 from planetcal.flows.task_runner import make_task_runner as make_task_runner
 from planetcal.tasks import __version__
-from planetcal.tasks.config import config_dict, config_hash
+from planetcal.tasks.config import config_dict, config_hash, content_hash
 from planetcal.tasks.config_file import (
     CALIBRATION_SECTIONS,
     Overrides,
@@ -159,6 +164,7 @@ def job_config(
         offline=options.offline,
         reconstruct_timeout_s=options.reconstruct_timeout_s,
         localize_timeout_s=options.localize_timeout_s,
+        site_timeout_s=options.site_timeout_s,
     )
     return cfg, sections
 
@@ -205,9 +211,11 @@ def recalibrate(
     offline: bool = False,
     reconstruct_timeout_s: float = 3600.0,
     localize_timeout_s: float = 600.0,
+    site_timeout_s: float = 7200.0,
     resume: bool = True,
     run_id: str | None = None,
     config: list[list[Any]] | dict[str, Any] | None = None,
+    due_only: list[str] | None = None,
 ) -> dict[str, Any]:
     """Recalibrate the cameras of ``catalog`` that are due and ingest into ``db``.
 
@@ -226,41 +234,83 @@ def recalibrate(
         all_cameras=all_cameras, max_age_days=max_age_days, retry_after_hours=retry_after_hours,
         max_gap_m=max_gap_m, site_retries=site_retries, retry_delay_s=retry_delay_s,
         reconstruct_timeout_s=reconstruct_timeout_s, localize_timeout_s=localize_timeout_s,
-        offline=offline, resume=resume, providers=tuple(default_providers or ()),
+        site_timeout_s=site_timeout_s, offline=offline, resume=resume,
+        providers=tuple(default_providers or ()),
     )  # fmt: skip
     cfg, sections = job_config(options, reconstruction_preset, Overrides.from_doc(config))
     policy = DuePolicy(
-        all_cameras=all_cameras, max_age_days=max_age_days, retry_after_hours=retry_after_hours
+        all_cameras=all_cameras,
+        max_age_days=max_age_days,
+        retry_after_hours=retry_after_hours,
+        only=tuple(due_only or ()),
     )
 
     cat = read_cameras(cat_uri)
     for err in cat.errors:
         say(logging.WARNING, "catalog: skipping %s", err)
 
-    resumed = False
-    rid = run_id or (find_resumable(art, db, cat_uri) if resume else None)
-    if rid and art.exists(f"{run_key(rid)}/plan.json"):
-        resumed = True
-        plan = art.read_json(f"{run_key(rid)}/plan.json")
-        started_at = art.read_json(f"{run_key(rid)}/state.json")["started_at"]
-        sites = sites_from_plan(plan)
-        due_reasons = plan["due"]
-        say(logging.INFO, "resuming run %s (%d sites)", rid, len(sites))
-    else:
-        from planetcal.catalog.db import import_cameras
+    ensure_reaper()
+    found = run_id or (find_resumable(art, db, cat_uri) if resume else None)
+    rid = found or new_run_id()
+    with run_lock(db, rid), stop_on_signals():
+        old_plan = None
+        if found and art.exists(f"{run_key(rid)}/plan.json"):
+            old_plan = art.read_json(f"{run_key(rid)}/plan.json")
+        return _locked_run(art, rid, old_plan, cat, cat_uri, db, cfg, sections, options,
+                           policy, t_start, say)  # fmt: skip
 
-        rid = rid or new_run_id()
-        started_at = datetime.now(UTC).isoformat()
-        import_cameras(db, cat)
+
+def _locked_run(
+    art: ArtifactStore,
+    rid: str,
+    old_plan: dict[str, Any] | None,
+    cat: Any,
+    cat_uri: str,
+    db: str,
+    cfg: SiteJobConfig,
+    sections: dict[str, Any],
+    options: RunOptions,
+    policy: DuePolicy,
+    t_start: float,
+    say: _RunLog,
+) -> dict[str, Any]:
+    """The run under its database's run lock: plan (made again from the current catalog
+    when resuming, see :func:`planetcal.flows.runs.reconcile_plan`), sites, ingest."""
+    from planetcal.catalog.db import import_cameras
+
+    resumed = old_plan is not None
+    site_keys: dict[str, str] = {}
+    started_at = datetime.now(UTC).isoformat()
+    if resumed and art.exists(f"{run_key(rid)}/state.json"):
+        started_at = art.read_json(f"{run_key(rid)}/state.json").get("started_at", started_at)
+    import_cameras(db, cat)
+    if old_plan is not None and _ingested(db, rid):
+        # Killed after its ingest committed: its rows are history now, and planning again
+        # would drop them; finish the run as it was planned.
+        sites, due_reasons = sites_from_plan(old_plan), old_plan["due"]
+        site_keys = old_plan.get("site_keys") or {}
+    else:
         due = select_due(cat, load_history(db), policy)
-        sites = plan_sites(cat, due, max_gap_m)
+        sites = plan_sites(cat, due, options.max_gap_m)
         due_reasons = {r.camera_id: why for r, why in due}
-        art.write_json(
-            f"{run_key(rid)}/plan.json",
-            {"run_id": rid, "due": due_reasons, "sites": [asdict(s) for s in sites]},
-        )
-        if cat.errors:
-            art.write_json(f"{run_key(rid)}/catalog_errors.json", [asdict(e) for e in cat.errors])
+    if old_plan is not None and not site_keys:
+        site_keys, dropped = reconcile_plan(art, rid, old_plan, sites, cfg)
+        say(logging.INFO, "resuming run %s (%d sites; %d redone: their rows or config "
+            "changed)", rid, len(sites), len(dropped))  # fmt: skip
+    elif old_plan is None:
+        site_keys = {s.site_id: site_plan_key(s, cfg) for s in sites}
+    art.write_json(
+        f"{run_key(rid)}/plan.json",
+        {
+            "run_id": rid,
+            "plan_key": content_hash(*(f"{k}={v}" for k, v in sorted(site_keys.items()))),
+            "site_keys": site_keys,
+            "due": due_reasons,
+            "sites": [asdict(s) for s in sites],
+        },
+    )
+    if cat.errors:
+        art.write_json(f"{run_key(rid)}/catalog_errors.json", [asdict(e) for e in cat.errors])
     run_dir = local_run_dir(art, rid)
     handler = file_handler(run_dir / "run.log")
     watched = [logging.getLogger("planetcal"), logging.getLogger("prefect.flow_runs")]
@@ -283,8 +333,8 @@ def recalibrate(
     cfg_json = {
         "policy": config_dict(policy),
         "job": config_dict(cfg),
-        "max_gap_m": max_gap_m,
-        "site_retries": site_retries,
+        "max_gap_m": options.max_gap_m,
+        "site_retries": options.site_retries,
     }
     run_row: dict[str, Any] = {
         "run_id": rid,
@@ -304,7 +354,11 @@ def recalibrate(
         rid, len(cat.rows), len(cat.errors), n_cams, len(sites), art.url,
     )  # fmt: skip
     try:
-        results, counts = _run_sites(art, rid, sites, cfg, options, n_cams, t_start, say)
+        try:
+            results, counts = _run_sites(art, rid, sites, cfg, options, n_cams, t_start, say)
+        except BaseException as exc:
+            _mark_stopped(art, db, rid, state, run_row, exc, say)
+            raise
         run_row.update(
             status="finished" if not counts.get("failed") else "finished_with_failures",
             finished_at=datetime.now(UTC).isoformat(),
@@ -312,7 +366,11 @@ def recalibrate(
         art.write_json(f"{run_key(rid)}/run.json", run_row)
         from planetcal.catalog.db import ingest_run
 
-        ingest = ingest_run(db, ingest_dir(art, rid), run_row)
+        try:
+            ingest = ingest_run(db, ingest_dir(art, rid), run_row)
+        except BaseException as exc:
+            _mark_stopped(art, db, rid, state, run_row, exc, say)
+            raise
         seconds = time.perf_counter() - t_start
         summary = {
             "run_id": rid,
@@ -356,6 +414,43 @@ def recalibrate(
         handler.close()
 
 
+def _ingested(db: str, rid: str) -> bool:
+    """Whether the catalog holds an ingest of run ``rid``."""
+    from planetcal.catalog.db import query
+    from planetcal.catalog.parts import NAME_RE
+
+    if not NAME_RE.fullmatch(rid):  # the id goes into the SQL text (query binds nothing)
+        return False
+    sql = f"SELECT count(*) AS n FROM runs WHERE run_id = '{rid}' AND parts_sha256 IS NOT NULL"
+    return bool(query(db, sql).to_pylist()[0]["n"])
+
+
+def _mark_stopped(
+    art: ArtifactStore,
+    db: str,
+    rid: str,
+    state: dict[str, Any],
+    run_row: dict[str, Any],
+    exc: BaseException,
+    say: _RunLog,
+) -> None:
+    """Leave a run that stops before its ingest finished ``interrupted`` (resumable) in its
+    folder and in the catalog's ``runs`` table, with the reason."""
+    from planetcal.catalog.run_state import record_run_status
+
+    why = str(exc) if isinstance(exc, RunInterrupted) else f"{type(exc).__name__}: {exc}"
+    state.update(status="interrupted", reason=why)
+    run_row.update(status="interrupted", finished_at=datetime.now(UTC).isoformat())
+    try:
+        art.write_json(f"{run_key(rid)}/state.json", state)
+        art.write_json(f"{run_key(rid)}/run.json", run_row)
+        record_run_status(db, run_row)
+    except Exception as e:  # a full disk, say: the folder's "running" state still resumes
+        log.warning("run %s: could not record it as interrupted: %s", rid, e)
+    say(logging.WARNING, "run %s interrupted (%s); run the same command again to resume it",
+        rid, why)  # fmt: skip
+
+
 def _run_sites(
     art: ArtifactStore,
     rid: str,
@@ -397,13 +492,22 @@ def _run_sites(
         for s in pending:
             fut = submit.submit(s, art.url, rid, cfg)
             futures[fut] = s
-        for fut in as_completed(list(futures)):
-            s = futures[fut]
-            try:
-                res = SiteJobResult.from_dict(fut.result())
-            except Exception as e:  # retries exhausted, or the worker was lost for good
-                reason = f"site job failed: {type(e).__name__}: {e}"
-                say(logging.ERROR, "site %s: %s", s.site_id, reason)
-                res = site_failed(art, rid, s, reason, cfg)
-            record(res)
+        try:
+            for fut in as_completed(list(futures)):
+                s = futures[fut]
+                try:
+                    res = SiteJobResult.from_dict(fut.result())
+                except Exception as e:  # retries exhausted, or the worker was lost for good
+                    reason = f"site job failed: {type(e).__name__}: {e}"
+                    say(logging.ERROR, "site %s: %s", s.site_id, reason)
+                    res = site_failed(art, rid, s, reason, cfg)
+                record(res)
+        except RunInterrupted:
+            # Sites not started are dropped; running ones end with their workers (a
+            # LocalCluster's close) and their children with them.
+            for fut in futures:
+                inner: Any = getattr(fut, "wrapped_future", None)  # the Dask future, on Dask
+                with contextlib.suppress(Exception):
+                    inner.cancel()
+            raise
     return results, dict(progress.counts)

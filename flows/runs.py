@@ -4,8 +4,11 @@ The run folder ``STORE/runs/<run_id>/`` holds ``run.json`` (the ``runs`` row),
 ``state.json`` (the flow's bookkeeping: running or ingested, and which process runs it),
 ``plan.json`` (the sites and why each camera was due), ``config.toml`` (the resolved
 configuration), ``parts/``, per-site markers ``sites/<site_id>.json``, ``logs/``,
-``run.log`` and ``summary.json``. A run whose flow process was killed is found again by
-:func:`find_resumable` and keeps its run id and plan; sites with a marker are not redone.
+``run.log`` and ``summary.json``. A run whose flow process was killed, or that was stopped by SIGTERM / SIGINT
+(``interrupted``), is found again by :func:`find_resumable` and keeps its run id. The plan
+is made again from the current catalog and configuration; a site's marker is reused only
+when the site's key (:func:`site_plan_key`: its cameras' rows and the config hash) is the
+one it was made with, so a camera row fixed in between is redone (:func:`reconcile_plan`).
 """
 
 from __future__ import annotations
@@ -15,10 +18,12 @@ import os
 import socket
 import uuid
 from collections.abc import Sequence
+from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from planetcal.tasks.config import config_hash, content_hash
 from planetcal.tasks.pipeline.site_job import local_run_dir, publish_parts
 from planetcal.tasks.pipeline.site_task import (
     CameraOutcome,
@@ -63,9 +68,56 @@ def find_resumable(store: ArtifactStore, db: str, catalog: str) -> str | None:
             continue
         if st.get("status") == "ingested":
             return None  # the newest run of this pair finished
+        if st.get("status") == "interrupted":
+            return rid
         if st.get("status") == "running" and not _pid_alive(st):
             return rid
     return None
+
+
+def site_plan_key(site: SiteTask, cfg: SiteJobConfig) -> str:
+    """The key of one site of a plan: its cameras' rows as the site job gets them (frame
+    URI, position, providers, imagery folder ...) and the hash of the job's config."""
+    doc = json.dumps(asdict(site), sort_keys=True, default=str)
+    return content_hash(doc, config_hash(cfg), length=24)
+
+
+def reconcile_plan(
+    store: ArtifactStore,
+    run_id: str,
+    old_plan: dict[str, Any],
+    sites: Sequence[SiteTask],
+    cfg: SiteJobConfig,
+) -> tuple[dict[str, str], list[str]]:
+    """Make a resumed run's folder agree with its new plan ``sites``: the marker and parts
+    of every site whose key changed (or that left the plan) are removed, so that only sites
+    made of the same rows and config are reused. Returns (the new site keys, the ids of
+    the sites dropped)."""
+    from planetcal.catalog.parts import PART_TABLES, manifest_entry_path, remove_part
+
+    old_keys: dict[str, str] = old_plan.get("site_keys") or {}
+    new_keys = {s.site_id: site_plan_key(s, cfg) for s in sites}
+    old_ids = {s["site_id"] for s in old_plan.get("sites", [])}
+    run_dir = local_run_dir(store, run_id)
+    dropped: list[str] = []
+    for sid in sorted(old_ids | set(new_keys)):
+        if sid in new_keys and old_keys.get(sid) == new_keys[sid]:
+            continue
+        marker = site_marker_key(run_id, sid)
+        had = store.exists(marker)
+        if had:
+            store.delete(marker)
+        for table in PART_TABLES:
+            remove_part(run_dir, table, sid)
+            if not store.is_local:
+                rel = manifest_entry_path(run_dir, table, sid).relative_to(run_dir)
+                for key in (f"{run_key(run_id)}/parts/{table}/{sid}.parquet",
+                            f"{run_key(run_id)}/{rel.as_posix()}"):  # fmt: skip
+                    if store.exists(key):
+                        store.delete(key)
+        if had:
+            dropped.append(sid)
+    return new_keys, dropped
 
 
 def sites_from_plan(plan: dict[str, Any]) -> list[SiteTask]:

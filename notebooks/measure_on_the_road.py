@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.geo import EnuFrame
-from planetcal.tasks.ground.homography import ground_homography, ground_points
-from planetcal.tasks.record import CalibrationRecord, pose_from_record
+from planetcal.tasks.ground.measure import image_to_ground_homography, pixel_to_ground
+from planetcal.tasks.ground.uncertainty import distance_estimates
+from planetcal.tasks.record import CalibrationRecord
 
 world = Path(os.environ.get("PLANETCAL_WORLD", "build/demo/world"))
 truth = json.loads((world / "ground_truth.json").read_text())
@@ -45,42 +45,46 @@ print(f"camera {camera['camera_id']} at site {site['site_id']} ({site['kind']})"
 #
 # A record stores the pose as `cam_from_ecef`; the road plane and every measurement live
 # in the site's local ENU frame (east, north, up metres), whose anchor the record carries.
+# The truth is written into a record of the same shape, so both are measured by the same
+# code: `planetcal.tasks.ground.measure`.
 
 # %%
 record_path = os.environ.get("PLANETCAL_RECORD")
 if record_path:
     rec = CalibrationRecord.from_row(json.loads(Path(record_path).read_text()))
-    intr = CameraIntrinsics(
-        rec.width, rec.height, rec.fx, rec.fy, rec.cx, rec.cy, rec.k1, rec.k2, rec.p1, rec.p2
-    )
-    R_ecef, t_ecef = pose_from_record(rec)
-    frame = EnuFrame(rec.enu_origin_lat, rec.enu_origin_lon, rec.enu_origin_alt)
-    R, t = frame.cam_from_enu(R_ecef, t_ecef)
-    normal = np.array([rec.plane_nx, rec.plane_ny, rec.plane_nz])
-    d = float(rec.plane_d)
     source = "planetcal's calibration"
 else:
-    intr = CameraIntrinsics.from_dict(camera["intrinsics"])
-    R = np.array(camera["cam_from_enu"]["R"])
-    t = np.array(camera["cam_from_enu"]["t"])
-    normal = np.array(site["road_plane_enu"]["normal"])
-    d = float(site["road_plane_enu"]["d"])
+    origin = EnuFrame(site["origin"]["lat"], site["origin"]["lon"], site["origin"]["alt"])
+    intr = camera["intrinsics"]
+    qw, qx, qy, qz = camera["cam_from_ecef"]["qvec_wxyz"]
+    tx, ty, tz = camera["cam_from_ecef"]["t"]
+    (nx, ny, nz), d = site["road_plane_enu"]["normal"], site["road_plane_enu"]["d"]
+    rec = CalibrationRecord(
+        camera["camera_id"], "truth", "accepted", site_id=site["site_id"],
+        width=intr["width"], height=intr["height"], fx=intr["fx"], fy=intr["fy"],
+        cx=intr["cx"], cy=intr["cy"], k1=intr.get("k1", 0.0), k2=intr.get("k2", 0.0),
+        p1=intr.get("p1", 0.0), p2=intr.get("p2", 0.0), qw=qw, qx=qx, qy=qy, qz=qz,
+        tx=tx, ty=ty, tz=tz, plane_nx=nx, plane_ny=ny, plane_nz=nz, plane_d=d,
+        enu_origin_lat=origin.lat_deg, enu_origin_lon=origin.lon_deg,
+        enu_origin_alt=origin.alt_m,
+    )  # fmt: skip
     source = "ground truth"
-print(f"using {source}: fx={intr.fx:.1f} px, hfov={intr.hfov_deg:.1f} deg")
+print(f"using {source}: fx={rec.fx:.1f} px")
 
 # %% [markdown]
 # ## Distances between marker pairs, by ray-plane intersection
 #
 # Each marker pixel (in the distorted frame, pixel centres at +0.5) is undistorted into a
 # ray and intersected with the road plane; the error is |measured - true| / measured.
+# A planetcal record also gives each distance's uncertainty from its sigmas.
 
 # %%
 errors = []
 for pair in camera["marker_pairs"]:
-    a, b = ground_points(intr, R, t, normal, d, np.array([pair["a_px"], pair["b_px"]]))
-    measured = float(np.linalg.norm(a - b))
-    errors.append(abs(measured - pair["distance_m"]) / measured)
-    print(f"true {pair['distance_m']:7.3f} m   measured {measured:7.3f} m")
+    (est,) = distance_estimates(rec, np.array([pair["a_px"], pair["b_px"]]))
+    errors.append(abs(est.distance_m - pair["distance_m"]) / est.distance_m)
+    sigma = f" +- {est.sigma_m:.3f}" if est.sigma_m is not None else ""
+    print(f"true {pair['distance_m']:7.3f} m   measured {est.distance_m:7.3f}{sigma} m")
 errors_pct = 100.0 * np.array(errors)
 print(f"median error {np.median(errors_pct):.2f} %, max {errors_pct.max():.2f} %")
 if source == "ground truth":
@@ -90,16 +94,15 @@ if source == "ground truth":
 # %% [markdown]
 # ## A virtual speed trap
 #
-# A vehicle seen at two pixels 0.5 s apart. The image-to-ground homography (a record's
-# `ground_homography`) maps undistorted pixels to east/north metres on the road, so a
-# speed follows from two detections and their times.
+# A vehicle seen at two pixels 0.5 s apart: its speed is the distance on the road between
+# their road points over the time. The image-to-ground homography (a record's
+# `ground_homography`, for undistorted pixels) gives the same east/north metres.
 
 # %%
-H = ground_homography(intr, R, t, normal, d)
-uv = intr.undistort_pixels(
-    np.array([camera["marker_pairs"][0]["a_px"], camera["marker_pairs"][0]["b_px"]])
-)
-en = (H @ np.c_[uv, np.ones(2)].T).T
-en = en[:, :2] / en[:, 2:]
-speed_kmh = float(np.linalg.norm(en[1] - en[0]) / 0.5 * 3.6)
+pair = camera["marker_pairs"][0]
+a, b = pixel_to_ground(rec, np.array([pair["a_px"], pair["b_px"]]))
+speed_kmh = float(np.linalg.norm(b - a) / 0.5 * 3.6)
 print(f"a vehicle moving between these pixels in 0.5 s drives {speed_kmh:.1f} km/h")
+H = image_to_ground_homography(rec)
+print("image -> road homography (undistorted pixels -> east, north metres):")
+print(np.array2string(H, precision=5))

@@ -9,6 +9,10 @@ The public API, for use from Python (the planetcal command does the same at scal
     open_results      the DuckDB results catalog of `planetcal run`, read-only
     ground_points     pixels of a calibrated frame -> points on the road (ENU metres)
     ground_distance   the distance on the road between two pixels, in metres
+    pixel_to_ground, pixel_to_wgs84, ground_to_pixel, horizon_line, road_area,
+    image_to_ground_homography, distance_estimates, AboveHorizonError
+                      the ground module (planetcal.tasks.ground): pixels <-> road <->
+                      WGS84, areas, the horizon, distances with their uncertainty
 
 The pipeline lives in planetcal.tasks (plain functions by domain), planetcal.flows
 (Prefect flows and the CLI), planetcal.catalog (camera and results catalogs) and
@@ -32,6 +36,18 @@ if TYPE_CHECKING:
     from planetcal.tasks.record import CalibrationRecord
     from planetcal.tasks.sfm.site_model import SiteModel
 
+# The ground module's names, loaded on first use (it needs numpy and pyproj).
+_GROUND_API: dict[str, str] = {
+    "AboveHorizonError": "planetcal.tasks.ground.measure",
+    "distance_estimates": "planetcal.tasks.ground.uncertainty",
+    "ground_to_pixel": "planetcal.tasks.ground.measure",
+    "horizon_line": "planetcal.tasks.ground.measure",
+    "image_to_ground_homography": "planetcal.tasks.ground.measure",
+    "pixel_to_ground": "planetcal.tasks.ground.measure",
+    "pixel_to_wgs84": "planetcal.tasks.ground.measure",
+    "road_area": "planetcal.tasks.ground.measure",
+}
+
 __all__ = [
     "__version__",
     "build_site",
@@ -39,7 +55,16 @@ __all__ = [
     "ground_distance",
     "ground_points",
     "open_results",
+    *sorted(_GROUND_API),
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _GROUND_API:
+        import importlib
+
+        return getattr(importlib.import_module(_GROUND_API[name]), name)
+    raise AttributeError(f"module 'planetcal' has no attribute {name!r}")
 
 
 def _calibrate_config(features: str | None, radius_m: float, preset: str | None) -> Any:
@@ -169,21 +194,20 @@ def ground_points(record: CalibrationRecord, pixels: Any) -> NDArray[np.float64]
 
     Pixels are as in the camera's own (distorted) frame, centres at +0.5. Rows are NaN
     where a pixel's ray does not meet the road (at or above the horizon). Raises
-    :class:`ValueError` for a record without intrinsics, pose or road plane.
+    :class:`ValueError` for a record without intrinsics or pose (``NoRoadPlaneError`` for
+    one whose site has no road plane).
     """
-    from planetcal.tasks.ground.homography import ground_points_from_record
+    from planetcal.tasks.ground.measure import pixel_to_ground
 
-    return ground_points_from_record(record, pixels)
+    return pixel_to_ground(record, pixels, allow_misses=True)
 
 
 def ground_distance(record: CalibrationRecord, a: Any, b: Any) -> float:
     """Distance on the road (metres) between pixels ``a`` and ``b`` (each ``(u, v)``).
 
-    Raises :class:`ValueError` when either pixel does not look at the road.
+    Raises :class:`ValueError` (``AboveHorizonError``) when either pixel does not look at
+    the road.
     """
-    import numpy as np
+    from planetcal.tasks.ground.measure import ground_distance as road_distance
 
-    p = ground_points(record, np.array([a, b], dtype=np.float64))
-    if not np.isfinite(p).all():
-        raise ValueError(f"pixels {a} and {b}: one does not meet the road (above the horizon)")
-    return float(np.linalg.norm(p[0] - p[1]))
+    return road_distance(record, a, b)

@@ -73,6 +73,7 @@ class RunOptions:
     retry_delay_s: float = 5.0
     reconstruct_timeout_s: float = 3600.0
     localize_timeout_s: float = 600.0
+    site_timeout_s: float = 7200.0  # one site's whole wall-clock limit, children included
     offline: bool = False
     resume: bool = True
     providers: tuple[str, ...] = ()

@@ -73,6 +73,18 @@ class CalibrationRecord:
     config_hash: str = ""
     frame_sha256: str | None = None
     created_at: str | None = None
+    # Honest 1-sigma uncertainty (calibrated on the benchmark worlds' truth):
+    # ``position_sigma_m`` includes the site's GPS placement and scale error;
+    # ``position_sigma_local_m`` is the camera's within the site model alone. Appended last:
+    # the catalog's calibrations columns follow this order.
+    position_sigma_local_m: float | None = None
+    rotation_sigma_deg: float | None = None
+    principal_point_sigma_px: float | None = None
+    # What the ground-derived fields (plane, camera height, homography) come from: "plane"
+    # (the site's road plane) or "none" (the site found no road plane: they are empty and
+    # ``ground_reason`` says why); None for a record without a localization.
+    ground_model: str | None = None
+    ground_reason: str | None = None
 
     def to_row(self) -> dict[str, Any]:
         return asdict(self)

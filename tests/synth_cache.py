@@ -23,6 +23,8 @@ def source_hash() -> str:
     h = hashlib.sha256()
     for pattern in _SOURCES:
         for p in sorted(REPO.glob(pattern)):
+            if p.name.startswith("traffic") or p.name == "view_sequence.py":
+                continue  # traffic clips and view sequences read a world, never change one
             h.update(p.relative_to(REPO).as_posix().encode())
             h.update(p.read_bytes())
     return h.hexdigest()[:16]

@@ -167,13 +167,14 @@ class _FakeSite:
         monkeypatch.setattr(sj, "_gather_images", lambda site, found, cfg, dest: imgs)
         monkeypatch.setattr(
             sj, "build_site_model",
-            lambda store, images, cfg, work: ("sites/fake", self.site_dir, True, {"status": "ok"}),
+            lambda store, images, cfg, work, deadline=None: ("sites/fake", self.site_dir, True,
+                                                             {"status": "ok"}),
         )  # fmt: skip
         monkeypatch.setattr(sj, "localize_camera", self.localize)
 
     def localize(
         self, cam: CameraTask, frame: Path, site_dir: Path, site_id: str, run_id: str,
-        cfg: SiteJobConfig, work: Path,
+        cfg: SiteJobConfig, work: Path, deadline: object = None,
     ) -> CalibrationRecord:  # fmt: skip
         assert site_dir == self.site_dir and frame.is_file()
         self.localized.append(cam.camera_id)

@@ -174,9 +174,9 @@ def test_v1_database_is_migrated_on_open(tmp_path: Path) -> None:
 
     con = open_catalog(db)
     try:
-        assert schema_version(con) == 2
+        assert schema_version(con) == SCHEMA_VERSION
         versions = con.execute("SELECT version, name FROM schema_version ORDER BY 1").fetchall()
-        assert [v for v, _ in versions] == [1, 2]
+        assert [v for v, _ in versions] == list(range(1, SCHEMA_VERSION + 1))
         run_cols = [c[0] for c in con.execute("DESCRIBE runs").fetchall()]
         assert "parts_sha256" in run_cols and "ingested_at" in run_cols
         assert con.execute("SELECT count(*) FROM imagery").fetchall() == [(0,)]
@@ -271,7 +271,8 @@ def test_ingest_is_complete_and_idempotent(tmp_path: Path) -> None:
     row = {"run_id": "r1", "status": "done", "started_at": T0.isoformat(), "config_json": {"a": 1}}
     first = ingest_run(db, run, row)
     assert not first.skipped
-    assert first.rows == {"calibrations": 9, "metrics": 9, "imagery": 1}
+    assert {k: n for k, n in first.rows.items() if n} == {"calibrations": 9, "metrics": 9,
+                                                          "imagery": 1}  # fmt: skip
     runs = query(db, "SELECT * FROM runs").to_pylist()
     assert len(runs) == 1
     r = runs[0]

@@ -61,7 +61,7 @@ class FakeChildren:
         monkeypatch.setattr(children, "run_child", self)
 
     def __call__(self, mode: str, request: dict[str, Any], timeout_s: float, work: Path,
-                 child_log: Path | None = None) -> Any:  # fmt: skip
+                 child_log: Path | None = None, deadline: Any = None) -> Any:  # fmt: skip
         self.calls.append(mode)
         if mode == "reconstruct":
             out = Path(request["out_dir"])

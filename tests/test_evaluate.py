@@ -197,3 +197,21 @@ def test_failed_record_has_no_calibration():
     assert rec.status == "failed" and rec.fx is None and rec.qw is None
     with pytest.raises(ValueError, match="no intrinsics"):
         intrinsics_from_record(rec)
+
+
+def test_rejected_camera_in_a_catalog_is_rejected_not_missing(tmp_path):
+    from ground_fixtures import make_catalog, make_record
+
+    from planetcal.tasks.evaluate.metrics import records_from_db
+
+    cam, R, t = down_camera()
+    gt = {"cameras": [{**gt_entry(cam, R, t, []), "camera_id": c} for c in ("a", "r", "m")]}
+    older = make_record("a", "run0", created_at="2026-11-01T00:00:00+00:00")
+    recs = [older, make_record("a", "run1", status="rejected"),
+            make_record("r", "run1", status="rejected")]  # fmt: skip
+    db, _ = make_catalog(tmp_path, recs, with_site=False)
+    by_id = {c.camera_id: c for c in evaluate(gt, records_from_db(db)).cameras}
+    # "a": its latest accepted record wins over a newer rejected one, as latest_calibrations.
+    assert by_id["a"].status == "accepted" and by_id["a"].localized
+    assert (by_id["r"].status, by_id["r"].reason) == ("rejected", "inliers: 12 < 40")
+    assert (by_id["m"].status, by_id["m"].reason) == ("missing", "no record")

@@ -184,6 +184,9 @@ def test_serve_registers_a_cron_deployment(tmp_path: Path, prefect_harness: str)
     from prefect.client.orchestration import get_client
 
     code = "import sys; from planetcal.flows.cli import main; sys.argv[0] = 'planetcal'; main()"
+    # serve validates the catalog before it registers anything.
+    write_cameras([{"camera_id": "c0", "lat": 40.0, "lon": -80.0, "image_uri": "c0.jpg"}],
+                  tmp_path / "cams.parquet")  # fmt: skip
     args = ["serve", "--catalog", str(tmp_path / "cams.parquet"), "--db", str(tmp_path / "c.duckdb"),
             "--cron", "15 2 * * *", "--name", "test-nightly", "--workers", "1"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(REPO), "PREFECT_API_URL": prefect_harness}

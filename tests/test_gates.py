@@ -36,6 +36,7 @@ def good_result(**changes) -> LocalizationResult:
         ok=True, width=1000, height=600, intrinsics=cam, R_cam_from_enu=R, t_cam_from_enu=-R @ c,
         num_keypoints=2000, num_correspondences=800, num_inliers=600, inlier_ratio=0.75,
         reprojection_error_px=0.8, matched_views=6, focal_sigma_px=1.0, position_sigma_m=0.05,
+        refined=True, viewpoint_change_deg=25.0,
     )  # fmt: skip
     for k, v in changes.items():
         setattr(res, k, v)
@@ -98,7 +99,7 @@ def test_pixels_far_from_square():
     cam = CameraIntrinsics(1280, 720, 1143.0, 1000.6, 616.0, 354.0)
     status, reasons = apply_gates(good_result(intrinsics=cam), PlaneSite())
     assert status == "rejected" and len(reasons) == 1
-    assert reasons[0].startswith("aspect: fy/fx = 0.875, more than 4 % from square pixels")
+    assert reasons[0].startswith("aspect: fy/fx = 0.875, more than 2 % from square pixels")
     assert "GateConfig.max_aspect_deviation" in reasons[0]
     near = CameraIntrinsics(1280, 720, 1000.0, 1014.0, 640.0, 360.0)  # 1.4 %: a right one
     assert apply_gates(good_result(intrinsics=near), PlaneSite()) == ("accepted", [])
@@ -142,3 +143,41 @@ def test_site_model_status_and_failed_localization():
         "localization: only 3 2D-3D correspondences (need 12)",
         "matched_views: 0 < 3",
     ]
+
+
+def test_each_new_gate_has_its_reason():
+    status, reasons = apply_gates(good_result(refined=False), PlaneSite())
+    assert status == "rejected" and len(reasons) == 1 and reasons[0].startswith("refinement: ")
+    status, reasons = apply_gates(good_result(viewpoint_change_deg=150.0), PlaneSite())
+    assert reasons == [
+        "viewpoint: inliers seen by the site's views from 150 deg away > 90 deg "
+        "(facing the wrong way?)"
+    ]
+    # Not measured (no site views): no verdict either way.
+    assert apply_gates(good_result(viewpoint_change_deg=float("nan")), PlaneSite())[0] == (
+        "accepted"
+    )
+    bent = CameraIntrinsics(1000, 600, 700.0, 700.0, 500.0, 300.0, -0.2, 0.05, 0.009, 0.0)
+    assert apply_gates(good_result(intrinsics=bent), PlaneSite())[1] == [
+        "distortion: implausible for a traffic camera (|p1|=0.0090 > 0.006)"
+    ]
+
+
+def test_reprojection_per_width_threshold():
+    # 1.6 px per 1,000 px of width: a right camera at 1.22 passes, a wrong one at 1.95 not.
+    wide = CameraIntrinsics(1920, 1080, 1300.0, 1300.0, 960.0, 540.0, -0.2, 0.05)
+    right = good_result(intrinsics=wide, width=1920, height=1080, reprojection_error_px=1.22 * 1.92)
+    assert apply_gates(right, PlaneSite())[0] == "accepted"
+    wrong = good_result(intrinsics=wide, width=1920, height=1080, reprojection_error_px=1.95 * 1.92)
+    status, reasons = apply_gates(wrong, PlaneSite())
+    assert reasons == ["reprojection_error: 3.74 px > 3.07 px"]
+
+
+def test_wide_field_of_view_only_with_fisheye_distortion():
+    fov_130 = 1000 / (2 * np.tan(np.radians(65.0)))
+    rectilinear = CameraIntrinsics(1000, 600, fov_130, fov_130, 500.0, 300.0, -0.1, 0.01)
+    status, reasons = apply_gates(good_result(intrinsics=rectilinear), PlaneSite())
+    assert reasons[0].startswith("focal: horizontal FoV 130.0 deg outside [20.0, 120.0]")
+    fisheye = CameraIntrinsics(1000, 600, fov_130, fov_130, 500.0, 300.0, -0.55, 0.2)
+    assert fisheye.is_monotonic_in_frame()
+    assert apply_gates(good_result(intrinsics=fisheye), PlaneSite()) == ("accepted", [])

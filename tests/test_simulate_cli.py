@@ -120,7 +120,8 @@ def test_presets_are_what_the_issue_asks() -> None:
     from planetcal.tasks.simulate.config import PRESETS
     from planetcal.tasks.simulate.world import _cam_counts
 
-    assert set(PRESETS) == {"tiny", "easy", "standard", "hard", "synthcutc"}
+    assert set(PRESETS) == {"tiny", "easy", "standard", "hard", "synthcutc", "crossroads",
+                            "crossroads32", "phone", "phone-nometa"}  # fmt: skip
     std, hard, cutc = preset_config("standard"), preset_config("hard"), preset_config("synthcutc")
     assert std.pano_width == 4096 and std.n_panoramas == 8 and std.n_cameras == (2, 5)
     assert (std.gps_sigma_h_m, std.gps_sigma_v_m, std.heading_sigma_deg) == (1.5, 3.0, 2.0)

@@ -33,6 +33,9 @@ PANO_COLUMNS = [
     "cx",
     "cy",
     "captured_at",
+    # The capture camera's height above the road, as a provider that knows its vehicle.
+    "capture_height_m",
+    "capture_height_sigma_m",
 ]
 
 
@@ -68,6 +71,7 @@ def test_images_csv_is_a_local_provider_folder(world: Path, gt: dict) -> None:
         assert img is not None and img.shape == (1024, 2048, 3)
         assert row["camera_type"] == "spherical"
         p = truth[row["name"]]
+        assert float(row["capture_height_m"]) == p["capture_height_m"] == 2.5
         rep = p["reported"]
         assert float(row["lat"]) == pytest.approx(rep["lat"], abs=1e-7)
         assert float(row["heading_deg"]) == pytest.approx(rep["heading_deg"], abs=1e-3)

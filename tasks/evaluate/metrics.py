@@ -7,6 +7,11 @@ Metrics (per camera, then over all cameras):
   coefficients near zero this percentage is unstable (a true p1 of 1e-4 makes any small
   absolute error a huge percentage), so the absolute errors are reported too, and a
   percentage is left out (None) when ``|true| < 1e-6``.
+* **Distortion as displacement**: what the lens does to the frame, in pixels, where the
+  coefficients' percentages say little (a p1 of 1e-4 off by 99 % moves no pixel): the RMS
+  and max over the frame of the difference between the estimated and the true distortion
+  maps (:func:`distortion_displacement_px`), per camera; the summary gives their mean and
+  max over cameras.
 * **Ground distances**: each marker pair's pixels (distorted frame) are undistorted with
   the ESTIMATED intrinsics, cast as rays from the ESTIMATED pose and intersected with the
   ESTIMATED road plane; the distance d_hat between the two hits is compared with the true
@@ -31,9 +36,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.export.opencv import intrinsics_from_record
 from planetcal.tasks.geo import EnuFrame
-from planetcal.tasks.ground.homography import ground_points
+from planetcal.tasks.ground.measure import pixel_to_ground
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.record import CalibrationRecord, pose_from_record
 
@@ -42,6 +48,10 @@ log = get_logger(__name__)
 FloatArray = NDArray[np.float64]
 INTRINSIC_NAMES: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
 NEAR_ZERO = 1e-6
+# Cells along each side of the frame for the distortion maps: against 400 cells, over 79
+# lens pairs (|k1| <= 0.4, coefficients 0.03 apart) 64 gave the RMS within 0.9 % and the
+# max within 0.003 %, in 40 ms a camera.
+DISTORTION_GRID = 64
 
 
 @dataclass
@@ -53,6 +63,9 @@ class CameraEval:
     localized: bool = False
     pct_error: dict[str, float | None] = field(default_factory=dict)
     abs_error: dict[str, float] = field(default_factory=dict)
+    # Estimated against true distortion map over the frame, pixels (RMS, max).
+    distortion_rms_px: float | None = None
+    distortion_max_px: float | None = None
     rotation_error_deg: float | None = None
     position_error_m: float | None = None
     # The position error split in the camera's local ENU (the vertical carries the GPS
@@ -104,6 +117,45 @@ def rotation_error_deg(R_a: FloatArray, R_b: FloatArray) -> float:
 # --- evaluation -----------------------------------------------------------------------
 
 
+def distortion_displacement_px(
+    est: CameraIntrinsics, true: CameraIntrinsics, samples: int = DISTORTION_GRID
+) -> tuple[float | None, float | None]:
+    """(RMS, max) in pixels of the difference between two cameras' distortion maps over
+    the frame of ``est``.
+
+    A camera's distortion map takes each pixel of its frame (distorted, centres at +0.5)
+    to the pixel of the same ray without distortion, ``m(u) = undistort(u) - u`` (2,)
+    pixels, each through the camera's own intrinsics; they are compared as
+    ``|m_est(u) - m_true(u)|``. The RMS is over the centres of a ``samples`` x ``samples``
+    tiling of ``[0, W] x [0, H]`` (an area mean), the max over its cells' corners (the
+    frame's corners included, where a radial map moves most). Pixels that either camera
+    cannot undistort (beyond its fold-over radius) are left out; (None, None) when none
+    is left."""
+
+    def gap(uv: FloatArray) -> FloatArray:
+        diff = (est.undistort_pixels(uv) - uv) - (true.undistort_pixels(uv) - uv)
+        norm = np.linalg.norm(diff, axis=1)
+        return np.asarray(norm[np.isfinite(norm)])
+
+    def grid(n: int, centres: bool) -> FloatArray:
+        t = (np.arange(n) + 0.5) / n if centres else np.linspace(0.0, 1.0, n + 1)
+        u, v = np.meshgrid(t * float(est.width), t * float(est.height))
+        return np.stack([u.ravel(), v.ravel()], axis=1)
+
+    inner, edges = gap(grid(samples, True)), gap(grid(samples, False))
+    if inner.size == 0 or edges.size == 0:
+        return None, None
+    return float(np.sqrt(np.mean(inner * inner))), float(max(edges.max(), inner.max()))
+
+
+def _true_intrinsics(true_int: dict[str, Any], est: CameraIntrinsics) -> CameraIntrinsics:
+    """The ground truth's camera; the frame size of ``est`` where the truth gives none."""
+    vals = {k: float(true_int.get(k, 0.0)) for k in INTRINSIC_NAMES}
+    w = int(true_int.get("width") or est.width)
+    h = int(true_int.get("height") or est.height)
+    return CameraIntrinsics(w, h, **vals)
+
+
 def _pct(est: float, true: float) -> float | None:
     if abs(true) < NEAR_ZERO:
         return None
@@ -125,6 +177,9 @@ def evaluate_camera(rec: CalibrationRecord, gt: dict[str, Any]) -> CameraEval:
         e, t = float(getattr(cam, k)), float(true_int.get(k, 0.0))
         ev.abs_error[k] = abs(e - t)
         ev.pct_error[k] = _pct(e, t)
+    ev.distortion_rms_px, ev.distortion_max_px = distortion_displacement_px(
+        cam, _true_intrinsics(true_int, cam)
+    )
     q = gt["cam_from_ecef"]["qvec_wxyz"]
     R_true = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
     t_true = np.asarray(gt["cam_from_ecef"]["t"], dtype=np.float64)
@@ -142,18 +197,20 @@ def evaluate_camera(rec: CalibrationRecord, gt: dict[str, Any]) -> CameraEval:
             float(rec.camera_height_m) - float(gt["height_above_road_m"])
         )
     plane = [rec.plane_nx, rec.plane_ny, rec.plane_nz, rec.plane_d]
-    origin = [rec.enu_origin_lat, rec.enu_origin_lon, rec.enu_origin_alt]
+    origin = [rec.enu_origin_lat, rec.enu_origin_lon]
     if any(v is None for v in plane + origin):
         return ev
-    frame = EnuFrame(float(origin[0] or 0), float(origin[1] or 0), float(origin[2] or 0))
-    R_enu, t_enu = frame.cam_from_enu(R_est, t_est)
-    n = np.array([float(v or 0) for v in plane[:3]])
-    for mp in gt.get("marker_pairs", []):
-        pts = ground_points(
-            cam, R_enu, t_enu, n, float(plane[3] or 0), np.array([mp["a_px"], mp["b_px"]])
-        )
-        d_hat = float(np.linalg.norm(pts[0] - pts[1]))
-        ev.distances.append((float(mp["distance_m"]), d_hat))
+    pairs = gt.get("marker_pairs", [])
+    if not pairs:
+        return ev
+    # All pairs in one call; a pair whose pixel misses the estimated road counts as missed
+    # (its distance NaN), not as an error.
+    uv = np.array([px for mp in pairs for px in (mp["a_px"], mp["b_px"])], dtype=np.float64)
+    pts = pixel_to_ground(rec, uv, allow_misses=True).reshape(-1, 2, 3)
+    d_hat = np.linalg.norm(pts[:, 0] - pts[:, 1], axis=1)
+    ev.distances = [
+        (float(mp["distance_m"]), float(dh)) for mp, dh in zip(pairs, d_hat, strict=True)
+    ]
     return ev
 
 
@@ -195,6 +252,8 @@ def summarize(
         absd[k] = float(np.mean(av)) if av else None
     s["intrinsics_mean_pct_error"] = pct
     s["intrinsics_mean_abs_error"] = absd
+    for key in ("distortion_rms_px", "distortion_max_px"):
+        s[key] = _stats([v for c in used if (v := getattr(c, key)) is not None])
     pairs = [d for c in used for d in c.distances]
     err_hat = [100.0 * abs(dh - d) / dh for d, dh in pairs if math.isfinite(dh) and dh > 0]
     err_true = [100.0 * abs(dh - d) / d for d, dh in pairs if math.isfinite(dh) and d > 0]
@@ -278,8 +337,26 @@ def records_from_dir(folder: Path) -> list[CalibrationRecord]:
     return out
 
 
+# One record per camera: its latest accepted one (as the latest_calibrations view), else
+# its latest record of any status, so that a rejected or failed camera is evaluated as
+# such (with its reasons) and not taken for one without a record.
+_LATEST_PER_CAMERA_SQL = """
+WITH ranked AS (
+    SELECT c.*, row_number() OVER (
+        PARTITION BY c.camera_id
+        ORDER BY (c.status = 'accepted') DESC, c.created_at DESC NULLS LAST,
+                 r.started_at DESC NULLS LAST, c.run_id DESC
+    ) AS latest_rank
+    FROM calibrations AS c
+    LEFT JOIN runs AS r ON r.run_id = c.run_id
+)
+SELECT * EXCLUDE (latest_rank) FROM ranked WHERE latest_rank = 1
+"""
+
+
 def records_from_db(db_path: Path, run_id: str | None = None) -> list[CalibrationRecord]:
-    """Records of one run (or the latest per camera) from the DuckDB catalog, read-only."""
+    """Records of one run, or one per camera (its latest accepted record, else its latest
+    record of any status), from the DuckDB catalog, read-only."""
     import duckdb
 
     db_path = Path(db_path)
@@ -290,7 +367,7 @@ def records_from_db(db_path: Path, run_id: str | None = None) -> list[Calibratio
         if run_id is not None:
             cur = con.execute("SELECT * FROM calibrations WHERE run_id = ?", [run_id])
         else:
-            cur = con.execute("SELECT * FROM latest_calibrations")
+            cur = con.execute(_LATEST_PER_CAMERA_SQL)
         cols = [d[0] for d in cur.description]
         rows = [dict(zip(cols, r, strict=True)) for r in cur.fetchall()]
     finally:
@@ -310,13 +387,14 @@ def _fmt(v: Any, digits: int = 2) -> str:
 
 
 def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
-    """One row per named summary: coverage, intrinsic % errors, distance and pose errors."""
+    """One row per named summary: coverage, intrinsic % errors, the distortion maps'
+    difference in pixels, distance and pose errors."""
     head = (
         "| run | accepted | localized | fx % | fy % | cx % | cy % | k1 % | k2 % | p1 % | p2 % "
-        "| dist median % | dist RMSE % | dist max % | rot median ° | pos median m "
+        "| lens RMS px | lens max px | dist median % | dist RMSE % | dist max % | rot median ° | pos median m "
         "| horiz median m | vert median m | height error median m | pos in site median m |"
     )
-    sep = "|" + "---|" * 20
+    sep = "|" + "---|" * 22
     lines = [head, sep]
     for name, s in summaries.items():
         pct = s.get("intrinsics_mean_pct_error", {})
@@ -326,6 +404,11 @@ def markdown_table(summaries: dict[str, dict[str, Any]]) -> str:
         acc = f"{s.get('num_accepted', 0)}/{s.get('num_cameras', 0)}"
         loc = f"{s.get('num_localized', 0)}/{s.get('num_cameras', 0)}"
         cells = [name, acc, loc] + [_fmt(pct.get(k)) for k in INTRINSIC_NAMES]
+        # The distortion maps' difference: mean RMS over cameras, and the largest max.
+        cells += [
+            _fmt(s.get("distortion_rms_px", {}).get("mean")),
+            _fmt(s.get("distortion_max_px", {}).get("max")),
+        ]
         cells += [_fmt(d.get("median")), _fmt(d.get("rmse")), _fmt(d.get("max"))]
         cells += [_fmt(rot.get("median"), 3), _fmt(pos.get("median"), 3)]
         cells += [
@@ -425,6 +508,9 @@ def evaluate_site(site: Any, gt_site: dict[str, Any]) -> dict[str, Any]:
         i, j = np.triu_indices(len(names), 1)
         r = np.linalg.norm(c_gt[i] - c_gt[j], axis=1) / np.linalg.norm(t_gt[i] - t_gt[j], axis=1)
         out["scale_error_pct"] = float(100.0 * (np.median(r) - 1.0))
+    if site.plane is None:  # a site without a road plane: nothing of the plane to compare
+        out["plane_normal_error_deg"] = None
+        return out
     n_site, d_site = site.plane
     n_site = np.asarray(n_site, dtype=np.float64)
     # The estimated plane, expressed in the ground truth's ENU frame.

@@ -57,7 +57,11 @@ from planetcal.tasks.imagery.providers.images import (
     InvalidImageError,
     validate_image_bytes,
 )
-from planetcal.tasks.imagery.streams import check_playlist_hosts, grab_stream_frame
+from planetcal.tasks.imagery.streams import (
+    check_playlist_hosts,
+    fetch_stream_locally,
+    grab_stream_frame,
+)
 from planetcal.tasks.log import get_logger
 
 __all__ = [
@@ -427,7 +431,17 @@ def _finish_stream(
             raise FrameError("stream", "not an HLS playlist (no #EXTM3U header)", uri)
         if cfg.allowed_hosts is not None:
             check_playlist_hosts(playlist, uri, cfg.allowed_hosts)
+            with tempfile.TemporaryDirectory(prefix="planetcal-hls-") as tmp:
+                copy = fetch_stream_locally(playlist, uri, lambda u: http_get(u, cfg)[0], Path(tmp))
+                img = grab_stream_frame(str(copy), cfg, local=True, uri_for_errors=uri)
+            return _encode_stream_frame(img, uri, dest, cfg, previous)
     img = grab_stream_frame(source, cfg, local=local, uri_for_errors=uri)
+    return _encode_stream_frame(img, uri, dest, cfg, previous)
+
+
+def _encode_stream_frame(
+    img: NDArray[np.uint8], uri: str, dest: Path, cfg: FrameConfig, previous: str | None
+) -> FrameResult:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise FrameError("stream", "could not encode the decoded frame as PNG", uri)

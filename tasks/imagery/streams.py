@@ -1,6 +1,11 @@
 """One frame from an HLS stream (a playlist URL or file), decoded by ffmpeg under a time
 limit (OpenCV's FFmpeg backend where no ffmpeg binary is installed), and the check that a
-remote playlist names media only on allowed hosts."""
+remote playlist names media only on allowed hosts.
+
+Behind a host fence (``FrameConfig.allowed_hosts``) ffmpeg fetches nothing itself: it
+would follow a segment's redirect to any host. :func:`fetch_stream_locally` downloads
+the first segments through this process's fenced HTTP (each redirect checked) and writes
+a local playlist naming them, which ffmpeg then reads with the file protocol only."""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import urljoin, urlsplit
 
@@ -39,6 +45,53 @@ def check_playlist_hosts(playlist: bytes, uri: str, allowed: tuple[str, ...]) ->
                 f"the playlist names media on host {host}, not in FrameConfig.allowed_hosts",
                 uri,
             )
+
+
+# Media segments fetched for one frame: the first holds a keyframe in a conforming stream,
+# the second covers a first segment too short to decode.
+SEGMENTS_FETCHED = 2
+_URI_ATTR = re.compile(r'URI="([^"]*)"')
+
+
+def fetch_stream_locally(
+    playlist: bytes, uri: str, fetch: Callable[[str], bytes], folder: Path, depth: int = 0
+) -> Path:
+    """A local copy of the stream's start in ``folder``: the first variant of a master
+    playlist, its init section (``#EXT-X-MAP``) and first :data:`SEGMENTS_FETCHED`
+    segments, fetched with ``fetch(url) -> bytes`` (the caller's fenced GET), and a
+    playlist naming the local files. Returns that playlist's path."""
+    lines = playlist.decode("utf-8", "replace").splitlines()
+    if any(ln.startswith("#EXT-X-STREAM-INF") for ln in lines):
+        variant = next((ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")), "")
+        if not variant or depth > 0:
+            raise FrameError("stream", "the master playlist names no usable variant", uri)
+        target = urljoin(uri, variant)
+        return fetch_stream_locally(fetch(target), target, fetch, folder, depth + 1)
+    out: list[str] = []
+    n_seg = 0
+    for i, raw in enumerate(lines):
+        line = raw.strip()
+        if line.startswith("#EXT-X-KEY") and _URI_ATTR.search(line):
+            raise FrameError("stream", "encrypted HLS streams are not supported", uri)
+        if line.startswith("#EXT-X-MAP"):
+            m = _URI_ATTR.search(line)
+            if m:
+                name = f"init{i}.bin"
+                (folder / name).write_bytes(fetch(urljoin(uri, m.group(1))))
+                line = line[: m.start(1)] + name + line[m.end(1) :]
+        elif line and not line.startswith("#"):
+            if n_seg == SEGMENTS_FETCHED:
+                break
+            name = f"seg{n_seg}{Path(urlsplit(line).path).suffix or '.ts'}"
+            (folder / name).write_bytes(fetch(urljoin(uri, line)))
+            line, n_seg = name, n_seg + 1
+        out.append(line)
+    if not n_seg:
+        raise FrameError("stream", "the playlist names no media segment", uri)
+    out.append("#EXT-X-ENDLIST")
+    local = folder / "stream.m3u8"
+    local.write_text("\n".join(out) + "\n", "utf-8")
+    return local
 
 
 def grab_stream_frame(

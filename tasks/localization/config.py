@@ -85,7 +85,7 @@ class LocalizationConfig:
     # gate. ALIKED's right cameras may keep 0.34; there the retry costs time, not
     # accuracy, as the attempt with the most inliers wins.
     retry_below_inlier_ratio: float = 0.4
-    retry_above_rms_px: float = 2.5  # the gates' reprojection limit, at 1000 px width
+    retry_above_rms_px: float = 1.6  # the gates' reprojection limit, at 1000 px width
     fallback_all_views_up_to: int = 200
     # Run the fallbacks also when the retrieved views gave no camera at all (fewer
     # correspondences or RANSAC inliers than ``min_correspondences``). Off: the views most
@@ -211,3 +211,23 @@ class LocalizationConfig:
     vertical_line_min_length_frac: float = 0.04
     vertical_line_select_deg: tuple[float, ...] = (1.0, 0.5)
     vertical_line_weight: float = 5.0
+    # The reported sigmas are calibrated against the truth of the benchmark worlds
+    # (benchmarks/uncertainty_coverage.py: the fraction of accepted cameras whose error
+    # lies within 2 sigma, >= 90 % wanted). The focal sigma (already the larger of the
+    # covariance's and the view jackknife's) covers 93 % of synthcutc's, the held-out
+    # world's and ALIKED's 42 accepted cameras as it is and 98 % at 1.5x: 1.5. The
+    # covariance's own sigmas assume the site's 3D points exact; the camera's position
+    # within the site needed 15x to cover 93 % (7 % at 1x; median error / sigma 8.4), and
+    # the rotation and principal point come from the same covariance: 15x for all three
+    # until the records carry their own sigmas to calibrate on.
+    focal_sigma_inflation: float = 1.5
+    covariance_sigma_inflation: float = 15.0
+    # An attempt whose inliers the site's views saw from more than this (median of the
+    # smallest angle between the camera's ray to a point and its observers' rays, deg)
+    # loses to one whose views agree, whatever its inlier count: descriptors do not match
+    # across such a change of viewpoint, so the matches are repeated structure (the
+    # gates' GateConfig.max_viewpoint_change_deg).
+    max_viewpoint_change_deg: float = 90.0
+    # Attempts whose leave-one-view-out focal spread exceeds this share of the focal rank
+    # below those whose views agree (the gates' GateConfig.max_focal_sigma_frac).
+    max_jackknife_focal_frac: float = 0.05

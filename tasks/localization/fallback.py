@@ -54,9 +54,11 @@ def fallback_attempts(
 def convincing(res: LocalizationResult, good: bool, cfg: LocalizationConfig) -> bool:
     """Whether ``res`` (:func:`is_good` when ``good``) needs no further fallback: at least
     ``cfg.retry_below_inliers`` inliers from ``cfg.retry_below_views`` matched views
-    (:func:`support_of`) and an inlier ratio of ``cfg.retry_below_inlier_ratio``."""
+    (:func:`support_of`), an inlier ratio of ``cfg.retry_below_inlier_ratio`` and views
+    that saw its inliers from its side (:func:`views_agree`)."""
     return (
         good
+        and views_agree(res, cfg)
         and support_of(res)[0] >= cfg.retry_below_inliers
         and support_of(res)[1] >= cfg.retry_below_views
         and res.inlier_ratio >= cfg.retry_below_inlier_ratio
@@ -72,10 +74,38 @@ def support_of(res: LocalizationResult) -> tuple[int, int]:
 
 
 def is_good(res: LocalizationResult, checked: bool, max_rms_px: float) -> bool:
-    """A camera was found, reprojecting its inliers within ``max_rms_px`` (at 1000 px
-    width), and, where a plausibility check ran, it passed."""
+    """A camera was found and fully refined (:attr:`LocalizationResult.refined`),
+    reprojecting its inliers within ``max_rms_px`` (at 1000 px width), and, where a
+    plausibility check ran, it passed."""
     rms_ok = res.reprojection_error_px <= max_rms_px * max(res.width, 1) / 1000.0
-    return res.ok and rms_ok and (not checked or res.plausible)
+    return res.ok and res.refined and rms_ok and (not checked or res.plausible)
+
+
+def views_agree(res: LocalizationResult, cfg: LocalizationConfig) -> bool:
+    """Whether the site's views saw the inliers from within ``cfg.max_viewpoint_change_deg``
+    of the camera (:mod:`planetcal.tasks.localization.viewpoint`; True when not measured)."""
+    return not res.viewpoint_change_deg > cfg.max_viewpoint_change_deg
+
+
+def focal_consistent(res: LocalizationResult, cfg: LocalizationConfig) -> bool:
+    """Whether the leave-one-view-out refits agree on the focal within
+    ``cfg.max_jackknife_focal_frac`` of it (True when no jackknife ran)."""
+    if res.intrinsics is None or not res.intrinsics.fx > 0:
+        return False
+    return not res.focal_sigma_jackknife_px / res.intrinsics.fx > cfg.max_jackknife_focal_frac
+
+
+def attempt_evidence(
+    res: LocalizationResult, good: bool, cfg: LocalizationConfig
+) -> tuple[bool, bool, bool, int]:
+    """What ranks the attempts of one frame, each refined: :func:`is_good` (``good``), then
+    views that agree with the camera's viewpoint, then a focal the view jackknife agrees
+    on, and only then the inliers (:func:`support_of`). A wrong camera can gather inliers
+    from repeated structure, but not from views on the other side of the street, nor a
+    focal that survives leaving out the view that carries it (the issue's camera at fx 292
+    px against 1,067 came unrefined from 71 inliers and beat refined fallbacks of 70 and
+    69 on the count alone)."""
+    return good, views_agree(res, cfg), focal_consistent(res, cfg), support_of(res)[0]
 
 
 def prescreens(fcfg: FeatureConfig, cfg: LocalizationConfig) -> bool:

@@ -36,27 +36,58 @@ class GateConfig:
     # photos 0.53-0.59; a wrong camera on the hard world (100 inliers, 5 views, fx 7-8 %
     # off, distances 15 % off) kept 0.21 and passed every other gate.
     min_inlier_ratio: float = 0.30
-    max_reprojection_error_px: float = 2.5  # RMS over inliers
+    # RMS over inliers. On the worlds the right cameras reproject within 1.22 px per 1,000
+    # px of width (42 accepted on synthcutc, the held-out world and ALIKED: 0.65-1.21)
+    # and a wrong one came out at 1.95: 1.6 sits between, a quarter above the worst
+    # right camera.
+    max_reprojection_error_px: float = 1.6
     # Views with >= 8 inliers each. On synthcutc (SIFT: with and without the rig, and with
     # a third fewer pairs) every wrong camera that reached 37-53 inliers drew them from at
     # most 2 views (one accepted with a rotation 8 deg off); every right one from 4 or more.
     min_matched_views: int = 3
     min_hfov_deg: float = 20.0
-    max_hfov_deg: float = 150.0
+    # Rectilinear traffic cameras reach about 110 deg (a 2.8 mm lens on a 1/2.7" sensor,
+    # the widest fixed bullet cameras sell), PTZ domes at their widest about 60; wider is a
+    # fisheye, whose strong barrel distortion (k1 below ``fisheye_k1``) the pinhole
+    # field of view understates. The benchmark worlds' right cameras span 42-100 deg; a
+    # wrong camera accepted at 146 deg (fx 292 px against 1,067) had an unrefined lens.
+    max_hfov_deg: float = 120.0
+    max_hfov_fisheye_deg: float = 150.0
+    fisheye_k1: float = -0.5
     require_monotonic_distortion: bool = True
     min_height_above_road_m: float = 0.5  # camera must be above the road plane
     max_height_above_road_m: float = 100.0
     # Camera within this distance (horizontal, metres) of the catalog location, when known.
     search_radius_m: float = 40.0
-    max_position_sigma_m: float = 2.0
+    # The camera's position sigma within the site (LocalizationResult.
+    # position_sigma_local_m, calibrated): the site's GPS placement, shared by every camera
+    # of the site, is not the camera's measurement. Right cameras on the worlds reach 1.6 m.
+    max_position_sigma_m: float = 3.0
     max_focal_sigma_frac: float = 0.05  # sigma(f) / f
     # Principal point within this fraction of the width / height of the frame centre.
     max_principal_offset_frac: float = 0.10
     # |fy / fx - 1| at most this: digital sensors have square pixels. On synthcutc the
-    # right cameras came out within 1.4 %; two wrong ones at 5.8 % and 12.5 % (one accepted
-    # with fx 18 % off and distances 26 % off). Frames digitised from analog video with
+    # right cameras came out within 1.4 % (0.56 % in the last builds of synthcutc, the
+    # held-out world and ALIKED); wrong ones at 2.5 % (facing the opposite way, fx 12 %
+    # off), 5.8 % and 12.5 % (one accepted with fx 18 % off and distances 26 % off). Frames digitised from analog video with
     # non-square pixels (720x480 at 10:11) need it raised to about 0.1.
-    max_aspect_deviation: float = 0.04
+    max_aspect_deviation: float = 0.02
+    # Distortion a traffic camera's lens can have in the OpenCV model: the worlds' right
+    # cameras have |k1| <= 0.36, |k2| <= 0.21, |p1|, |p2| <= 0.0031 (real lenses keep |p|
+    # near 1e-3); a wrong camera came out at k1 -1.0, k2 2.95. Bounds well outside the
+    # right ones, so a strong real barrel lens still passes.
+    max_abs_k1: float = 0.8
+    max_abs_k2: float = 1.0
+    max_abs_tangential: float = 0.006
+    # A camera whose adjustment did not refine its principal point and tangential terms
+    # (too few inliers, or refit centred) is RANSAC's guess with the first rounds' focal:
+    # the issue's camera 72 % off in focal had cx, cy at the frame centre and p1 = p2 = 0.
+    require_refined: bool = True
+    # Median angle (deg) between the camera's rays to its inliers and the rays of the
+    # site's views that observed them (LocalizationResult.viewpoint_change_deg). Matching
+    # does not survive much beyond 60-80 deg; a camera facing the opposite way in a street
+    # alike both ways sees its inliers from about 180 deg.
+    max_viewpoint_change_deg: float = 90.0
 
 
 def site_plane(site: Any) -> tuple[np.ndarray, float] | None:
@@ -73,6 +104,16 @@ def site_plane(site: Any) -> tuple[np.ndarray, float] | None:
     if norm == 0:
         return None
     return n / norm, float(d) / norm
+
+
+def site_has_plane(site: Any) -> bool:
+    """False only for a site that says it found no road plane (``has_plane``): its cameras
+    are gated without the plane (no height gate) and carry no ground-derived fields. A
+    site that does not say, yet has no plane, is one whose plane went missing."""
+    try:
+        return bool(getattr(site, "has_plane", True))
+    except Exception:  # a rejected site model raises for its geometry
+        return True
 
 
 def camera_height_above_plane(result: LocalizationResult, site: Any) -> float | None:
@@ -100,7 +141,8 @@ def apply_gates(
     result: LocalizationResult, site: Any, cfg: GateConfig = GateConfig()
 ) -> tuple[GateStatus, list[str]]:
     """(status, reasons): ``accepted`` with no reasons, else ``rejected`` with one reason
-    per failed gate. A site model that is not ``ok`` rejects every camera of the site."""
+    per failed gate. A site model that is not ``ok`` rejects every camera of the site; an
+    ``ok`` one without a road plane (:func:`site_has_plane`) skips the plane's gates."""
     reasons: list[str] = []
     site_status = getattr(site, "status", "ok")
     if site_status != "ok":
@@ -134,11 +176,23 @@ def apply_gates(
                 f"focal_sigma: {result.focal_sigma_px:.1f} px "
                 f"({100 * f_sigma_frac:.1f} %) > {100 * cfg.max_focal_sigma_frac:.1f} %"
             )
-    if not result.position_sigma_m <= cfg.max_position_sigma_m:
+    local_sigma = result.position_sigma_local_m
+    if not np.isfinite(local_sigma):
+        local_sigma = result.position_sigma_m
+    if not local_sigma <= cfg.max_position_sigma_m:
+        reasons.append(f"position_sigma: {local_sigma:.2f} m > {cfg.max_position_sigma_m} m")
+    if cfg.require_refined and not result.refined:
         reasons.append(
-            f"position_sigma: {result.position_sigma_m:.2f} m > {cfg.max_position_sigma_m} m"
+            "refinement: the principal point and tangential terms were not refined "
+            f"({result.num_inliers} inliers), the lens is RANSAC's guess"
         )
-    if site_plane(site) is None:
+    if result.viewpoint_change_deg > cfg.max_viewpoint_change_deg:
+        reasons.append(
+            f"viewpoint: inliers seen by the site's views from {result.viewpoint_change_deg:.0f}"
+            f" deg away > {cfg.max_viewpoint_change_deg:.0f} deg (facing the wrong way?)"
+        )
+    reasons += distortion_size_reasons(result, cfg)
+    if site_plane(site) is None and site_has_plane(site):
         reasons.append("road_plane: the site model has no road plane")
     status: GateStatus = "rejected" if reasons else "accepted"
     if reasons:
@@ -146,18 +200,41 @@ def apply_gates(
     return status, reasons
 
 
+def distortion_size_reasons(result: LocalizationResult, cfg: GateConfig) -> list[str]:
+    """The distortion terms beyond what a traffic camera's lens has (one reason, or none).
+    Not a plausibility check during the solve: setting a right pose aside for its lens let
+    RANSAC find a wrong one, and the refinement refits a bent lens itself."""
+    cam = result.intrinsics
+    if cam is None:
+        return []
+    too_large = [
+        f"|{name}|={abs(value):.4f} > {bound}"
+        for name, value, bound in (
+            ("k1", cam.k1, cfg.max_abs_k1),
+            ("k2", cam.k2, cfg.max_abs_k2),
+            ("p1", cam.p1, cfg.max_abs_tangential),
+            ("p2", cam.p2, cfg.max_abs_tangential),
+        )
+        if abs(value) > bound
+    ]
+    if not too_large:
+        return []
+    return [f"distortion: implausible for a traffic camera ({', '.join(too_large)})"]
+
+
 def geometry_reasons(result: LocalizationResult, site: Any, cfg: GateConfig) -> list[str]:
-    """The gates on what the camera is, not on how well it was measured: field of view,
-    principal point near the centre, square pixels, distortion that keeps the frame monotonic, height
-    above the road, distance from the catalog location. One reason per failed gate."""
+    """The gates on what the camera is, not on how well it was measured: field of view
+    (wider for a fisheye's barrel distortion), principal point near the centre, square
+    pixels, distortion that keeps the frame monotonic, height above the road, distance from the catalog location. One reason per failed gate."""
     reasons: list[str] = []
     cam = result.intrinsics
     if cam is not None:
         fov = cam.hfov_deg
-        if not cfg.min_hfov_deg <= fov <= cfg.max_hfov_deg:
+        max_fov = cfg.max_hfov_fisheye_deg if cam.k1 <= cfg.fisheye_k1 else cfg.max_hfov_deg
+        if not cfg.min_hfov_deg <= fov <= max_fov:
             reasons.append(
                 f"focal: horizontal FoV {fov:.1f} deg outside "
-                f"[{cfg.min_hfov_deg}, {cfg.max_hfov_deg}] (fx={cam.fx:.1f} px)"
+                f"[{cfg.min_hfov_deg}, {max_fov}] (fx={cam.fx:.1f} px)"
             )
         off = max(
             abs(cam.cx - cam.width / 2.0) / cam.width, abs(cam.cy - cam.height / 2.0) / cam.height

@@ -38,6 +38,7 @@ from planetcal.tasks.localization.correspondences import (
     inliers_per_view,
 )
 from planetcal.tasks.localization.fallback import (
+    attempt_evidence,
     convincing,
     fallback_attempts,
     fallback_tilts_for,
@@ -56,8 +57,12 @@ from planetcal.tasks.localization.guided import guided_round
 from planetcal.tasks.localization.joint_refinement import jointly_refined
 from planetcal.tasks.localization.result import LocalizationResult, fill_result
 from planetcal.tasks.localization.solve import LocalizationError, PoseSolution, solve_camera
-from planetcal.tasks.localization.uncertainty import view_jackknife_focal_sigma
+from planetcal.tasks.localization.uncertainty import (
+    apply_site_uncertainty,
+    view_jackknife_focal_sigma,
+)
 from planetcal.tasks.localization.vertical_lines import detect_segments
+from planetcal.tasks.localization.viewpoint import observer_centres, viewpoint_change_deg
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.sfm.features.base import Features
 
@@ -86,8 +91,9 @@ def localize_frame(
     ``cfg.retry_below_inlier_ratio`` and an RMS within ``cfg.retry_above_rms_px``, the
     fallbacks run in turn (every view of a small site, then simulated tilts too, for
     SIFT: :func:`planetcal.tasks.localization.fallback.fallback_attempts`) and the
-    plausible result with the most inliers is kept; where it found no camera at all, they
-    run only with ``cfg.fallback_without_camera``.
+    plausible, fully refined result with the best evidence is kept; where it found no camera at all, they
+    run only with ``cfg.fallback_without_camera``. Every attempt is refined before they are
+    compared, on more than inliers (:func:`planetcal.tasks.localization.fallback.attempt_evidence`).
     """
     from planetcal.tasks.sfm.features import resolve_feature_config
 
@@ -130,7 +136,7 @@ def localize_frame(
         for k, v in alt.timings_s.items():
             best.timings_s[f"{label}: {k}"] = v
         alt_ok = is_good(alt, plausible is not None, cfg.retry_above_rms_px)
-        if (alt_ok, support_of(alt)[0]) > (best_ok, support_of(best)[0]):
+        if attempt_evidence(alt, alt_ok, cfg) > attempt_evidence(best, best_ok, cfg):
             alt.timings_s = best.timings_s
             best, best_ok = alt, alt_ok
     best.attempts = tried
@@ -235,6 +241,12 @@ def _localize_once(
         sol = jointly_refined(sol, corr, site, cfg, plausible, segments)
         timings["joint"] = time.perf_counter() - t5
     fill_result(res, sol, corr.views, cfg)
+    centre = res.center_in_enu
+    if centre is not None:
+        ids = corr.point3D_ids[sol.inliers]
+        res.viewpoint_change_deg = viewpoint_change_deg(
+            centre, corr.xyz[sol.inliers], observer_centres(site.reconstruction, ids)
+        )
     if cfg.jackknife_focal:
         t4 = time.perf_counter()
         # From the camera the site's points gave as built, before the extension: started
@@ -249,6 +261,7 @@ def _localize_once(
             # right synthcutc cameras stay within 2.5 %.
             res.focal_sigma_px = max(res.focal_sigma_px, res.focal_sigma_jackknife_px)
         timings["jackknife"] = time.perf_counter() - t4
+    apply_site_uncertainty(res, site, cfg)
     res.plausible = plausible is None or plausible(sol) is None
     res.timings_s = timings
     log.info(

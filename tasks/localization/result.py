@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.localization.config import LocalizationConfig
 from planetcal.tasks.localization.correspondences import inliers_per_view
-from planetcal.tasks.localization.projection import PARAM_NAMES
+from planetcal.tasks.localization.projection import PARAM_INDEX, PARAM_NAMES
 from planetcal.tasks.localization.solve import PoseSolution
 from planetcal.tasks.localization.uncertainty import position_covariance
 
@@ -25,9 +25,13 @@ class LocalizationResult:
     """Outcome of localizing one frame.
 
     ``R_cam_from_enu`` (3, 3), ``t_cam_from_enu`` (3,) metres; ``intrinsics`` the refined
-    OpenCV camera; sigmas are 1-sigma from the adjustment's covariance, except
-    ``focal_sigma_px``: the larger of that and the leave-one-view-out jackknife
-    (``focal_sigma_jackknife_px``), which sees the errors of the site's 3D points.
+    OpenCV camera. Sigmas are 1-sigma: from the adjustment's covariance here
+    (:func:`fill_result`), then made honest by
+    :func:`planetcal.tasks.localization.uncertainty.apply_site_uncertainty`:
+    ``focal_sigma_px`` the larger of the covariance's and the leave-one-view-out
+    jackknife's (``focal_sigma_jackknife_px``), inflated; ``position_sigma_m`` the
+    adjustment's (kept in ``position_sigma_local_m``) with the site's GPS placement and
+    scale added.
     """
 
     ok: bool
@@ -49,6 +53,18 @@ class LocalizationResult:
     # Leave-one-view-out spread of the focal (px; see view_jackknife_focal_sigma).
     focal_sigma_jackknife_px: float = float("nan")
     position_sigma_m: float = float("nan")
+    # The camera centre's sigma (m) from the adjustment alone, within the site model.
+    position_sigma_local_m: float = float("nan")
+    rotation_sigma_deg: float = float("nan")  # total rotation angle, 1-sigma
+    principal_point_sigma_px: float = float("nan")  # RMS of the cx and cy sigmas
+    # Whether the one-image bundle adjustment refined every parameter the config frees
+    # (principal point and tangential terms included): with too few inliers, or after a
+    # refit with the principal point centred, it did not, and the camera is as RANSAC and
+    # the first rounds left it (cx, cy at the frame centre, p1 = p2 = 0).
+    refined: bool = False
+    # Median over the inliers of the smallest angle (deg) between the camera's ray to a
+    # 3D point and the rays of the site's views that observed it (NaN: not measured).
+    viewpoint_change_deg: float = float("nan")
     param_sigmas: dict[str, float] = field(default_factory=dict)
     prior_latlon: tuple[float, float] | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -78,6 +94,11 @@ class LocalizationResult:
             "matched_views": self.matched_views,
             "focal_sigma_px": self.focal_sigma_px,
             "position_sigma_m": self.position_sigma_m,
+            "position_sigma_local_m": self.position_sigma_local_m,
+            "rotation_sigma_deg": self.rotation_sigma_deg,
+            "principal_point_sigma_px": self.principal_point_sigma_px,
+            "refined": self.refined,
+            "viewpoint_change_deg": self.viewpoint_change_deg,
         }
         if self.intrinsics is not None:
             d["intrinsics"] = self.intrinsics.to_dict()
@@ -104,4 +125,19 @@ def fill_result(
     )
     res.param_sigmas = {n: sol.sigma(n) for n in PARAM_NAMES}
     res.focal_sigma_px = float(np.hypot(sol.sigma("fx"), sol.sigma("fy")) / np.sqrt(2.0))
-    res.position_sigma_m = float(np.sqrt(max(np.trace(position_covariance(sol)), 0.0)))
+    res.position_sigma_local_m = float(np.sqrt(max(np.trace(position_covariance(sol)), 0.0)))
+    res.position_sigma_m = res.position_sigma_local_m
+    rot = sol.covariance[8:11, 8:11]
+    res.rotation_sigma_deg = float(np.degrees(np.sqrt(max(np.trace(rot), 0.0))))
+    res.principal_point_sigma_px = float(np.hypot(sol.sigma("cx"), sol.sigma("cy")) / np.sqrt(2.0))
+    res.refined = fully_refined(sol, cfg)
+
+
+def fully_refined(sol: PoseSolution, cfg: LocalizationConfig) -> bool:
+    """Whether the adjustment freed every intrinsic ``cfg`` asks it to refine."""
+    wanted = ["fx"]
+    if cfg.refine_principal_point:
+        wanted += ["cx", "cy"]
+    if cfg.refine_tangential:
+        wanted += ["p1", "p2"]
+    return all(bool(sol.free[PARAM_INDEX[n]]) for n in wanted)

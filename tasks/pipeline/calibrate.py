@@ -198,6 +198,14 @@ def build_record(
     h, tilt, roll = heading_tilt_roll_from_world_from_cam(result.R_cam_from_enu.T)
     rec.heading_deg, rec.tilt_deg, rec.roll_deg = h, tilt, roll
     rec.camera_height_m = camera_height_above_plane(result, site)
+    if plane is None:
+        # No plane, no ground: plane, height and homography stay empty, and say why.
+        rec.ground_model = "none"
+        rec.ground_reason = "the site model has no road plane: " + (
+            str(getattr(site, "plane_reason", "")) or "none was found"
+        )
+    else:
+        rec.ground_model = "plane"
     if plane is not None and rec.plane_nz is not None:
         try:
             H = ground_homography(
@@ -207,8 +215,12 @@ def build_record(
             rec.ground_homography = [float(v) for v in H.ravel()]
         except (ValueError, np.linalg.LinAlgError) as e:
             log.warning("camera %s: no ground homography (%s)", camera_id, e)
+            rec.ground_reason = f"no ground homography: {e}"
     rec.focal_sigma_px = _finite(result.focal_sigma_px)
     rec.position_sigma_m = _finite(result.position_sigma_m)
+    rec.position_sigma_local_m = _finite(result.position_sigma_local_m)
+    rec.rotation_sigma_deg = _finite(result.rotation_sigma_deg)
+    rec.principal_point_sigma_px = _finite(result.principal_point_sigma_px)
     return rec
 
 

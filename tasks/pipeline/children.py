@@ -5,16 +5,25 @@ Native calls (COLMAP, onnxruntime, the solvers) run in a child Python process
 its time is up, because Prefect does not enforce ``timeout_seconds`` for sync tasks on
 Dask; a segfault in COLMAP then kills the child, not the Dask worker. Requests and answers
 cross as pickles in the site's work folder.
+
+A child never outlives the process that started it (a Dask worker killed by the run's
+end, by ``kill -9`` or by the OOM killer): on Linux the kernel sends it SIGKILL when its
+parent dies (``PR_SET_PDEATHSIG``), elsewhere a watchdog thread exits when its parent pid
+changes.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +33,7 @@ from planetcal.tasks.pipeline.site_task import (
     SITE_MODEL_DIR,
     CameraTask,
     ChildCrashed,
+    SiteDeadline,
     SiteJobConfig,
     failed_camera_record,
     record_config_hash,
@@ -38,6 +48,40 @@ log = get_logger(__name__)
 # checkout through planetcal/'s links), for the children's import path.
 PACKAGE_PARENT = Path(__file__).absolute().parents[3]
 
+# The pid of the process that started a child (read by the child's watchdog).
+ENV_PARENT_PID = "PLANETCAL_CHILD_PARENT_PID"
+_PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+class SiteDeadlinePassed(TimeoutError):
+    """The site's wall-clock limit (``SiteJobConfig.site_timeout_s``) ran out; its text is
+    the cameras' reason."""
+
+
+def _die_with_parent() -> None:
+    """End this process when the one that started it dies, even by SIGKILL.
+
+    Asks the kernel for SIGKILL at the parent's death (Linux), then checks that the parent
+    is still the one that started us (it may have died before the request); elsewhere a
+    daemon thread polls ``os.getppid()`` twice a second."""
+    expected = int(os.environ.get(ENV_PARENT_PID, "0") or 0)
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if expected and os.getppid() != expected:
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if expected and os.getppid() != expected:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
 
 def run_child(
     mode: str,
@@ -45,12 +89,22 @@ def run_child(
     timeout_s: float,
     work: Path,
     child_log: Path | None = None,
+    deadline: SiteDeadline | None = None,
 ) -> Any:
-    """Run ``python -m planetcal.tasks.pipeline.children MODE`` on a pickled request, bounded by ``timeout_s``.
+    """Run ``python -m planetcal.tasks.pipeline.children MODE`` on a pickled request, bounded by
+    ``timeout_s`` and by what is left of the site's ``deadline``.
 
-    Returns the child's pickled answer; raises TimeoutError or RuntimeError (crash, with
-    the tail of its output) otherwise.
+    Returns the child's pickled answer; raises SiteDeadlinePassed (the site's time ran out,
+    before or during the child), TimeoutError (the child's own limit) or RuntimeError
+    (crash, with the tail of its output) otherwise.
     """
+    limit_s, by_site = timeout_s, False
+    if deadline is not None:
+        left = deadline.remaining_s()
+        if left <= 0:
+            raise SiteDeadlinePassed(deadline.reason())
+        if left < timeout_s:
+            limit_s, by_site = left, True
     work.mkdir(parents=True, exist_ok=True)
     if child_log is None and (work.parents[1] / "logs").is_dir():
         child_log = work.parents[1] / "logs" / f"{work.name}-children.log"
@@ -59,6 +113,7 @@ def run_child(
         pickle.dump(request, f)
     out_path = req_path.replace(".req.pkl", ".out.pkl")
     env = dict(os.environ)
+    env[ENV_PARENT_PID] = str(os.getpid())
     # The child imports planetcal from where this process did (an installation or a checkout).
     env["PYTHONPATH"] = os.pathsep.join(
         [str(PACKAGE_PARENT), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])]
@@ -66,9 +121,11 @@ def run_child(
     cmd = [sys.executable, "-m", "planetcal.tasks.pipeline.children", mode, req_path, out_path]
     try:
         proc = subprocess.run(
-            cmd, capture_output=True, text=True, timeout=timeout_s, env=env, cwd=str(work)
+            cmd, capture_output=True, text=True, timeout=limit_s, env=env, cwd=str(work)
         )
     except subprocess.TimeoutExpired as e:
+        if by_site and deadline is not None:
+            raise SiteDeadlinePassed(f"{deadline.reason()}; {mode} killed") from e
         raise TimeoutError(f"{mode} did not finish within {timeout_s:g} s (killed)") from e
     finally:
         Path(req_path).unlink(missing_ok=True)
@@ -100,6 +157,7 @@ def build_site_model(
     images: list[tuple[ImageryRecord, Path]],
     cfg: SiteJobConfig,
     work: Path,
+    deadline: SiteDeadline | None = None,
 ) -> tuple[str, Path, bool, dict[str, Any]]:
     """The site model for ``images``: from the store when this content key exists, else
     reconstructed in a child process under ``cfg.reconstruct_timeout_s``.
@@ -121,6 +179,7 @@ def build_site_model(
                 },
                 cfg.reconstruct_timeout_s,
                 work,
+                deadline=deadline,
             )
             store_json = {"imagery_ids": sorted(ids), **answer}
             (tmp / "result.json").write_text(json.dumps(store_json, indent=2, default=str))
@@ -137,9 +196,11 @@ def localize_camera(
     run_id: str,
     cfg: SiteJobConfig,
     work: Path,
+    deadline: SiteDeadline | None = None,
 ) -> CalibrationRecord:
     """Localize and gate one camera in a child process; never raises for the camera's
-    own problems (crash, time-out, bad frame): returns a ``failed`` record instead."""
+    own problems (crash, time-out, bad frame) or the site's time running out: returns a
+    ``failed`` record instead."""
     cfg_hash = record_config_hash(cfg)
     last = ""
     for attempt in range(1, max(cfg.camera_attempts, 1) + 1):
@@ -156,11 +217,15 @@ def localize_camera(
                 },
                 cfg.localize_timeout_s,
                 work,
+                deadline=deadline,
             )
             assert isinstance(rec, CalibrationRecord)
             rec.site_id = rec.site_id or site_id
             rec.config_hash = rec.config_hash or cfg_hash
             return rec
+        except SiteDeadlinePassed as e:
+            last = str(e)
+            break  # a retry would have no time either
         except (TimeoutError, RuntimeError) as e:
             last = str(e)
             log.warning("camera %s: localization attempt %d failed: %s", cam.camera_id, attempt, e)
@@ -203,6 +268,7 @@ def _child_localize(req: dict[str, Any]) -> CalibrationRecord:
 def _child_main(argv: list[str]) -> int:
     import traceback
 
+    _die_with_parent()
     mode, req_path, out_path = argv
     with open(req_path, "rb") as f:
         req = pickle.load(f)
@@ -216,10 +282,6 @@ def _child_main(argv: list[str]) -> int:
         pickle.dump(answer, f)
     os.replace(tmp, out_path)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_child_main(sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,9 @@ as ``failed`` with the reason.
 
 Native calls are bounded by our own time limits: reconstruction and each camera's
 localization run in a child process (:mod:`planetcal.tasks.pipeline.children`) killed
-when its time is up.
+when its time is up, and the whole site by ``SiteJobConfig.site_timeout_s``: a child
+gets at most what is left of it, and past it the site's remaining cameras fail with the
+reason (:class:`~planetcal.tasks.pipeline.site_task.SiteDeadline`).
 
 Resumption: a site whose marker exists for this run is not redone (a Dask worker lost
 after finishing a site, or a flow restarted after being killed, just reads the marker).
@@ -54,6 +56,7 @@ from planetcal.tasks.pipeline.children import ChildCrashed, build_site_model, lo
 from planetcal.tasks.pipeline.site_task import (
     CameraOutcome,
     CameraTask,
+    SiteDeadline,
     SiteJobConfig,
     SiteJobResult,
     SiteTask,
@@ -167,6 +170,7 @@ def localize_cameras(
     work: Path,
     records: dict[str, CalibrationRecord],
     timings: dict[str, float],
+    deadline: SiteDeadline | None = None,
 ) -> set[str]:
     """Step 4: each camera's record into ``records``, from the store's calibration cache
     when its key is there, else from :func:`localize_camera` (then cached when accepted or
@@ -208,7 +212,7 @@ def localize_cameras(
     t0 = time.perf_counter()
     for cam in todo:
         path, sha = frames[cam.camera_id]
-        rec = localize_camera(cam, path, site_dir, site_id, run_id, cfg, work)
+        rec = localize_camera(cam, path, site_dir, site_id, run_id, cfg, work, deadline)
         rec.frame_sha256 = rec.frame_sha256 or sha
         records[cam.camera_id] = rec
         if rec.frame_sha256 == sha:  # the record is of the frame the key was made of
@@ -302,6 +306,7 @@ def _run_site(
 
     marker = site_marker_key(run_id, site.site_id)
     log.info("site %s: %d camera(s), run %s", site.site_id, len(site.cameras), run_id)
+    deadline = SiteDeadline.start(cfg.site_timeout_s)
     cfg = _try_resolve(cfg)
     cfg_hash = record_config_hash(cfg)
     timings: dict[str, float] = {}
@@ -320,6 +325,8 @@ def _run_site(
         try:
             fr = fetch_frame(cam.image_uri, work / "frames" / f"{cam.camera_id}.jpg", cfg.frame)
             frames[cam.camera_id] = (fr.path, fr.sha256)
+            # The reference frame of the view checks (tasks.watch), by content.
+            store.put_blob(fr.path.read_bytes(), "frames")
         except FrameError as e:
             fail(cam, str(e))
         except OSError as e:
@@ -358,6 +365,9 @@ def _run_site(
                     f"(need {cfg.min_images})"
                 )
 
+    if live and not site_reason and deadline.passed():
+        site_reason = deadline.reason()
+
     # 3. the site model (cached by content hash).
     model_key: str | None = None
     site_dir: Path | None = None
@@ -366,7 +376,7 @@ def _run_site(
     if live and not site_reason:
         t0 = time.perf_counter()
         try:
-            model_key, site_dir, cached, info = build_site_model(store, images, cfg, work)
+            model_key, site_dir, cached, info = build_site_model(store, images, cfg, work, deadline)
             site_status = str(info.get("status", ""))
             if site_status != "ok":
                 site_reason = f"site_model: {site_status} {info.get('reason', '')}".strip()
@@ -384,7 +394,7 @@ def _run_site(
     cached_ids: set[str] = set()
     if live and site_dir is not None:
         cached_ids = localize_cameras(store, live, frames, site_dir, site.site_id, run_id, cfg,
-                                      work, records, timings)  # fmt: skip
+                                      work, records, timings, deadline)  # fmt: skip
 
     # 5. parts, then the marker (last: a site with a marker has all its parts).
     ordered = [records[c.camera_id] for c in site.cameras]

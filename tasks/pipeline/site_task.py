@@ -8,6 +8,7 @@ here, so that the flow, the site job and its child processes agree on them.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
@@ -71,6 +72,9 @@ class SiteJobConfig:
     reconstruct_timeout_s: float = 3600.0
     localize_timeout_s: float = 600.0
     camera_attempts: int = 2  # tries of one camera's localization after a crash/time-out
+    # The whole site's wall-clock limit, its child processes included: a reconstruction
+    # plus a few cameras at their own limits, so that only a site that hangs reaches it.
+    site_timeout_s: float = 7200.0
 
     def config_hash(self) -> str:
         return config_hash(self)
@@ -122,6 +126,32 @@ class SiteJobResult:
         d = dict(d)
         d["cameras"] = [CameraOutcome(**c) for c in d.get("cameras", [])]
         return cls(**d)
+
+
+@dataclass(frozen=True)
+class SiteDeadline:
+    """When a site's wall-clock limit ends: ``ends_at`` on ``time.monotonic()``'s clock,
+    ``limit_s`` the limit it was made of (seconds)."""
+
+    limit_s: float
+    ends_at: float
+
+    @classmethod
+    def start(cls, limit_s: float) -> SiteDeadline:
+        return cls(limit_s, time.monotonic() + limit_s)
+
+    def remaining_s(self) -> float:
+        return self.ends_at - time.monotonic()
+
+    def passed(self) -> bool:
+        return self.remaining_s() <= 0
+
+    def reason(self) -> str:
+        """The failed cameras' reason: what ran out and which setting raises it."""
+        return (
+            f"site deadline: the site ran past its wall-clock limit of {self.limit_s:g} s "
+            "(raise run.site_timeout_s for larger sites)"
+        )
 
 
 def now_iso() -> str:

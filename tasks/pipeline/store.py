@@ -99,7 +99,13 @@ class ArtifactStore:
         self.is_local = protocol in ("file", "local")
         if self.is_local:
             self.root = str(Path(rest).expanduser().resolve())
-            Path(self.root).mkdir(parents=True, exist_ok=True)
+            try:
+                Path(self.root).mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                what = "is a file" if Path(self.root).is_file() else f"cannot be made ({e})"
+                raise StoreError(
+                    f"artifact store {self.root} {what}; give a folder (or an fsspec URL)"
+                ) from None
             self.url = self.root
         else:
             self.root = rest.rstrip("/")

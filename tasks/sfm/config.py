@@ -37,9 +37,25 @@ class ReconstructionConfig:
     min_panoramas: int = 2
     min_images: int = 2
     min_registered_fraction: float = 0.5
-    # Known height of the capture camera above the road, a scale cue (car-mounted rigs).
-    camera_height_m: float = 2.5
+    # Of the panoramas' views: every one registered on 46 of the 48 synthetic sites built
+    # for the benchmarks; a symmetric-crossroads site that registered half of them (6 of
+    # 12 panoramas) was 9 % off in scale with every scale cue agreeing, and its camera was
+    # accepted with ground distances 6.6 % off. A fragment's scale rests on too little.
+    min_registered_panorama_fraction: float = 0.75
+    # The capture camera's height above the road, the second scale cue, per capture run:
+    # from the provider's metadata (ImageryRecord.extra["capture_height_m"], with
+    # ["capture_height_sigma_m"] or capture_height_sigma_m); else camera_height_m when the
+    # user sets it ("every capture camera is this high", camera_height_sigma_m); else
+    # unknown: estimated per run from the GPS-scaled model and reported, not a scale cue.
+    # No default height: a phone behind a windscreen is ~1.3 m up, a mapping car's mast
+    # ~2.5 m, and one fixed 2.5 m put a site's distances 5 % short.
+    camera_height_m: float | None = None
     camera_height_sigma_m: float = 0.15
+    capture_height_sigma_m: float = 0.1
+    # Where the road is looked for when no height is known (metres below the track:
+    # phones to masts), and the nominal height that places the ENU origin at road level.
+    unknown_height_band_m: tuple[float, float] = (1.0, 3.5)
+    nominal_camera_height_m: float = 2.5
     use_height_scale: bool = True
     consistency_filter: bool = True
     min_matches: int = 15

@@ -50,6 +50,24 @@ class GeoRegistrationConfig:
     gross_error_m: float = 25.0
     gross_max_fraction: float = 0.15
     gross_min_count: int = 3
+    # The whole-site check (:mod:`planetcal.tasks.sfm.site_checks`): every panorama's
+    # residual is tested under the GPS error model above plus the SfM's own placement noise
+    # (sfm_sigma_m, horizontal, per axis), at this false-alarm rate per test (chi-square);
+    # a panorama that fails is removed and the site registered again without it. At 1e-3
+    # and the defaults a panorama of a run whose bias the others fix fails beyond ~2.3 m.
+    sfm_sigma_m: float = 0.5
+    check_false_alarm: float = 1e-3
+    # Heading check: a panorama's reconstructed yaw against its metadata heading; the
+    # provider's heading noise (synthetic worlds: 1-3 deg) and the SfM's own yaw noise.
+    heading_sigma_deg: float = 3.0
+    sfm_yaw_sigma_deg: float = 1.0
+    # An offset every heading of a site may share (a run's compass, a provider's
+    # convention), tested on the site as a whole: the site's median offset must stay within
+    # what this, the headings' own noise and the registration's yaw sigma allow.
+    heading_common_sigma_deg: float = 3.0
+    # The panoramas that pass must be a strict majority of those registered: with half
+    # or fewer, which part is right cannot be told from the GPS.
+    min_inlier_fraction: float = 0.5
 
 
 @dataclass
@@ -99,6 +117,10 @@ class RegistrationResult:
     rmse_within_runs_m: float = float("nan")
     # Relative standard deviation of the scale from the fit's covariance.
     scale_rel_sigma: float = float("nan")
+    # Horizontal placement sigma of the site on WGS84 (metres, per axis) at the centroid
+    # of the fitted positions: what the GPS errors leave of the translation (a run's bias
+    # counts once per run, so with run biases it is about their sigma over sqrt(runs)).
+    placement_sigma_m: float = float("nan")
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -113,6 +135,7 @@ class RegistrationResult:
             "per_run_bias": self.per_run_bias,
             "rmse_within_runs_m": self.rmse_within_runs_m,
             "scale_rel_sigma": self.scale_rel_sigma,
+            "placement_sigma_m": self.placement_sigma_m,
         }
 
 
@@ -150,13 +173,14 @@ def _fit_gls(
     runs: NDArray[np.int64],
     sigma_bias: float,
     sigma_jitter: float,
-) -> tuple[complex, complex, float, float]:
+) -> tuple[complex, complex, float, float, float]:
     """Generalised least squares ``z ≈ a w + b`` with GPS errors correlated within a run.
 
     Error covariance: ``sigma_jitter^2 I + sigma_bias^2 S`` (S: 1 where two positions share
     a run), so positions of one run count as one biased group: long within-run baselines
     fix the scale, across-run geometry helps only as much as the biases allow. Returns
-    (a, b, relative standard deviation of |a|, Gaussian log-likelihood of the residuals).
+    (a, b, relative standard deviation of |a|, Gaussian log-likelihood of the residuals,
+    per-axis standard deviation in metres of the fitted position at the centroid of ``w``).
 
     The sigma is scaled by the a-posteriori variance factor when the residuals are larger
     than the assumed noise (never smaller: a handful of positions would make it
@@ -172,14 +196,18 @@ def _fit_gls(
     a, b = complex(theta[0]), complex(theta[1])
     # Per real component variance of a is cov[0, 0] / 2 for complex isotropic noise.
     rel = float(np.sqrt(max(cov[0, 0].real, 0.0) / 2.0) / max(abs(a), 1e-12))
+    x0 = np.array([w.mean(), 1.0])
+    placement = float(np.sqrt(max(float((x0.conj() @ cov @ x0).real), 0.0) / 2.0))
     r = z - X @ theta
     chi2 = float((r.conj() @ Ci @ r).real)
     dof = 2 * len(w) - 4  # two real components per position; a and b are complex
     if dof > 0:
-        rel *= float(np.sqrt(max(1.0, chi2 / dof)))
+        inflate = float(np.sqrt(max(1.0, chi2 / dof)))
+        rel *= inflate
+        placement *= inflate
     # Two real components per position share C: log det counts twice.
     loglik = -0.5 * chi2 - float(np.linalg.slogdet(C)[1])
-    return a, b, rel, loglik
+    return a, b, rel, loglik, placement
 
 
 def _independent_sigma(cfg: GeoRegistrationConfig) -> float:
@@ -237,11 +265,11 @@ def register_to_enu(
             a, b = _fit_similarity_2d(w[inl], z[inl])
         inl = np.abs(a * w + b - z) < cfg.inlier_threshold_m
     run_model = False
-    rel_sigma = float("nan")
+    rel_sigma = placement = float("nan")
     if cfg.per_run_bias and runs is not None and inl.sum() >= 3:
         r_inl = np.asarray(runs)[inl]
         if len(np.unique(r_inl)) >= 2:
-            a_r, b_r, rel_r, ll_run = _fit_gls(
+            a_r, b_r, rel_r, ll_run, place_r = _fit_gls(
                 w[inl], z[inl], r_inl, cfg.run_bias_sigma_m, cfg.jitter_sigma_m
             )
             # Keep the run-bias model only when the residuals favour it clearly over
@@ -254,10 +282,10 @@ def register_to_enu(
                 w[inl], z[inl], np.arange(int(inl.sum())), 0.0, _independent_sigma(cfg)
             )[3]
             if ll_run - ll_ind >= cfg.run_model_evidence:
-                a, b, rel_sigma = a_r, b_r, rel_r
+                a, b, rel_sigma, placement = a_r, b_r, rel_r, place_r
                 run_model = True
     if not run_model and inl.sum() >= 3:
-        _, _, rel_sigma, _ = _fit_gls(
+        _, _, rel_sigma, _, placement = _fit_gls(
             w[inl], z[inl], np.arange(int(inl.sum())), 0.0, _independent_sigma(cfg)
         )
     scale = abs(a)
@@ -286,6 +314,7 @@ def register_to_enu(
         up_source=up_source,
         per_run_bias=run_model,
         scale_rel_sigma=rel_sigma,
+        placement_sigma_m=placement,
     )
     res.rmse_within_runs_m = res.rmse_horizontal_m
     if run_model and runs is not None:

@@ -236,10 +236,12 @@ def road_levels_under_track(
     centres: FloatArray,
     segments: list[tuple[int, int]],
     cfg: GroundPlaneConfig,
+    band_m: tuple[float, float] | None = None,
 ) -> list[TrackRoad]:
     """Every well-supported surface level under the capture track, deepest first, from
     points (N, 3) in a levelled frame (z up, units of the inputs; ``cfg.camera_height_m``
-    in those units sets the search band), panorama centres (M, 3) and track segments
+    in those units sets the search band, 40 % either side, unless ``band_m`` gives it as
+    (least, most) depth below the track), panorama centres (M, 3) and track segments
     (index pairs of consecutive centres).
 
     The car drives on the road, so points near its path and about one camera height below
@@ -257,8 +259,8 @@ def road_levels_under_track(
         return []
     dist, z_track = _distance_to_track(points[:, :2], centres, segments)
     h = z_track - points[:, 2]
-    band = 0.4 * cfg.camera_height_m
-    keep = (dist <= cfg.track_radius_m) & (np.abs(h - cfg.camera_height_m) <= band)
+    low, high = band_m or (0.6 * cfg.camera_height_m, 1.4 * cfg.camera_height_m)
+    keep = (dist <= cfg.track_radius_m) & (h >= low) & (h <= high)
     h, weight = h[keep], 1.0 / (1.0 + (dist[keep] / cfg.track_weight_m) ** 2)
     if cfg.road_line_tol_m > 0 and len(h):
         weight = weight / _same_line_counts(
@@ -295,6 +297,7 @@ def road_plane_from_track(
     cfg: GroundPlaneConfig,
     points: FloatArray | None = None,
     segments: list[tuple[int, int]] | None = None,
+    heights: FloatArray | None = None,
 ) -> PlaneFit | None:
     """The road under the capture track as a possibly sloped plane, from the panorama
     centres (M, 3) in a levelled frame (z up) and their capture runs (M,).
@@ -311,7 +314,9 @@ def road_plane_from_track(
     But they can veto: with ``points`` (N, 3) and the track ``segments``, the sloped plane
     must hold more of the points near the track within ``cfg.distance_threshold_m`` than
     the level road does (a two-panorama model without the rig had its centres 10 cm off
-    in height and a false 1.1 deg slope)."""
+    in height and a false 1.1 deg slope). ``heights`` (M,): each centre's own vertical
+    depth above the road (runs with capture cameras of different heights), else
+    ``level.height`` for all."""
     centres = np.asarray(centres, float)
     runs = np.asarray(runs, np.int64)
     labels = sorted(set(runs.tolist()))
@@ -341,7 +346,8 @@ def road_plane_from_track(
         log.info("capture track: tilt %.2f deg (chi2 %.1f): the road stays level", tilt, chi2)
         return None
     # The road right below each centre, at the level's (vertical) depth under the track.
-    below = centres - np.array([0.0, 0.0, level.height])
+    depth = np.full(len(centres), level.height) if heights is None else np.asarray(heights)
+    below = centres - depth[:, None] * np.array([0.0, 0.0, 1.0])
     d = -float(np.median(below @ n))
     if points is not None and segments is not None and len(points):
         pts = np.asarray(points, float)
@@ -349,7 +355,7 @@ def road_plane_from_track(
         near = (dist <= cfg.track_radius_m) & (
             np.abs(z_track - pts[:, 2] - cfg.camera_height_m) <= 0.4 * cfg.camera_height_m
         )
-        z_level = float(np.median(centres[:, 2])) - level.height
+        z_level = float(np.median(centres[:, 2] - depth))
         on_level = int(np.sum(np.abs(pts[near, 2] - z_level) <= cfg.distance_threshold_m))
         on_slope = int(np.sum(np.abs(pts[near] @ n + d) <= cfg.distance_threshold_m))
         if on_slope <= on_level:
@@ -357,8 +363,8 @@ def road_plane_from_track(
                      "track fit the level road as well (%d against %d): the road stays level",
                      tilt, chi2, on_slope, on_level)  # fmt: skip
             return None
-    heights = [float(x) for x in centres @ n + d]
-    fit = PlaneFit(True, "", n, d, level.spread, level.support, level.candidates, heights)
+    above = [float(x) for x in centres @ n + d]
+    fit = PlaneFit(True, "", n, d, level.spread, level.support, level.candidates, above)
     log.info("the capture track slopes: tilt %.2f deg (chi2 %.1f), %s", tilt, chi2,
              fit.to_dict())  # fmt: skip
     return fit
@@ -396,6 +402,7 @@ def road_level(
     camera_height_m: float,
     sig_gps: float,
     yield_ratio: float = GroundPlaneConfig.road_yield_ratio,
+    height_sigma_rel: float = 0.0,
 ) -> TrackRoad | None:
     """Which of the levels under the track (:func:`road_levels_under_track`, deepest first)
     is the road: the deepest whose implied scale (camera height over the level's height)
@@ -408,10 +415,12 @@ def road_level(
     mis-triangulated along their rays; a gutter): the deepest agreeing level yields to the
     next agreeing one above it when that one is both the stronger peak (by ``yield_ratio``)
     and the closer to the GPS scale. A pavement above a weak road is the stronger peak but
-    not the closer (it fails the GPS test outright where the scale is good to 1-2 %)."""
+    not the closer (it fails the GPS test outright where the scale is good to 1-2 %).
+    ``height_sigma_rel``: the relative sigma of ``camera_height_m`` itself (metadata)."""
 
     def z_gps(lv: TrackRoad) -> float:
-        return gps_disagreement(lv.height, camera_height_m, sig_gps, lv.sigma / lv.height)
+        sig = float(np.hypot(lv.sigma / lv.height, height_sigma_rel))
+        return gps_disagreement(lv.height, camera_height_m, sig_gps, sig)
 
     agreeing = [lv for lv in levels if z_gps(lv) <= 3.0]
     if agreeing:

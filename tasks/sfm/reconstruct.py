@@ -59,6 +59,9 @@ _T = TypeVar("_T")
 _R = TypeVar("_R")
 
 Status = Literal["ok", "rejected"]
+# The reason of a stored site rejected for its road plane alone: a missing plane rejects no
+# site, so such a model is built again rather than reused.
+_NO_PLANE_REJECTION = "road plane not found"
 
 
 @dataclass
@@ -141,6 +144,8 @@ def reconstruct_site(
     images = sorted(images, key=canonical_image_order)
     key = site_cache_key(images, cfg, origin)
     old = read_site_json(out_dir)
+    if old is not None and str(old.get("reason", "")).startswith(_NO_PLANE_REJECTION):
+        old = None
     if old is not None and old.get("cache_key") == key:
         log.info("site model %s is up to date (cache key %s)", out_dir, key)
         return SiteResult(
@@ -184,7 +189,7 @@ def reconstruct_site(
             stats,
             base,
         )
-    frame = origin or default_origin(usable, cfg.camera_height_m)
+    frame = origin or default_origin(usable, cfg.camera_height_m or cfg.nominal_camera_height_m)
     base["origin"] = {"lat": frame.lat_deg, "lon": frame.lon_deg, "alt": frame.alt_m}
     by_group = {i.group: i for i in usable}
     with tempfile.TemporaryDirectory(
@@ -281,6 +286,10 @@ def reconstruct_site(
         stats["images_registered"] = len(reg_groups)
         stats["panoramas_registered"] = sum(by_group[g].kind == "panorama" for g in reg_groups)
         stats["registered_fraction"] = len(reg_names) / max(1, len(views))
+        pano_views = [v.name for v in views if by_group[v.group].kind == "panorama"]
+        stats["registered_panorama_fraction"] = (
+            sum(n in reg_names for n in pano_views) / len(pano_views) if pano_views else 1.0
+        )
         # Dynamic objects: consistency across panoramas and capture dates.
         cons: ConsistencyReport | None = None
         if cfg.consistency_filter:
@@ -303,10 +312,18 @@ def reconstruct_site(
             cons.single_date_xyz if cons is not None else None,
         )
         timings["georegistration_plane_s"] = time.perf_counter() - t
+        if extra.get("removed_panoramas"):
+            # The whole-site check took panoramas out of the model.
+            reg_names = {img.name for img in rec.images.values() if img.has_pose}
+            reg_groups = {group_of[n] for n in reg_names}
+            stats["views_registered"] = len(reg_names)
+            stats["images_registered"] = len(reg_groups)
+            stats["panoramas_registered"] = sum(by_group[g].kind == "panorama" for g in reg_groups)
         stats["registration"] = reg.summary()
         stats["registration"].update(
-            {k: v for k, v in extra.items() if k != "centre_error_vs_gps_m"}
+            {k: v for k, v in extra.items() if k not in ("centre_error_vs_gps_m", "scale")}
         )
+        stats["scale"] = extra.get("scale", {})
         stats["centre_error_vs_gps_m"] = extra.get("centre_error_vs_gps_m", {})
         stats["points"] = rec.num_points3D()
         stats["plane"] = plane.to_dict() if plane.ok else {"ok": False, "reason": plane.reason}
@@ -318,6 +335,12 @@ def reconstruct_site(
                 f"only {stats['views_registered']} of {len(views)} views registered "
                 f"(< {cfg.min_registered_fraction:.0%})"
             )
+        if stats["registered_panorama_fraction"] < cfg.min_registered_panorama_fraction:
+            reasons.append(
+                f"only {stats['registered_panorama_fraction']:.0%} of the panoramas' views "
+                f"registered (< {cfg.min_registered_panorama_fraction:.0%}): the model is a "
+                "fragment of the site; add imagery between the panoramas or use learned features"
+            )
         if (
             n_pano >= 1
             and stats["panoramas_registered"] < min(cfg.min_panoramas, n_pano)
@@ -325,9 +348,16 @@ def reconstruct_site(
         ):
             reasons.append(f"only {stats['panoramas_registered']} panorama(s) registered")
         if not reg.ok:
-            reasons.append(f"geo-registration failed: {reg.reason}")
+            # A scale disagreement is named as such (reasons starting ``scale:``).
+            reasons.append(
+                reg.reason
+                if reg.reason.startswith("scale:")
+                else f"geo-registration failed: {reg.reason}"
+            )
+        # No road plane is no reason to reject: localization needs none, and cameras get
+        # their intrinsics and pose without the ground-derived fields (stats.plane says why).
         if reg.ok and not plane.ok:
-            reasons.append(f"road plane not found: {plane.reason}")
+            log.warning("site %s has no road plane: %s", out_dir, plane.reason)
         if reasons:
             return _write_rejected(out_dir, "; ".join(reasons), stats, base)
         doc = dict(
@@ -340,7 +370,9 @@ def reconstruct_site(
                 "d": float(plane.d),
                 "rmse_m": plane.rmse_m,
                 "inliers": plane.inliers,
-            },
+            }
+            if plane.ok
+            else None,
             stats=stats,
             views={
                 v.name: {

@@ -3,7 +3,8 @@
 SITE_DIR::
 
     site.json        status, reason, origin, enu_from_model (Sim3), plane_enu
-                     {normal, d, rmse_m, inliers}, stats, config, config_hash, cache_key,
+                     {normal, d, rmse_m, inliers} or null when no road plane was found
+                     (stats.plane.reason says why), stats, config, config_hash, cache_key,
                      imagery ids and dates, feature_config, views, rig
     sparse/          COLMAP binary model, already transformed to ENU metres
     features/        per-view keypoints and descriptors (<view name>.npz)
@@ -241,6 +242,31 @@ class SiteModel:
         s: dict[str, Any] = self.doc.get("stats", {})
         return s
 
+    def _stat(self, section: str, key: str) -> float:
+        v = self.stats.get(section, {}).get(key)
+        try:
+            return float(v) if v is not None else float("nan")
+        except (TypeError, ValueError):
+            return float("nan")
+
+    @property
+    def scale_rel_sigma(self) -> float:
+        """The site's final relative scale sigma (a fraction; NaN when unknown): every
+        distance measured in the site shares this error."""
+        v = self._stat("scale", "final_rel_sigma")
+        return v if np.isfinite(v) else self._stat("registration", "scale_rel_sigma")
+
+    @property
+    def placement_sigma_m(self) -> float:
+        """Horizontal sigma (metres, per axis) of the site's placement on WGS84 from the
+        GPS fit (NaN when unknown): it moves every camera of the site together."""
+        return self._stat("registration", "placement_sigma_m")
+
+    @property
+    def gps_inlier_fraction(self) -> float:
+        """The fraction of the site's panoramas that passed the whole-site GPS check."""
+        return self._stat("registration", "gps_inlier_fraction")
+
     def _require_ok(self) -> None:
         if self.status != "ok":
             raise SiteModelError(f"site {self.site_dir} was rejected: {self.reason}")
@@ -251,10 +277,27 @@ class SiteModel:
         return EnuFrame(float(o["lat"]), float(o["lon"]), float(o["alt"]))
 
     @property
-    def plane(self) -> tuple[FloatArray, float]:
-        """The road plane ``n . p + d = 0`` in ENU: (normal (3,), d)."""
+    def has_plane(self) -> bool:
+        """Whether the model found a road plane: an ``ok`` site without one localizes
+        cameras, but nothing ground-derived (homography, height, distances) is made in it."""
         self._require_ok()
-        p = self.doc["plane_enu"]
+        return self.doc.get("plane_enu") is not None
+
+    @property
+    def plane_reason(self) -> str:
+        """Why the site has no road plane ("" when it has one)."""
+        if self.status != "ok" or self.has_plane:
+            return ""
+        return str(self.stats.get("plane", {}).get("reason", "no road plane"))
+
+    @property
+    def plane(self) -> tuple[FloatArray, float] | None:
+        """The road plane ``n . p + d = 0`` in ENU: (normal (3,), d); None for a site
+        without one (:attr:`has_plane`)."""
+        self._require_ok()
+        p = self.doc.get("plane_enu")
+        if p is None:
+            return None
         return np.asarray(p["normal"], float), float(p["d"])
 
     @property

@@ -4,7 +4,8 @@ panorama capture runs driven along the roads, and the GPS error a provider repor
 GPS error is a bias shared by one capture run plus a small jitter between its panoramas
 (``gps_jitter_fraction`` of the sigma), or, with ``gps_independent``, a full independent
 error per panorama: a bias moves the site model, only jitter and differences between runs
-distort its scale.
+distort its scale. Each run may have its own sigma (a good fix and a poor one) and its own
+capture camera height (a car's mast, a phone behind a windscreen).
 """
 
 from __future__ import annotations
@@ -53,28 +54,36 @@ def random_date(rng: np.random.Generator) -> datetime:
     return day + timedelta(seconds=int(rng.uniform(8, 17) * 3600))
 
 
-def gps_bias(cfg: SynthConfig, rng: np.random.Generator) -> F64:
+def gps_bias(cfg: SynthConfig, rng: np.random.Generator, run: int = 0) -> F64:
+    """The GPS error (3,) ENU metres shared by every panorama of capture run ``run``: the
+    run's sigma (:meth:`SynthConfig.run_gps_sigma_m`) less its jitter share; zero with
+    ``gps_independent``."""
     if cfg.gps_independent:
         return np.zeros(3)
     f = cfg.gps_jitter_fraction
-    sh = cfg.gps_sigma_h_m * np.sqrt(max(0.0, 1 - f * f))
-    sv = cfg.gps_sigma_v_m * np.sqrt(max(0.0, 1 - f * f))
+    sigma_h, sigma_v = cfg.run_gps_sigma_m(run)
+    sh = sigma_h * np.sqrt(max(0.0, 1 - f * f))
+    sv = sigma_v * np.sqrt(max(0.0, 1 - f * f))
     return np.array([rng.normal(0, sh), rng.normal(0, sh), rng.normal(0, sv)])
 
 
-def gps_jitter(cfg: SynthConfig, rng: np.random.Generator) -> F64:
+def gps_jitter(cfg: SynthConfig, rng: np.random.Generator, run: int = 0) -> F64:
+    """One panorama's own GPS error (3,) ENU metres, on top of its run's bias: the jitter
+    share of the run's sigma, or all of it with ``gps_independent``."""
     f = 1.0 if cfg.gps_independent else cfg.gps_jitter_fraction
+    sigma_h, sigma_v = cfg.run_gps_sigma_m(run)
     return np.array(
         [
-            rng.normal(0, cfg.gps_sigma_h_m * f),
-            rng.normal(0, cfg.gps_sigma_h_m * f),
-            rng.normal(0, cfg.gps_sigma_v_m * f),
+            rng.normal(0, sigma_h * f),
+            rng.normal(0, sigma_h * f),
+            rng.normal(0, sigma_v * f),
         ]
     )
 
 
 def panorama_poses(site: Site, cfg: SynthConfig, rng: np.random.Generator) -> list[dict[str, Any]]:
-    """Positions (ENU) and headings of the panoramas, driven along the roads in runs."""
+    """Positions (ENU) and headings of the panoramas, driven along the roads in runs, each
+    run at its own capture height above the road (:meth:`SynthConfig.run_height_m`)."""
     n_runs = min(cfg.n_capture_runs, cfg.n_panoramas)
     counts = [
         cfg.n_panoramas // n_runs + (1 if i < cfg.n_panoramas % n_runs else 0)
@@ -85,6 +94,7 @@ def panorama_poses(site: Site, cfg: SynthConfig, rng: np.random.Generator) -> li
     out: list[dict[str, Any]] = []
     for r, n in enumerate(counts):
         axis = axes[r % len(axes)]
+        height = cfg.run_height_m(r)
         road = next(rd for rd in site.roads if rd.axis == axis)
         width = road.width
         direction = 1 if rng.random() < 0.5 else -1
@@ -103,14 +113,12 @@ def panorama_poses(site: Site, cfg: SynthConfig, rng: np.random.Generator) -> li
         a = centre - direction * length / 2
         pos_a = [a] + list(a + direction * np.cumsum(steps))
         for ak in pos_a:
-            ps = (
-                np.array([ak, lane, cfg.pano_height_m])
-                if axis == "x"
-                else np.array([lane, ak, cfg.pano_height_m])
-            )
+            ps = np.array([ak, lane, height]) if axis == "x" else np.array([lane, ak, height])
             p = site.to_enu(ps[None])[0]
             dir_site = np.array([direction, 0, 0]) if axis == "x" else np.array([0, direction, 0])
             d = site.to_enu(dir_site[None].astype(float))[0]
             heading = float((np.degrees(np.arctan2(d[0], d[1])) + rng.normal(0, 1.0)) % 360)
-            out.append({"position": p, "heading_deg": heading, "capture_run": r})
+            out.append(
+                {"position": p, "heading_deg": heading, "capture_run": r, "height_m": height}
+            )
     return out

@@ -6,6 +6,14 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 SITE_KINDS = ("intersection", "straight", "t_junction")
+# Kinds beyond the benchmark's three (synthcutc cycles through SITE_KINDS, so a new kind
+# there would change its world): a crossroads of four alike arms with a mirror-symmetric
+# building layout, the site where a panorama can be placed mirrored across the junction.
+EXTRA_SITE_KINDS = ("crossroads",)
+ALL_SITE_KINDS = SITE_KINDS + EXTRA_SITE_KINDS
+# Facade generators: the detailed procedural one (:mod:`.facades`) and a plainer family
+# (:mod:`.plain_facades`: tiles, stripes, uniform brick bond, large flat colour areas).
+FACADE_FAMILIES = ("procedural", "plain")
 
 
 @dataclass(frozen=True)
@@ -32,9 +40,23 @@ class SynthConfig:
     pano_width: int = 4096
     pano_spacing_m: tuple[float, float] = (4.0, 10.0)
     pano_height_m: float = 2.5
+    # Capture camera height per capture run (cycled over the runs; empty: every run at
+    # pano_height_m): a mapping car's mast is about 2.5 m up, a phone behind a windscreen
+    # about 1.3-1.4 m.
+    pano_run_height_m: tuple[float, ...] = ()
     n_capture_runs: int = 2
     gps_sigma_h_m: float = 1.5
     gps_sigma_v_m: float = 3.0
+    # GPS sigma per capture run (cycled over the runs; empty: every run at gps_sigma_h_m /
+    # gps_sigma_v_m); an empty vertical tuple scales the vertical sigma with the horizontal.
+    gps_run_sigma_h_m: tuple[float, ...] = ()
+    gps_run_sigma_v_m: tuple[float, ...] = ()
+    # The capture height is in the imagery metadata (images.csv columns capture_height_m and
+    # capture_height_sigma_m), as from a provider that knows its vehicle; False leaves it
+    # out, so that the site code must estimate it. A mapping vehicle's mast is measured to a
+    # couple of centimetres; 0.05 m (2 % of 2.5 m) would outweigh the road-level cue itself.
+    capture_height_in_metadata: bool = True
+    capture_height_sigma_m: float = 0.02
     gps_jitter_fraction: float = 0.15  # share of the sigma that is per-panorama jitter
     gps_independent: bool = False  # True: every panorama has its own full error
     heading_sigma_deg: float = 2.0
@@ -68,6 +90,9 @@ class SynthConfig:
     shadows: bool = True
     supersample_edges: bool = True
     texel_m: float = 0.025  # facade and road texture resolution
+    facade_family: str = "procedural"  # one of FACADE_FAMILIES
+    # Every building of a row is the same facade module (one width, height and texture).
+    facade_repeat: bool = False
     pano_jpeg_quality: int = 90
 
     def __post_init__(self) -> None:
@@ -105,8 +130,21 @@ class SynthConfig:
             raise bad(
                 "cameras_total", f"needs at least one camera per site, got {self.cameras_total}"
             )
-        if not set(self.site_kinds) <= set(SITE_KINDS) or not self.site_kinds:
-            raise bad("site_kinds", f"must be drawn from {SITE_KINDS}, got {self.site_kinds}")
+        if not set(self.site_kinds) <= set(ALL_SITE_KINDS) or not self.site_kinds:
+            raise bad("site_kinds", f"must be drawn from {ALL_SITE_KINDS}, got {self.site_kinds}")
+        if self.facade_family not in FACADE_FAMILIES:
+            raise bad(
+                "facade_family", f"must be one of {FACADE_FAMILIES}, got {self.facade_family!r}"
+            )
+        if any(h <= 0.3 for h in self.pano_run_height_m):
+            raise bad(
+                "pano_run_height_m",
+                f"must all be above the road (> 0.3 m), got {self.pano_run_height_m}",
+            )
+        if any(v < 0 for v in self.gps_run_sigma_h_m + self.gps_run_sigma_v_m):
+            raise bad("gps_run_sigma_h_m/gps_run_sigma_v_m", "must all be >= 0")
+        if not self.capture_height_sigma_m > 0:
+            raise bad("capture_height_sigma_m", f"must be > 0, got {self.capture_height_sigma_m}")
         if not (6.0 <= self.road_width_m[0] <= self.road_width_m[1] <= 30.0):
             raise bad("road_width_m", f"must lie in [6, 30] m, got {self.road_width_m}")
         if self.n_capture_runs < 1:
@@ -132,6 +170,21 @@ class SynthConfig:
 
     def with_(self, **changes: Any) -> SynthConfig:
         return replace(self, **changes)
+
+    def run_height_m(self, run: int) -> float:
+        """Capture camera height above the road of capture run ``run`` (metres)."""
+        hs = self.pano_run_height_m
+        return float(hs[run % len(hs)]) if hs else self.pano_height_m
+
+    def run_gps_sigma_m(self, run: int) -> tuple[float, float]:
+        """(horizontal, vertical) GPS sigma of capture run ``run`` (metres)."""
+        if not self.gps_run_sigma_h_m:
+            return self.gps_sigma_h_m, self.gps_sigma_v_m
+        sh = float(self.gps_run_sigma_h_m[run % len(self.gps_run_sigma_h_m)])
+        if self.gps_run_sigma_v_m:
+            return sh, float(self.gps_run_sigma_v_m[run % len(self.gps_run_sigma_v_m)])
+        ratio = self.gps_sigma_v_m / self.gps_sigma_h_m if self.gps_sigma_h_m > 0 else 2.0
+        return sh, sh * ratio
 
 
 PRESETS: dict[str, SynthConfig] = {
@@ -202,6 +255,53 @@ PRESETS: dict[str, SynthConfig] = {
         n_cameras=(2, 5),
     ),
 }
+
+# Worlds unlike the ones above, that make the failures of issue 34: small enough that a
+# site builds in minutes with SIFT on two cores (2048 px panoramas, 1920 px cameras).
+_FAILURE_WORLD = SynthConfig(
+    preset="crossroads",
+    seed=34,
+    n_sites=1,
+    site_kinds=("crossroads",),
+    road_width_m=(10.0, 16.0),
+    facade_family="plain",
+    facade_repeat=True,
+    n_panoramas=8,
+    pano_width=2048,
+    n_capture_runs=2,
+    # One run with a good fix, one with a poor one: their biases differ by metres.
+    gps_run_sigma_h_m=(0.5, 3.0),
+    gps_run_sigma_v_m=(1.0, 4.0),
+    n_cameras=(2, 3),
+    camera_sizes=((1920, 1080),),
+)
+PRESETS.update(
+    {
+        "crossroads": _FAILURE_WORLD,
+        "crossroads32": replace(
+            _FAILURE_WORLD,
+            preset="crossroads32",
+            n_panoramas=32,
+            n_capture_runs=4,
+            gps_run_sigma_h_m=(0.5, 3.0, 1.0, 2.0),
+            gps_run_sigma_v_m=(1.0, 4.0, 2.0, 3.0),
+        ),
+        # Phone captures behind a windscreen, 1.4 m above the road, the height in metadata.
+        "phone": replace(
+            _FAILURE_WORLD,
+            preset="phone",
+            seed=14,
+            site_kinds=("intersection",),
+            road_width_m=(9.0, 18.0),
+            facade_family="procedural",
+            facade_repeat=False,
+            pano_run_height_m=(1.4,),
+        ),
+    }
+)
+PRESETS["phone-nometa"] = replace(
+    PRESETS["phone"], preset="phone-nometa", capture_height_in_metadata=False
+)
 
 
 def preset_config(name: str, **overrides: Any) -> SynthConfig:

@@ -26,8 +26,9 @@ from planetcal.tasks.simulate.config import SynthConfig
 IMAGERY_DIR = "imagery"
 CAMERAS_DIR = "cameras"
 # The local-provider folder format (docs/formats.md) is defined once, by the provider that
-# reads it.
-PANO_CSV_COLUMNS = CSV_COLUMNS
+# reads it; the capture height columns are added where that list lacks them.
+CAPTURE_HEIGHT_COLUMNS = ("capture_height_m", "capture_height_sigma_m")
+PANO_CSV_COLUMNS = CSV_COLUMNS + tuple(c for c in CAPTURE_HEIGHT_COLUMNS if c not in CSV_COLUMNS)
 
 
 class OutputExistsError(FileExistsError):
@@ -59,9 +60,31 @@ def write_jpeg(path: Path, rgb: NDArray[np.uint8], quality: int) -> None:
         raise OSError(f"could not write {path}")
 
 
-def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+def capture_height_columns(cfg: SynthConfig, height_m: float) -> dict[str, str]:
+    """A panorama's capture height cells for images.csv (height above the road and its
+    sigma, metres), or none where the world keeps the height out of its metadata."""
+    if not cfg.capture_height_in_metadata:
+        return {}
+    return {
+        "capture_height_m": f"{height_m:.3f}",
+        "capture_height_sigma_m": f"{cfg.capture_height_sigma_m:.3f}",
+    }
+
+
+def csv_columns(cfg: SynthConfig) -> tuple[str, ...]:
+    """images.csv's columns for ``cfg``: without the capture height columns when the world
+    keeps the height out of its metadata, so that a reader finds no such column at all."""
+    if cfg.capture_height_in_metadata:
+        return PANO_CSV_COLUMNS
+    return tuple(c for c in PANO_CSV_COLUMNS if c not in CAPTURE_HEIGHT_COLUMNS)
+
+
+def write_csv(
+    path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] = PANO_CSV_COLUMNS
+) -> None:
+    """Write the local-provider ``images.csv``; cells a row lacks are left empty."""
     with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(PANO_CSV_COLUMNS))
+        w = csv.DictWriter(f, fieldnames=list(columns))
         w.writeheader()
         w.writerows(rows)
 
@@ -76,7 +99,7 @@ def write_records(
 ) -> None:
     """Write the world's tables into ``out``: imagery/images.csv, cameras.parquet,
     ground_truth.json and, last, manifest.json (the marker of a complete world)."""
-    write_csv(out / IMAGERY_DIR / "images.csv", csv_rows)
+    write_csv(out / IMAGERY_DIR / "images.csv", csv_rows, csv_columns(cfg))
     from planetcal.catalog.cameras import write_cameras
 
     write_cameras(catalog_rows, out / "cameras.parquet")

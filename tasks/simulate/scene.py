@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planetcal.tasks.geo import rot_z
-from planetcal.tasks.simulate import facades
+from planetcal.tasks.simulate import facades, rows
 from planetcal.tasks.simulate import textures as tx
 from planetcal.tasks.simulate.config import SynthConfig
 from planetcal.tasks.simulate.mesh import Mesh, Texture, box, box_faces, crown, quad
@@ -75,6 +75,8 @@ def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generat
     E = cfg.site_half_extent_m
     wa = float(rng.uniform(*cfg.road_width_m))
     wb = float(rng.uniform(*cfg.road_width_m))
+    if kind == "crossroads":
+        wb = wa  # four alike arms (drawn all the same, so the other kinds keep their stream)
     yaw = float(rng.uniform(0, 360))
     roads = roads_for(kind, wa, wb, E)
     enu_from_site = rot_z(np.radians(yaw))
@@ -128,10 +130,34 @@ def build_site(site_id: str, kind: str, cfg: SynthConfig, rng: np.random.Generat
         for face in ("south", "east", "north", "west"):
             site.add(quad(*f[face], texture=kerb_t, kind="kerb"))
         site.sidewalk_boxes.append((x0, x1, y0, y1))
-        _buildings(site, x0, x1, y0, y1, sides, sw, cfg, rng)
-        _furniture(site, x0, x1, y0, y1, sides, sw, rng)
+        if kind != "crossroads":
+            _buildings(site, x0, x1, y0, y1, sides, sw, cfg, rng)
+            _furniture(site, x0, x1, y0, y1, sides, sw, rng)
+    if kind == "crossroads":
+        _crossroads_corners(site, blocks_for(kind, wa, wb, E)[0], sw, cfg, rng)
     _parked_cars(site, cfg, rng)
     return site
+
+
+def _crossroads_corners(
+    site: Site,
+    block: tuple[float, float, float, float, str],
+    sw: float,
+    cfg: SynthConfig,
+    rng: np.random.Generator,
+) -> None:
+    """Buildings and street furniture of a symmetric crossroads: one corner block drawn
+    (``block``, the one at x > 0, y > 0, mirror-symmetric about its diagonal) and turned by
+    0, 90, 180 and 270 degrees onto the four corners, so the four arms look alike."""
+    x0, x1, y0, y1, sides = block
+    proto = Site(site.site_id, site.kind, site.roads, site.half_extent, np.eye(3))
+    proto.textures = site.textures  # shared: the copies use the same texture indices
+    proto.meshes = rows.symmetric_corner(proto, (x0, x1, y0, y1), sw, cfg, rng)
+    _furniture(proto, x0, x1, y0, y1, sides, sw, rng)
+    for k in range(4):
+        R = rot_z(k * np.pi / 2)
+        for mesh in proto.meshes:
+            site.add(mesh.transformed(R, np.zeros(3)))
 
 
 def _buildings(
@@ -145,6 +171,10 @@ def _buildings(
     cfg: SynthConfig,
     rng: np.random.Generator,
 ) -> None:
+    if cfg.facade_repeat or cfg.facade_family != "procedural":
+        for mesh in rows.block_rows(site, (x0, x1, y0, y1, sides), sw, cfg, rng):
+            site.add(mesh)
+        return
     depth = float(rng.uniform(9, 14))
     texel = cfg.texel_m
     for side in sides:

@@ -50,6 +50,7 @@ from planetcal.tasks.simulate.output import (
     CAMERAS_DIR,
     IMAGERY_DIR,
     OutputExistsError,
+    capture_height_columns,
     prepare_out,
     write_jpeg,
     write_records,
@@ -60,7 +61,7 @@ from planetcal.tasks.simulate.scene import Site, build_site, dynamic_objects
 from planetcal.tasks.simulate.sensor import skip_noise
 from planetcal.tasks.simulate.textures import painted_metal, sky_texture
 
-__all__ = ["CITIES", "OutputExistsError", "WorldSummary", "generate_world"]
+__all__ = ["CITIES", "OutputExistsError", "WorldSummary", "generate_world", "world_layout"]
 
 log = get_logger(__name__)
 
@@ -204,10 +205,24 @@ def _generate_into(
     return dataclasses.replace(summary, out_dir=out, total_s=total)
 
 
-def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> WorldSummary:
+def world_layout(cfg: SynthConfig, out_dir: str | os.PathLike[str]) -> WorldSummary:
+    """Draw the world of ``cfg`` and write its tables (images.csv, cameras.parquet,
+    ground_truth.json, manifest.json) into the new folder ``out_dir`` without rendering a
+    pixel: the same records :func:`generate_world` writes, for checks of the layout and
+    metadata (the provider cannot read it: the images are missing)."""
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    prepare_out(out, False)
+    summary = _generate(cfg, out, False, None)
+    return dataclasses.replace(summary, total_s=time.perf_counter() - t0)
+
+
+def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool | None) -> WorldSummary:
+    """Draw and write the world into ``out``; with ``pool`` None, draw it and write its
+    tables only."""
     rng = np.random.default_rng(cfg.seed)
-    (out / IMAGERY_DIR / "images").mkdir(parents=True)
-    (out / CAMERAS_DIR).mkdir()
+    (out / IMAGERY_DIR / "images").mkdir(parents=True, exist_ok=True)
+    (out / CAMERAS_DIR).mkdir(exist_ok=True)
     city_order = rng.permutation(len(CITIES))
     cam_counts = _cam_counts(cfg, rng)
     csv_rows: list[dict[str, Any]] = []
@@ -249,9 +264,11 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> W
         # Every image of the site renders against this static scene (poles included) plus
         # its own moving objects. Jobs are prepared here in the serial order of the random
         # draws and rendered by the pool; finishers[k] writes image k once it is back.
-        pool.set_scene(site.meshes, site.textures)
+        if pool is not None:
+            pool.set_scene(site.meshes, site.textures)
         site_gt_panos: list[dict[str, Any]] = []
         site_gt_photos: list[dict[str, Any]] = []
+        site_gt_runs: list[dict[str, Any]] = []
         finishers: list[Callable[[RenderResult], None]] = []
         jobs = _site_jobs(
             site,
@@ -268,10 +285,15 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> W
             catalog_rows,
             previews if preview else None,
             finishers,
+            site_gt_runs,
         )
-        for k, res in enumerate(pool.map(jobs)):
-            render_s += res.render_s
-            finishers[k](res)
+        if pool is None:
+            for _ in jobs:  # draw everything, render nothing
+                pass
+        else:
+            for k, res in enumerate(pool.map(jobs)):
+                render_s += res.render_s
+                finishers[k](res)
         n_photos += len(site_gt_photos)
         n_pairs += sum(len(c.marker_pairs) for c in cams)
         gt_sites.append(
@@ -290,6 +312,7 @@ def _generate(cfg: SynthConfig, out: Path, preview: bool, pool: RenderPool) -> W
                 ),
                 "panoramas": site_gt_panos,
                 "street_photos": site_gt_photos,
+                "capture_runs": site_gt_runs,
             }
         )
         if preview:
@@ -336,13 +359,15 @@ def _site_jobs(
     catalog_rows: list[dict[str, Any]],
     previews: list[dict[str, Any]] | None,
     finishers: list[Callable[[RenderResult], None]],
+    gt_runs: list[dict[str, Any]],
 ) -> Iterator[RenderJob]:
     """The render jobs of one site in serial order: panoramas, street photos, camera frames.
 
     Everything random is drawn here, in the order the images would be made one after
     another, and the records (CSV rows, ground truth, catalog rows) are appended as each
     job is made; for job k, ``finishers[k]`` writes its image. The pool consumes this lazily
-    a few jobs ahead, so preparing the next job overlaps rendering."""
+    a few jobs ahead, so preparing the next job overlaps rendering. ``gt_runs`` receives
+    each capture run's truth (height, GPS sigmas and bias)."""
     site_id = site.site_id
     images = out / IMAGERY_DIR / "images"
     # Panoramas, in capture runs.
@@ -352,7 +377,18 @@ def _site_jobs(
         for r in {p["capture_run"] for p in panos}
     }
     run_date = {r: random_date(rng) for r in run_light}
-    run_bias = {r: gps_bias(cfg, rng) for r in run_light}
+    run_bias = {r: gps_bias(cfg, rng, r) for r in run_light}
+    for r in sorted(run_bias):
+        sigma_h, sigma_v = cfg.run_gps_sigma_m(r)
+        gt_runs.append(
+            {
+                "capture_run": int(r),
+                "capture_height_m": cfg.run_height_m(r),
+                "gps_sigma_h_m": sigma_h,
+                "gps_sigma_v_m": sigma_v,
+                "gps_bias_enu_m": [float(v) for v in run_bias[r]],
+            }
+        )
     for k, p in enumerate(panos):
         r = p["capture_run"]
         dyn = dynamic_objects(
@@ -378,7 +414,7 @@ def _site_jobs(
         name = f"{site_id}_r{r}_p{k:03d}.jpg"
         when = run_date[r] + timedelta(seconds=4.0 * k)
         true_llh = frame.wgs84_from_enu(p["position"])[0]
-        err = run_bias[r] + gps_jitter(cfg, rng)
+        err = run_bias[r] + gps_jitter(cfg, rng, r)
         rep_llh = frame.wgs84_from_enu(p["position"] + err)[0]
         rep_heading = float((p["heading_deg"] + rng.normal(0, cfg.heading_sigma_deg)) % 360)
         csv_rows.append(
@@ -396,6 +432,7 @@ def _site_jobs(
                 "cx": "",
                 "cy": "",
                 "captured_at": when.isoformat(),
+                **capture_height_columns(cfg, p["height_m"]),
             }
         )
         gt_panos.append(
@@ -408,6 +445,8 @@ def _site_jobs(
                 "roll_deg": roll,
                 "captured_at": when.isoformat(),
                 "capture_run": int(r),
+                # Height of the panorama's centre above the road, along the road's normal.
+                "capture_height_m": float(p["height_m"]),
                 "lat": float(true_llh[0]),
                 "lon": float(true_llh[1]),
                 "alt": float(true_llh[2]),

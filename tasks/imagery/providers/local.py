@@ -58,6 +58,8 @@ CSV_COLUMNS = (
     "cx",
     "cy",
     "captured_at",
+    "capture_height_m",
+    "capture_height_sigma_m",
 )
 CAMERA_TYPES: tuple[CameraType, ...] = ("spherical", "perspective", "cubemap")
 
@@ -296,6 +298,13 @@ class LocalProvider:
         fx, fy, cx, cy = (_float(row, k) for k in ("fx", "fy", "cx", "cy"))
         captured = _datetime(row.get("captured_at"))
         extra: dict[str, Any] = {}
+        # The capture camera's height above the road, the reconstruction's scale cue.
+        for key in ("capture_height_m", "capture_height_sigma_m"):
+            value = _float(row, key)
+            if value is not None:
+                if not value > 0:
+                    raise ValueError(f"{key} must be > 0 metres, got {value}")
+                extra[key] = value
         needs_exif = (
             lat is None or lon is None or alt is None or heading is None or captured is None
         )
