@@ -163,6 +163,27 @@ def _frame_unusable(renderer: Renderer, intr: CameraIntrinsics, R: F64, c: F64) 
     return near_clutter > 0.02 or float(np.mean(~ground)) < 0.2
 
 
+def camera_pole(site: Site, R_world_from_cam: F64, centre: F64, texture: int) -> Mesh:
+    """The pole (ENU) a camera with rotation ``R_world_from_cam`` (3, 3) and centre (3,)
+    hangs from: just behind it, from the kerb up, built in the site frame (z up from the
+    road), which a sloped site tilts."""
+    fwd = site.enu_from_site.T @ R_world_from_cam[:, 2]
+    fwd[2] = 0.0
+    fwd /= max(float(np.linalg.norm(fwd)), 1e-9)
+    c_site = site.enu_from_site.T @ centre
+    pc = c_site - 0.35 * fwd
+    return box(
+        pc[0] - 0.1,
+        pc[1] - 0.1,
+        KERB_M,
+        pc[0] + 0.1,
+        pc[1] + 0.1,
+        c_site[2] + 0.1,
+        texture,
+        "pole",
+    ).transformed(site.enu_from_site, np.zeros(3))
+
+
 def place_camera(
     site: Site,
     cfg: SynthConfig,
@@ -195,22 +216,7 @@ def place_camera(
         if off_axis_pairs(pairs) < MIN_OFF_AXIS_PAIRS + 1:
             continue  # pairs (nearly) along one line: a view without markings across
         # The camera's pole stands just behind it; it must not block another camera's view.
-        # Built in the site frame (z up from the road), which a sloped site tilts.
-        fwd = site.enu_from_site.T @ R[:, 2]
-        fwd[2] = 0.0
-        fwd /= max(float(np.linalg.norm(fwd)), 1e-9)
-        c_site = site.enu_from_site.T @ c
-        pc = c_site - 0.35 * fwd
-        pole = box(
-            pc[0] - 0.1,
-            pc[1] - 0.1,
-            KERB_M,
-            pc[0] + 0.1,
-            pc[1] + 0.1,
-            c_site[2] + 0.1,
-            pole_t,
-            "pole",
-        ).transformed(site.enu_from_site, np.zeros(3))
+        pole = camera_pole(site, R, c, pole_t)
         if others and any(_sees(Renderer([pole], static.textures), o) > 0.0 for o in others):
             continue
         light = sample_lighting(rng, cfg.lighting_gap, cfg.shadows)

@@ -33,11 +33,11 @@ from planetcal.tasks.camera import CameraIntrinsics
 from planetcal.tasks.config import config_dict
 from planetcal.tasks.geo import EnuFrame
 from planetcal.tasks.log import get_logger
+from planetcal.tasks.simulate.cameras import camera_pole
 from planetcal.tasks.simulate.captures import sample_lighting
 from planetcal.tasks.simulate.config import SynthConfig
-from planetcal.tasks.simulate.mesh import box
 from planetcal.tasks.simulate.render import CameraRays, Lighting, Renderer, render_camera
-from planetcal.tasks.simulate.scene import KERB_M, Site, build_site
+from planetcal.tasks.simulate.scene import Site, build_site
 from planetcal.tasks.simulate.sensor import to_srgb8
 from planetcal.tasks.simulate.textures import painted_metal, sky_texture
 from planetcal.tasks.simulate.traffic import (
@@ -112,25 +112,9 @@ def _rebuild_site(gt: dict[str, Any], cam: _Camera) -> tuple[Site, F32]:
     for c in gt["cameras"]:
         if c["site_id"] != cam.site_id:
             continue
-        # The same pole as cameras.place_camera: just behind the camera, from the kerb up.
         R = np.asarray(c["cam_from_enu"]["R"], float).T
         centre = -R @ np.asarray(c["cam_from_enu"]["t"], float)
-        fwd = site.enu_from_site.T @ R[:, 2]
-        fwd[2] = 0.0
-        fwd /= max(float(np.linalg.norm(fwd)), 1e-9)
-        pc = site.enu_from_site.T @ centre - 0.35 * fwd
-        c_site_z = float((site.enu_from_site.T @ centre)[2])
-        pole = box(
-            pc[0] - 0.1,
-            pc[1] - 0.1,
-            KERB_M,
-            pc[0] + 0.1,
-            pc[1] + 0.1,
-            c_site_z + 0.1,
-            pole_t,
-            "pole",
-        )
-        site.meshes.append(pole.transformed(site.enu_from_site, np.zeros(3)))
+        site.meshes.append(camera_pole(site, R, centre, pole_t))
     return site, sky
 
 
