@@ -571,7 +571,7 @@ def pair_selection(
     images = site_images(world, site_id, work / "imagery")[:max_panoramas]
     # In the order the build puts them (the retrieval vocabulary depends on it).
     usable, _ = _check_inputs(sorted(images, key=canonical_image_order))
-    frame = default_origin(usable, cfg.camera_height_m)
+    frame = default_origin(usable, cfg.camera_height_m or cfg.nominal_camera_height_m)
     t0 = time.perf_counter()
     reused = tap is not None and len(tap.views) > 0
     if tap is not None and reused:
