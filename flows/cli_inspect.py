@@ -6,7 +6,9 @@ accepted, else the newest of any status); the frame at the ``cameras`` row's
 ``image_uri`` (relative to its ``catalog_uri``), as ``planetcal run`` imports it, or at
 ``--image`` (the only way for a catalog of ``planetcal calibrate``, which has no cameras
 row); a synthetic world's ``ground_truth.json`` beside the camera catalog, or
-``--ground-truth``. The readers here are shared with ``planetcal report``.
+``--ground-truth``; the localization's inliers in the run folder (the ``runs`` row's
+``run_dir``), at :func:`planetcal.tasks.pipeline.site_task.inliers_key`. The readers here
+are shared with ``planetcal report``.
 """
 
 from __future__ import annotations
@@ -14,13 +16,16 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from planetcal.flows.cli_options import EXIT_FAILURE, EXIT_OK, fail
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.record import CalibrationRecord
+
+if TYPE_CHECKING:
+    from planetcal.tasks.localization.result import InlierSet
 
 log = get_logger(__name__)
 
@@ -115,6 +120,31 @@ def camera_sources(
     return CameraSources(frame, gt)
 
 
+def camera_inliers(con: Any, rec: CalibrationRecord) -> tuple[InlierSet | None, str]:
+    """The localization inliers of ``rec`` from its run folder, else None and why (empty
+    for a record without a camera, which has none to draw)."""
+    from planetcal.tasks.export.overlay import INLIERS_NOT_KEPT
+    from planetcal.tasks.localization.result import InlierSet
+    from planetcal.tasks.pipeline.site_task import inliers_key, run_key
+
+    if rec.fx is None:
+        return None, ""
+    rows = query_rows(con, "SELECT run_dir FROM runs WHERE run_id = ?", [rec.run_id])
+    run_dir = rows[0]["run_dir"] if rows else None
+    if not run_dir or "://" in str(run_dir):
+        return None, INLIERS_NOT_KEPT
+    path = Path(run_dir) / Path(inliers_key(rec.run_id, rec.camera_id)).relative_to(
+        run_key(rec.run_id)
+    )
+    if not path.is_file():
+        return None, INLIERS_NOT_KEPT
+    try:
+        return InlierSet.read(path), ""
+    except ValueError as e:
+        log.warning("camera %s: %s", rec.camera_id, e)
+        return None, f"inliers unreadable: {path.name}"
+
+
 def load_truth(path: Path | None, camera_id: str) -> CalibrationRecord | None:
     """The ground-truth camera of ``camera_id`` from a ``ground_truth.json``, or None."""
     from planetcal.tasks.export.overlay import truth_from_ground_truth
@@ -159,6 +189,7 @@ def inspect_cmd(
     try:
         rec = camera_record(con, camera, run)
         cams = camera_rows(con)
+        inliers, inliers_note = camera_inliers(con, rec) if rec is not None else (None, "")
     finally:
         con.close()
     if rec is None:
@@ -170,7 +201,8 @@ def inspect_cmd(
         fail(f"no frame for camera {camera!r}: {src.why_no_frame}")
     truth = load_truth(src.ground_truth, camera)
     try:
-        res = inspect_camera(rec, src.frame, out, InspectConfig(range_m=range_m), truth)
+        res = inspect_camera(rec, src.frame, out, InspectConfig(range_m=range_m), truth,
+                             inliers, inliers_note)  # fmt: skip
     except ValueError as e:
         fail(str(e))
     typer.echo(

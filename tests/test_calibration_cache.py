@@ -174,7 +174,7 @@ class _FakeSite:
 
     def localize(
         self, cam: CameraTask, frame: Path, site_dir: Path, site_id: str, run_id: str,
-        cfg: SiteJobConfig, work: Path, deadline: object = None,
+        cfg: SiteJobConfig, work: Path, deadline: object = None, inliers_out: object = None,
     ) -> CalibrationRecord:  # fmt: skip
         assert site_dir == self.site_dir and frame.is_file()
         self.localized.append(cam.camera_id)

@@ -5,7 +5,9 @@ For one calibration record and its still frame this draws:
 - the frame with a metre grid on the road plane (1 m and 5 m lines, the 5 m ones
   labelled in metres east/north of the camera's foot point rounded to 5 m), the horizon
   of the road plane, a north arrow standing on the road, and, when a ground-truth camera
-  is given (synthetic worlds), the truth's 5 m grid in a second colour;
+  is given (synthetic worlds), the truth's 5 m grid in a second colour, and the
+  localization's inliers coloured by their reprojection error, with the colour scale
+  (or a line saying the run did not keep them);
 - a bird's-eye view, north up, of the road within a range of the camera's foot point,
   resampled from the frame through the calibration, with a scale bar;
 - a text summary: intrinsics with their uncertainty, pose, quality figures, gates and
@@ -14,6 +16,10 @@ For one calibration record and its still frame this draws:
 Every pixel <-> road computation goes through :mod:`planetcal.tasks.ground.measure`.
 Pixels follow :mod:`planetcal.tasks.geo` (centres at +0.5); OpenCV's drawing and
 remapping put centres on integers, hence the ``- 0.5`` where pixels meet OpenCV.
+
+The module runs past 600 lines (about 630) because the overlay, the bird's-eye view and
+the inlier scale share its drawing helpers (outlined text, sub-pixel polylines, runs of
+visible samples), which would otherwise be imported across modules for one picture.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planetcal.tasks.ground.measure import RoadView, horizon_line, road_height, road_view
+from planetcal.tasks.localization.result import InlierSet
 from planetcal.tasks.log import get_logger
 from planetcal.tasks.record import CalibrationRecord
 
@@ -44,6 +51,15 @@ TRUTH_COLOUR = (255, 0, 220)
 HORIZON_COLOUR = (255, 255, 0)
 NORTH_COLOUR = (40, 40, 255)
 TEXT_COLOUR = (255, 255, 255)
+NO_ERROR_COLOUR = (128, 128, 128)  # an inlier whose error is not known (NaN)
+INLIERS_NOT_KEPT = "inliers not kept by this run"
+# Low errors blue, high red; the scale's top is a round figure near the 95th percentile,
+# no lower than half a pixel, so that a sub-pixel camera is not painted all red.
+INLIER_COLOURMAP = cv2.COLORMAP_TURBO
+# The part of the colour map used: its two ends are near-black purple and dark red,
+# which a dark frame would hide and which hardly differ from each other.
+_MAP_LOW, _MAP_HIGH = 30, 235
+_MIN_SCALE_PX = 0.5
 _SHIFT = 4  # fixed-point bits for OpenCV's sub-pixel drawing
 _SAMPLE_M = 0.25  # spacing of the samples along a grid line
 
@@ -285,6 +301,68 @@ def draw_north_arrow(img: ImageBGR, view: RoadView) -> bool:
     return True
 
 
+def error_scale_px(error_px: FloatArray) -> float:
+    """The top of the colour scale (px) for reprojection errors ``error_px`` (N,): the 95th
+    percentile of the finite ones rounded up to a half pixel, at least half a pixel."""
+    err = error_px[np.isfinite(error_px)]
+    if len(err) == 0:
+        return _MIN_SCALE_PX
+    return max(_MIN_SCALE_PX, math.ceil(float(np.percentile(err, 95)) * 2.0) / 2.0)
+
+
+def error_colours(error_px: FloatArray, scale_px: float) -> NDArray[np.uint8]:
+    """BGR colours (N, 3) of errors ``error_px`` (N,) px on the scale 0 .. ``scale_px``
+    (clipped at its top; NaN grey)."""
+    finite = np.isfinite(error_px)
+    level = np.zeros(len(error_px), np.uint8)
+    frac = np.clip(error_px[finite] / scale_px, 0.0, 1.0)
+    level[finite] = np.round(_MAP_LOW + frac * (_MAP_HIGH - _MAP_LOW)).astype(np.uint8)
+    out = np.asarray(cv2.applyColorMap(level.reshape(-1, 1), INLIER_COLOURMAP), np.uint8)
+    out = out.reshape(-1, 3)
+    out[~finite] = NO_ERROR_COLOUR
+    return out
+
+
+def draw_inliers(img: ImageBGR, inliers: InlierSet) -> float:
+    """Draw each inlier at its pixel as a dot coloured by its reprojection error, the
+    largest errors on top, and the colour scale in the bottom-right corner; returns the
+    scale's top (px)."""
+    h, w = img.shape[:2]
+    scale_px = error_scale_px(inliers.error_px)
+    colours = error_colours(inliers.error_px, scale_px)
+    radius = max(2, round(w / 400))
+    order = np.argsort(np.nan_to_num(inliers.error_px, nan=-1.0), kind="stable")
+    for i in order:
+        u, v = inliers.uv[i]
+        if not (np.isfinite(u) and np.isfinite(v) and 0 <= u < w and 0 <= v < h):
+            continue
+        c = (int(round(u - 0.5)), int(round(v - 0.5)))
+        cv2.circle(img, c, radius + 1, (0, 0, 0), -1, cv2.LINE_AA)
+        cv2.circle(img, c, radius, tuple(int(x) for x in colours[i]), -1, cv2.LINE_AA)
+    _draw_error_legend(img, scale_px, len(inliers.error_px))
+    return scale_px
+
+
+def _draw_error_legend(img: ImageBGR, scale_px: float, n: int) -> None:
+    """A horizontal colour bar 0 .. ``scale_px`` px, labelled, in the bottom-right corner."""
+    h, w = img.shape[:2]
+    s = max(0.4, w / 1800)
+    bar_w, bar_h = int(0.25 * w), max(8, int(14 * s / 0.6))
+    x1, y1 = w - int(12 * s / 0.6), h - int(26 * s / 0.6)
+    x0, y0 = x1 - bar_w, y1 - bar_h
+    pad = int(8 * s / 0.6)
+    cv2.rectangle(img, (x0 - pad, y0 - int(34 * s / 0.6)), (x1 + pad, h - 2), (0, 0, 0), -1)
+    ramp = np.linspace(0.0, scale_px, bar_w)
+    bar = np.broadcast_to(error_colours(ramp, scale_px)[None, :, :], (bar_h, bar_w, 3))
+    img[y0:y1, x0:x1] = bar
+    _put_text(img, f"{n} inliers: reprojection error", (x0, y0 - int(10 * s / 0.6)),
+              TEXT_COLOUR, s)  # fmt: skip
+    _put_text(img, "0", (x0, h - int(6 * s / 0.6)), TEXT_COLOUR, s)
+    top = f">={scale_px:g} px"
+    (tw, _), _ = cv2.getTextSize(top, cv2.FONT_HERSHEY_SIMPLEX, s, max(1, round(s * 2)))
+    _put_text(img, top, (x1 - tw, h - int(6 * s / 0.6)), TEXT_COLOUR, s)
+
+
 def _banner(img: ImageBGR, lines: list[str], colour: tuple[int, int, int]) -> None:
     scale = max(0.45, img.shape[1] / 1700)
     step = int(26 * scale / 0.6)
@@ -299,10 +377,14 @@ def draw_overlay(
     rec: CalibrationRecord,
     cfg: InspectConfig = InspectConfig(),
     truth: CalibrationRecord | None = None,
+    inliers: InlierSet | None = None,
+    inliers_note: str = "",
 ) -> ImageBGR:
     """The frame (H, W, 3) BGR with the record's road grid, horizon and north arrow (and
-    the truth's 5 m grid when given); a frame with a banner naming why when the record
-    cannot be drawn (no intrinsics, pose or road plane)."""
+    the truth's 5 m grid, the localization's inliers coloured by reprojection error, when
+    given; else ``inliers_note``, e.g. :data:`INLIERS_NOT_KEPT`, in the banner); a frame
+    with a banner naming why when the record cannot be drawn (no intrinsics, pose or road
+    plane)."""
     img = frame.copy()
     try:
         view = road_view(rec)
@@ -320,6 +402,8 @@ def draw_overlay(
         tview = road_view(truth)
         draw_grid(img, tview, centre, cfg, TRUTH_COLOUR, None, labels=False)
     draw_grid(img, view, centre, cfg, MAJOR_COLOUR, MINOR_COLOUR, labels=True)
+    if inliers is not None:
+        draw_inliers(img, inliers)
     seen = draw_horizon(img, rec, view)
     draw_north_arrow(img, view)
     legend = [f"{rec.camera_id}: {rec.status}  grid 1 m / 5 m (orange)"]
@@ -327,6 +411,8 @@ def draw_overlay(
         legend[0] += ", ground truth 5 m (magenta)"
     if not seen:
         legend[0] += "; horizon outside the frame"
+    if inliers is None and inliers_note:
+        legend.append(inliers_note)
     if rec.reason:
         legend.append(_short(rec.reason))
     _banner(img, legend, TEXT_COLOUR if rec.status == "accepted" else (0, 80, 255))
@@ -488,6 +574,8 @@ def inspect_camera(
     out_dir: Path,
     cfg: InspectConfig = InspectConfig(),
     truth: CalibrationRecord | None = None,
+    inliers: InlierSet | None = None,
+    inliers_note: str = "",
 ) -> InspectOutputs:
     """Write ``<camera>_overlay.png``, ``<camera>_birdseye.png`` (when the record measures
     on the road), ``<camera>_summary.txt`` and ``<camera>_summary.json`` into ``out_dir``.
@@ -507,7 +595,7 @@ def inspect_camera(
     else:
         w, h = int(rec.width or 640), int(rec.height or 360)
         frame = np.full((h, w, 3), 60, np.uint8)
-    overlay = draw_overlay(frame, rec, cfg, truth)
+    overlay = draw_overlay(frame, rec, cfg, truth, inliers, inliers_note)
     paths = {"overlay": out_dir / f"{cid}_overlay.png"}
     _write_png(paths["overlay"], overlay)
     birdseye: Path | None = None
@@ -518,6 +606,13 @@ def inspect_camera(
     except ValueError as e:
         birdseye, note = None, str(e)
     lines = summary_lines(rec)
+    if inliers is not None:
+        err = inliers.error_px[np.isfinite(inliers.error_px)]
+        med = f"{float(np.median(err)):.2f}" if len(err) else "-"
+        lines.append(f"inliers drawn: {len(inliers.error_px)}, median reprojection error "
+                     f"{med} px")  # fmt: skip
+    elif inliers_note:
+        lines.append(inliers_note)
     if frame_path is None:
         lines.append("frame: not found (drawn on a grey canvas)")
     txt = out_dir / f"{cid}_summary.txt"

@@ -55,7 +55,7 @@ from planetcal.tasks.localization.frame import (
 )
 from planetcal.tasks.localization.guided import guided_round
 from planetcal.tasks.localization.joint_refinement import jointly_refined
-from planetcal.tasks.localization.result import LocalizationResult, fill_result
+from planetcal.tasks.localization.result import LocalizationResult, fill_result, inlier_set
 from planetcal.tasks.localization.solve import LocalizationError, PoseSolution, solve_camera
 from planetcal.tasks.localization.uncertainty import (
     apply_site_uncertainty,
@@ -241,6 +241,7 @@ def _localize_once(
         sol = jointly_refined(sol, corr, site, cfg, plausible, segments)
         timings["joint"] = time.perf_counter() - t5
     fill_result(res, sol, corr.views, cfg)
+    res.inliers = inlier_set(sol, corr.uv, corr.xyz)
     centre = res.center_in_enu
     if centre is not None:
         ids = corr.point3D_ids[sol.inliers]

@@ -4,7 +4,9 @@ camera fills it (quality figures, per-view inliers, uncertainty).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,6 +20,55 @@ from planetcal.tasks.localization.solve import PoseSolution
 from planetcal.tasks.localization.uncertainty import position_covariance
 
 FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class InlierSet:
+    """The solved camera's inlier correspondences: frame pixels ``uv`` (N, 2) (centres at
+    +0.5), the site's points ``xyz_enu`` (N, 3) in ENU metres, and each one's reprojection
+    error through the solved camera ``error_px`` (N,) in pixels."""
+
+    uv: FloatArray
+    xyz_enu: FloatArray
+    error_px: FloatArray
+
+    def write(self, path: str | os.PathLike[str]) -> Path:
+        """Write ``path`` (an ``.npz``) atomically; returns it."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, uv=self.uv, xyz_enu=self.xyz_enu, error_px=self.error_px)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def read(cls, path: str | os.PathLike[str]) -> InlierSet:
+        """The set written by :meth:`write`; raises ValueError for a file that is not one."""
+        try:
+            with np.load(Path(path), allow_pickle=False) as z:
+                out = cls(np.asarray(z["uv"], np.float64), np.asarray(z["xyz_enu"], np.float64),
+                          np.asarray(z["error_px"], np.float64))  # fmt: skip
+        except (OSError, KeyError, ValueError) as e:
+            raise ValueError(f"{path} is not an inlier file: {e}") from e
+        n = len(out.error_px)
+        if out.uv.shape != (n, 2) or out.xyz_enu.shape != (n, 3):
+            raise ValueError(f"{path}: inlier arrays of shapes {out.uv.shape}, "
+                             f"{out.xyz_enu.shape}, {out.error_px.shape} do not agree")  # fmt: skip
+        return out
+
+
+def inlier_set(sol: PoseSolution, uv: FloatArray, xyz_enu: FloatArray) -> InlierSet:
+    """The inliers of ``sol`` among correspondences ``uv`` (N, 2) px / ``xyz_enu`` (N, 3) m,
+    with their reprojection errors through its camera (NaN where a point projects behind it
+    or beyond the distortion's range)."""
+    keep = np.asarray(sol.inliers, dtype=bool)
+    uv_in = np.asarray(uv, np.float64)[keep]
+    xyz_in = np.asarray(xyz_enu, np.float64)[keep]
+    proj, valid = sol.intrinsics.project(xyz_in @ sol.R_cam_from_enu.T + sol.t_cam_from_enu)
+    err = np.linalg.norm(proj - uv_in, axis=1)
+    err[~valid] = np.nan
+    return InlierSet(uv_in, xyz_in, err)
 
 
 @dataclass
@@ -74,6 +125,9 @@ class LocalizationResult:
     base_inliers: int = -1
     base_matched_views: int = -1
     attempts: list[str] = field(default_factory=list)  # "retrieval", then fallbacks tried
+    # The solution's inliers, for pictures of the calibration; arrays, so never in
+    # summary() or a record.
+    inliers: InlierSet | None = None
 
     @property
     def center_in_enu(self) -> FloatArray | None:

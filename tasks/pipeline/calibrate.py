@@ -250,6 +250,7 @@ def calibrate_in_site(
     expected_size: tuple[int, int] | None = None,
     site_id: str | None = None,
     cache: ArtifactStore | None = None,
+    inliers_out: Path | None = None,
 ) -> CalibrationRecord:
     """Localize ``frame`` in a loaded site model and gate it (never raises for the camera).
 
@@ -257,6 +258,9 @@ def calibrate_in_site(
     ``cache``: a store holding the calibration cache; a record cached there for the same
     inputs (:func:`calibration_cache_key`) is reused instead of localizing, and a new
     ``accepted``/``rejected`` record is kept there. Needs ``site.site_dir``.
+    ``inliers_out``: where to write the localization's inliers
+    (:class:`~planetcal.tasks.localization.result.InlierSet`) when it solved a camera;
+    nothing is written for a record taken from the cache.
     """
     chash = config_hash(cfg)
     fhash = frame_sha256(Path(frame))
@@ -271,7 +275,18 @@ def calibrate_in_site(
         if hit is not None:
             return reuse_calibration(hit, camera_id, run_id, site_id, chash)
     rec = _calibrate_in_site(
-        camera_id, Path(frame), site, run_id, cfg, lat, lon, expected_size, site_id, chash, fhash
+        camera_id,
+        Path(frame),
+        site,
+        run_id,
+        cfg,
+        lat,
+        lon,
+        expected_size,
+        site_id,
+        chash,
+        fhash,
+        inliers_out,
     )
     if cache is not None and key is not None:
         cache_calibration(cache, key, rec, {"frame_sha256": fhash, "site_hash": site_hash})
@@ -290,6 +305,7 @@ def _calibrate_in_site(
     site_id: str | None,
     chash: str,
     fhash: str | None,
+    inliers_out: Path | None = None,
 ) -> CalibrationRecord:
     """:func:`calibrate_in_site` without the cache; ``chash``/``fhash`` are the config's and
     the frame's hashes."""
@@ -326,7 +342,13 @@ def _calibrate_in_site(
             plausible=plausibility_check(site, cfg.gates, prior),
         )  # fmt: skip
         status, reasons = apply_gates(result, site, cfg.gates)
-        return build_record(camera_id, run_id, result, site, status, reasons, chash, site_id, fhash)
+        rec = build_record(camera_id, run_id, result, site, status, reasons, chash, site_id, fhash)
+        if inliers_out is not None and result.inliers is not None and rec.fx is not None:
+            try:
+                result.inliers.write(inliers_out)
+            except OSError as e:  # a picture's input: the calibration stands without it
+                log.warning("camera %s: could not write its inliers: %s", camera_id, e)
+        return rec
     except Exception as e:  # one camera's stage error must not lose the others
         log.exception("camera %s: localization failed", camera_id)
         return failed_record(

@@ -197,10 +197,12 @@ def localize_camera(
     cfg: SiteJobConfig,
     work: Path,
     deadline: SiteDeadline | None = None,
+    inliers_out: Path | None = None,
 ) -> CalibrationRecord:
     """Localize and gate one camera in a child process; never raises for the camera's
     own problems (crash, time-out, bad frame) or the site's time running out: returns a
-    ``failed`` record instead."""
+    ``failed`` record instead. ``inliers_out``: where the child writes the localization's
+    inliers (see :func:`~planetcal.tasks.pipeline.calibrate.calibrate_in_site`)."""
     cfg_hash = record_config_hash(cfg)
     last = ""
     for attempt in range(1, max(cfg.camera_attempts, 1) + 1):
@@ -214,6 +216,7 @@ def localize_camera(
                     "site_id": site_id,
                     "run_id": run_id,
                     "cfg": cfg,
+                    "inliers_out": str(inliers_out) if inliers_out is not None else None,
                 },
                 cfg.localize_timeout_s,
                 work,
@@ -262,6 +265,7 @@ def _child_localize(req: dict[str, Any]) -> CalibrationRecord:
         lat=cam.lat,
         lon=cam.lon,
         site_id=req["site_id"],
+        inliers_out=Path(req["inliers_out"]) if req.get("inliers_out") else None,
     )
 
 

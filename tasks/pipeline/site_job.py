@@ -62,12 +62,13 @@ from planetcal.tasks.pipeline.site_task import (
     SiteTask,
     SiteTransientError,
     failed_camera_record,
+    inliers_key,
     record_config_hash,
     resolve_config,
     run_key,
     site_marker_key,
 )
-from planetcal.tasks.pipeline.store import ArtifactStore
+from planetcal.tasks.pipeline.store import ArtifactStore, StoreError
 from planetcal.tasks.record import CalibrationRecord
 
 log = get_logger(__name__)
@@ -177,6 +178,8 @@ def localize_cameras(
     rejected). ``frames`` maps camera id -> (local frame path, its sha256); ``cfg`` is
     resolved. Adds ``calibration_cache`` (hashing and lookups) and, when a camera was
     localized, ``localize`` seconds to ``timings``. Returns the ids taken from the cache.
+    Each solved camera's inliers go to :func:`inliers_key` in the store (and beside its
+    cache entry, whence a reused record's are copied).
     """
     from planetcal.tasks.pipeline.calibrate import (
         cache_calibration,
@@ -205,21 +208,45 @@ def localize_cameras(
                 hit, cam.camera_id, run_id, site_id, cfg_hash
             )
             hits.add(cam.camera_id)
+            _copy_artifact(store, _cached_inliers_key(key), inliers_key(run_id, cam.camera_id))
     timings["calibration_cache"] = time.perf_counter() - t0
     todo = [c for c in cameras if c.camera_id not in hits]
     if not todo:
         return hits
     t0 = time.perf_counter()
+    run_dir = local_run_dir(store, run_id)
     for cam in todo:
         path, sha = frames[cam.camera_id]
-        rec = localize_camera(cam, path, site_dir, site_id, run_id, cfg, work, deadline)
+        ikey = inliers_key(run_id, cam.camera_id)
+        inliers = run_dir / Path(ikey).relative_to(run_key(run_id))
+        inliers.unlink(missing_ok=True)  # an earlier attempt's, in a run calibrated again
+        rec = localize_camera(cam, path, site_dir, site_id, run_id, cfg, work, deadline, inliers)
         rec.frame_sha256 = rec.frame_sha256 or sha
         records[cam.camera_id] = rec
+        if inliers.is_file():
+            publish_parts(store, run_id, run_dir, [inliers])
         if rec.frame_sha256 == sha:  # the record is of the frame the key was made of
             inputs = {"frame_sha256": sha, "site_hash": site_hash, "site_id": site_id}
-            cache_calibration(store, keys[cam.camera_id], rec, inputs)
+            if cache_calibration(store, keys[cam.camera_id], rec, inputs) and inliers.is_file():
+                _copy_artifact(store, ikey, _cached_inliers_key(keys[cam.camera_id]))
     timings["localize"] = time.perf_counter() - t0
     return hits
+
+
+def _cached_inliers_key(cache_key: str) -> str:
+    from planetcal.tasks.pipeline.calibrate import calibration_cache_path
+
+    return calibration_cache_path(cache_key).removesuffix(".json") + ".inliers.npz"
+
+
+def _copy_artifact(store: ArtifactStore, src: str, dest: str) -> None:
+    """Copy ``src`` to ``dest`` in the store when ``src`` is there; a store error is
+    logged, not raised (the inliers are for pictures, not the calibration)."""
+    try:
+        if store.exists(src):
+            store.write_bytes(dest, store.read_bytes(src))
+    except (OSError, StoreError) as e:
+        log.warning("could not copy %s to %s in the store: %s", src, dest, e)
 
 
 def _try_resolve(cfg: SiteJobConfig) -> SiteJobConfig:

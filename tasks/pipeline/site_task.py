@@ -162,6 +162,16 @@ def run_key(run_id: str) -> str:
     return f"runs/{run_id}"
 
 
+# A run folder's sub-folder of localization inliers, one ``<camera_id>.npz`` each
+# (:class:`~planetcal.tasks.localization.result.InlierSet`).
+INLIERS_DIR = "inliers"
+
+
+def inliers_key(run_id: str, camera_id: str) -> str:
+    """Store key of a camera's localization inliers in a run."""
+    return f"{run_key(run_id)}/{INLIERS_DIR}/{camera_id}.npz"
+
+
 def site_marker_key(run_id: str, site_id: str) -> str:
     return f"runs/{run_id}/sites/{site_id}.json"
 
