@@ -17,6 +17,7 @@ import typer
 
 from planetcal.flows.cli_inspect import (
     DB_HELP,
+    camera_inliers,
     camera_rows,
     camera_sources,
     load_truth,
@@ -90,6 +91,7 @@ def report_cmd(
         recs = [record_from_row(r) for r in query_rows(
             con, "SELECT * FROM calibrations WHERE run_id = ? ORDER BY camera_id", [run_id])]  # fmt: skip
         cams = camera_rows(con)
+        inliers = {r.camera_id: camera_inliers(con, r) for r in recs}
     finally:
         con.close()
     assets = out.with_name(out.stem + "_files")
@@ -102,9 +104,11 @@ def report_cmd(
         overlay = birdseye = None
         summary: list[str] = []
         try:
+            inl, inl_note = inliers[rec.camera_id]
             res = inspect_camera(
-                rec, src.frame, assets, cfg, load_truth(src.ground_truth, rec.camera_id)
-            )
+                rec, src.frame, assets, cfg, load_truth(src.ground_truth, rec.camera_id),
+                inliers=inl, inliers_note=inl_note,
+            )  # fmt: skip
             overlay = _rel(res.overlay, out)
             birdseye = _rel(res.birdseye, out) if res.birdseye is not None else None
             summary = res.summary_txt.read_text("utf-8").splitlines()
